@@ -1,0 +1,153 @@
+"""Benchmarks (commands, not timed tests): `hoi bench amodal` and `hoi bench speed`.
+
+Every (method, sequence) pair runs in a forked child process so its peak memory is its own.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import resource
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+
+from .contract import load_sequence
+from .metrics import SequenceScorer
+from .pipeline import PipelineConfig, complete_frames
+
+# One row per method: the structure of the paper's ablation tables, plus the baseline and the upper bound.
+AMODAL_ROWS: dict[str, dict] = {
+    "ours": {},
+    "ours, no warping": {"warping": False},
+    "ours, no attention (mean)": {"attention": "mean"},
+    "ours, paper-form attention": {"attention": "paper"},
+    "ours, raw flow (no target layer)": {"motion": "flow"},
+    "ours, temporal M_projected (no points)": {"projection": "temporal"},
+    "ours, inpaint whole occluder": {"completion_region": "occluder"},
+    "per-frame spatial (Telea)": {"completer": "spatial"},
+    "ours + GT masks (upper bound)": {"masks": "gt"},
+}
+
+
+def limit_threads() -> None:
+    """One core: the figures are per core, and two workers on two cores must not fight over threads."""
+    cv2.setNumThreads(1)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _score_child(seq_dir: str, config: dict, conn) -> None:
+    try:
+        limit_threads()
+        seq = load_sequence(seq_dir)
+        scorer = SequenceScorer(seq)
+        scoring = [0.0]
+
+        def on_frame(r):
+            t0 = time.perf_counter()
+            scorer.add(r.t, r.completed)
+            scoring[0] += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        stages = complete_frames(seq, PipelineConfig(**config), on_frame=on_frame)
+        seconds = time.perf_counter() - t0 - scoring[0]
+        conn.send({"ok": True, **scorer.result(), "seconds": seconds, "stages": stages, "peak_rss_mb": _peak_rss_mb()})
+    except Exception as e:  # the parent reports it against the row
+        conn.send({"ok": False, "error": f"{type(e).__name__}: {e}"})
+    finally:
+        conn.close()
+
+
+def run_isolated(seq_dir: str, config: dict) -> dict:
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_score_child, args=(str(seq_dir), config, child))
+    p.start()
+    child.close()
+    result = parent.recv()
+    p.join()
+    if not result.pop("ok"):
+        raise RuntimeError(f"{seq_dir} with {config}: {result['error']}")
+    return result
+
+
+def synthetic_suite(root: Path, seeds=(0, 1, 2), frames: int = 48) -> list[Path]:
+    from .synth import synth_sequence
+
+    dirs = []
+    for s in seeds:
+        d = root / f"synth-{s}"
+        if not (d / "meta.json").is_file():
+            synth_sequence(d, frames=frames, seed=s)
+        dirs.append(d)
+    return dirs
+
+
+def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = None, progress: bool = True) -> dict:
+    rows = rows or AMODAL_ROWS
+    tmp = None
+    if not data:
+        tmp = tempfile.TemporaryDirectory(prefix="hoi-bench-")
+        data = synthetic_suite(Path(tmp.name))
+    results = {}
+    for d in data:
+        seq = load_sequence(d, check_masks=False)
+        if not seq.has_ground_truth():
+            raise ValueError(f"{d}: no gt/amodal and gt/target_rgb to score against")
+        for name, cfg in rows.items():
+            if cfg.get("projection") == "temporal" and seq.points_files is None:
+                continue  # the same as "ours" where there are no points
+            if progress:
+                print(f"  {seq.name}: {name} ...", flush=True)
+            results.setdefault(name, []).append({"sequence": seq.name, **run_isolated(str(d), cfg)})
+    if tmp is not None:
+        tmp.cleanup()
+    return {"rows": {name: _pool(runs) for name, runs in results.items()}, "per_sequence": results,
+            "config": asdict(PipelineConfig()), "sequences": [str(d) for d in data]}
+
+
+def _pool(runs: list[dict]) -> dict:
+    frames = sum(r["frames"] for r in runs)
+    mean = lambda k: sum(r[k] * r["frames"] for r in runs) / frames  # noqa: E731 (frame-weighted over sequences)
+    return {"iou": mean("iou"), "psnr_hidden": mean("psnr_hidden"), "warp_err": mean("warp_err"),
+            "tc_ncc": mean("tc_ncc"), "fps": frames / sum(r["seconds"] for r in runs),
+            "peak_rss_mb": max(r["peak_rss_mb"] for r in runs), "frames": frames}
+
+
+def format_table(result: dict) -> str:
+    lines = ["| method | IoU % | PSNR hidden dB | warp err x1e-3 | TC-NCC | frames/s | peak RSS MB |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, r in result["rows"].items():
+        lines.append(f"| {name} | {r['iou']:.1f} | {r['psnr_hidden']:.2f} | {r['warp_err']:.1f} | {r['tc_ncc']:.3f} "
+                     f"| {r['fps']:.1f} | {r['peak_rss_mb']:.0f} |")
+    return "\n".join(lines)
+
+
+def bench_speed(size: tuple[int, int] = (480, 854), frames: int = 60, config: dict | None = None,
+                data: Path | None = None) -> dict:
+    """Frames/s of the default pipeline on one core at `size` (height, width), with the time per stage."""
+    from .synth import synth_sequence
+
+    tmp = None
+    if data is None:
+        tmp = tempfile.TemporaryDirectory(prefix="hoi-speed-")
+        data = synth_sequence(Path(tmp.name) / "seq", frames=frames, seed=0, size=size)
+    r = run_isolated(str(data), config or {})
+    if tmp is not None:
+        tmp.cleanup()
+    total = sum(v for k, v in r["stages"].items() if k != "write")
+    return {"size": list(size), "frames": r["frames"], "fps": r["frames"] / total,
+            "stage_share": {k: v / total for k, v in sorted(r["stages"].items(), key=lambda kv: -kv[1]) if k != "write"},
+            "peak_rss_mb": r["peak_rss_mb"], "config": {**asdict(PipelineConfig()), **(config or {})}}
+
+
+def write_json(path: str | Path, obj: dict) -> None:
+    Path(path).write_text(json.dumps(obj, indent=2, default=float))

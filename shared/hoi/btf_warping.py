@@ -1,0 +1,183 @@
+"""Step 2 of the method: Bidirectional Temporal Feature (BTF) warping.
+
+For frame t and window n the support set is S(t) = {t-n .. t-1, t+1 .. t+n}, truncated at the ends of the video.
+Each neighbour's features z^tau = E(I^tau) are warped into frame t. Flow from t to tau is composed from
+consecutive-frame flows (2 flows per frame instead of 2n), which is also what lets a chunked job share them.
+
+Raw flow inside the occluded region follows the occluder, not the target. `fit_target_motion` therefore builds a
+target-layer motion per frame pair: a robust parametric fit (similarity, RANSAC) of the flow on the target's visible
+pixels away from the occluder, so that a hidden target point is carried along with the target.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+def support_set(t: int, n: int, n_frames: int) -> list[int]:
+    """S(t): the n frames before and after t that exist, nearest first on each side (before, then after)."""
+    before = [t - k for k in range(1, n + 1) if t - k >= 0]
+    after = [t + k for k in range(1, n + 1) if t + k < n_frames]
+    return before + after
+
+
+@dataclass
+class PairMotion:
+    """Motion from one frame to an adjacent one as followed by a layer: a dense flow [H, W, 2]."""
+
+    flow: np.ndarray
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Displacement at positions (x, y) [h, w] float32 (pixel coordinates of the source frame)."""
+        d = cv2.remap(self.flow, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return d[..., 0], d[..., 1]
+
+
+_KERNELS = {r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) for r in range(1, 16)}
+
+
+def _disk(r: int) -> np.ndarray:
+    return _KERNELS[r] if r in _KERNELS else cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    return cv2.dilate(mask.astype(np.uint8), _disk(r)) > 0 if r > 0 else mask.copy()
+
+
+def erode(mask: np.ndarray, r: int) -> np.ndarray:
+    return cv2.erode(mask.astype(np.uint8), _disk(r)) > 0 if r > 0 else mask.copy()
+
+
+def fit_parametric(src: np.ndarray, flow: np.ndarray, model: str = "similarity") -> np.ndarray:
+    """3x3 motion of points src [N, 2] displaced by flow [N, 2], fitted with RANSAC.
+
+    Few degrees of freedom extrapolate best from the small visible part of a heavily occluded target, so the default
+    is a similarity (rotation, scale, translation); "affine" and "homography" are there for larger visible parts.
+    OpenCV's RANSAC seeds its own generator with a constant, so every fit is repeatable run to run.
+    """
+    H = np.eye(3)
+    dst = src + flow
+    if len(src) >= 12:
+        if model == "homography":
+            M, _ = cv2.findHomography(src, dst, cv2.RANSAC, 1.5, maxIters=500, confidence=0.995)
+        elif model == "affine":
+            M, _ = cv2.estimateAffine2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.5, maxIters=500)
+        else:
+            M, _ = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.5, maxIters=500)
+        if M is not None and np.isfinite(M).all() and abs(np.linalg.det(M[:2, :2])) > 0.2:
+            H[: M.shape[0]] = M
+            return H
+    if len(src):
+        H[:2, 2] = np.median(flow, axis=0)
+    return H
+
+
+def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np.ndarray,
+                      model: str = "similarity", stride: int = 4, edge: int = 6) -> PairMotion:
+    """Target-layer motion of one frame pair, from its dense flow and the source frame's masks.
+
+    Trusted: the target's visible pixels away from the occluder's edge, where the flow follows the target. The
+    parametric motion fitted there with RANSAC is the layer's motion everywhere: a hidden point moves with the target,
+    and the composed chain stays smooth. (Keeping the dense flow on the trusted pixels, or interpolating its residual
+    into the hidden region, scored worse on the synthetic suite: DIS flow near an occluder is not clean enough.)
+    """
+    trusted = erode(target_visible, 2) & ~dilate(occluder, edge)
+    ys, xs = np.nonzero(trusted[::stride, ::stride])
+    ys, xs = ys * stride, xs * stride
+    if len(xs) == 0:
+        return PairMotion(flow)
+    H = fit_parametric(np.stack([xs, ys], 1).astype(np.float32), flow[ys, xs], model)
+    h, w = flow.shape[:2]
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    grid = np.stack([gx, gy], -1)
+    moved = cv2.perspectiveTransform(grid.reshape(-1, 1, 2), H).reshape(h, w, 2)
+    return PairMotion((moved - grid).astype(np.float32))
+
+
+@dataclass
+class WarpedSupport:
+    """The support set of frame t warped into t over a region of interest (all arrays [K, h, w] or [K, h, w, C])."""
+
+    taus: list[int]
+    features: np.ndarray  # warped z^tau
+    visible: np.ndarray  # float32 0/1: the point lands on the target's visible mask in tau, flow consistent
+    observed: np.ndarray  # float32 0/1: the point lands where tau saw target or background (not the occluder)
+
+
+def compose_positions(steps: list[PairMotion], checks: list[PairMotion], x: np.ndarray, y: np.ndarray,
+                      size: tuple[int, int], fb_check: bool = True):
+    """Follow points through a chain of pair motions; yields (x, y, consistent) after each step.
+
+    `checks[i]` is the reverse of `steps[i]`; a point whose forward and backward displacements disagree
+    (|f + b|^2 > 0.01 (|f|^2 + |b|^2) + 0.5, the usual test) is marked inconsistent from then on.
+    """
+    h, w = size
+    ok = np.ones(x.shape, bool)
+    for F, B in zip(steps, checks):
+        dx, dy = F.sample(x, y)
+        nx, ny = x + dx, y + dy
+        if fb_check:
+            bx, by = B.sample(nx, ny)
+            err = (dx + bx) ** 2 + (dy + by) ** 2
+            ok &= err <= 0.01 * (dx * dx + dy * dy + bx * bx + by * by) + 0.5
+        ok &= (nx >= -0.5) & (nx <= w - 0.5) & (ny >= -0.5) & (ny <= h - 0.5)
+        x, y = nx, ny
+        yield x, y, ok.copy()
+
+
+def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray, scale: float = 1.0,
+              interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    """Sample a (feature) image at image-pixel positions; features at scale s (e.g. 1/8 for a VAE latent)
+    are looked up at the rescaled positions, which rescales the flow in size and magnitude."""
+    if scale != 1.0:
+        x = (x + 0.5) * scale - 0.5
+        y = (y + 0.5) * scale - 0.5
+    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), interpolation,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def warp_support(t: int, taus: list[int], roi: tuple[int, int, int, int], size: tuple[int, int],
+                 forward: dict[int, PairMotion], backward: dict[int, PairMotion],
+                 features: dict[int, np.ndarray], visible: dict[int, np.ndarray], occluder: dict[int, np.ndarray],
+                 feature_scale: float = 1.0, use_flow: bool = True, fb_check: bool = True) -> WarpedSupport:
+    """Warp every neighbour in S(t) into frame t over roi = (y0, y1, x0, x1).
+
+    forward[k] is the motion k -> k+1, backward[k] the motion k+1 -> k. With use_flow=False the neighbours are
+    not warped at all (the "no warping" ablation): each is read at the same pixel.
+    """
+    y0, y1, x0, x1 = roi
+    gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
+    positions: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    after = [tau for tau in taus if tau > t]
+    before = [tau for tau in taus if tau < t]
+    if use_flow:
+        if after:
+            steps = [forward[k] for k in range(t, max(after))]
+            checks = [backward[k] for k in range(t, max(after))]
+            for tau, pos in zip(range(t + 1, max(after) + 1), compose_positions(steps, checks, gx, gy, size, fb_check)):
+                positions[tau] = pos
+        if before:
+            steps = [backward[k] for k in range(t - 1, min(before) - 1, -1)]
+            checks = [forward[k] for k in range(t - 1, min(before) - 1, -1)]
+            for tau, pos in zip(range(t - 1, min(before) - 1, -1), compose_positions(steps, checks, gx, gy, size, fb_check)):
+                positions[tau] = pos
+    else:
+        ones = np.ones(gx.shape, bool)
+        positions = {tau: (gx, gy, ones) for tau in taus}
+
+    feats, vis, obs = [], [], []
+    for tau in taus:
+        x, y, ok = positions[tau]
+        feats.append(sample_at(features[tau], x, y, feature_scale))
+        v = sample_at(visible[tau].astype(np.float32), x, y) > 0.5
+        o = sample_at(occluder[tau].astype(np.float32), x, y, interpolation=cv2.INTER_LINEAR) < 0.5
+        vis.append((v & ok).astype(np.float32))
+        obs.append((o & ok).astype(np.float32))
+    if not taus:
+        h, w = y1 - y0, x1 - x0
+        c = features[t].shape[2] if features[t].ndim == 3 else 1
+        return WarpedSupport([], np.zeros((0, h, w, c), np.float32), np.zeros((0, h, w), np.float32),
+                             np.zeros((0, h, w), np.float32))
+    return WarpedSupport(list(taus), np.stack(feats), np.stack(vis), np.stack(obs))

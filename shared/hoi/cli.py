@@ -1,0 +1,167 @@
+"""The `hoi` command."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .contract import InputError
+
+
+def _size(text: str) -> tuple[int, int]:
+    """'WxH' -> (height, width)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 854x480, not {text!r}") from None
+    return h, w
+
+
+def _config(args) -> "PipelineConfig":
+    from .pipeline import PipelineConfig
+
+    fields = json.loads(Path(args.config).read_text()) if args.config else {}
+    for name in ("window", "flow", "attention", "motion", "completer"):
+        value = getattr(args, name, None)
+        if value is not None:
+            fields[name] = value
+    return PipelineConfig.from_dict(fields)
+
+
+def cmd_run(args) -> int:
+    from .bench import limit_threads
+    from .pipeline import run_sequence
+
+    if args.threads:
+        limit_threads()
+    manifest = run_sequence(args.input, args.out, _config(args), progress=not args.quiet)
+    stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
+    print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from .synth import synth_from_video, synth_sequence
+
+    if args.from_video:
+        frames, masks = args.from_video
+        out = synth_from_video(frames, masks, args.out, seed=args.seed, max_frames=args.frames)
+    else:
+        out = synth_sequence(args.out, frames=args.frames or 48, seed=args.seed, size=args.size)
+    meta = json.loads((Path(out) / "meta.json").read_text())
+    r = meta["occlusion_ratio"]
+    print(f"wrote {len(r)} frames to {out}; occlusion ratio of the target {min(r):.0%}..{max(r):.0%}, "
+          f"mean {sum(r) / len(r):.0%}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    """Score an output directory against its input's ground truth."""
+    import cv2
+
+    from .contract import frame_name, load_sequence
+    from .metrics import SequenceScorer
+
+    seq = load_sequence(args.input)
+    if not seq.has_ground_truth():
+        raise InputError(f"{args.input}: no gt/amodal and gt/target_rgb to score against")
+    scorer = SequenceScorer(seq)
+    for t in range(seq.n_frames):
+        path = Path(args.output) / "completed" / frame_name(t)
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None or img.ndim != 3 or img.shape[2] != 4:
+            raise InputError(f"{path}: missing or not an RGBA image")
+        scorer.add(t, cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA))
+    r = scorer.result()
+    print(f"IoU {r['iou']:.1f}%  PSNR(hidden) {r['psnr_hidden']:.2f} dB  warp error {r['warp_err']:.1f}e-3  "
+          f"TC-NCC {r['tc_ncc']:.3f}  over {r['frames']} frames")
+    if args.json:
+        Path(args.json).write_text(json.dumps(r, indent=2))
+    return 0
+
+
+def cmd_bench_amodal(args) -> int:
+    from .bench import bench_amodal, format_table, write_json
+
+    result = bench_amodal([Path(d) for d in args.data] if args.data else None)
+    print(format_table(result))
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
+def cmd_bench_speed(args) -> int:
+    from .bench import bench_speed, write_json
+
+    r = bench_speed(size=args.size, frames=args.frames, data=Path(args.data) if args.data else None)
+    shares = ", ".join(f"{k} {v:.0%}" for k, v in r["stage_share"].items())
+    print(f"{r['size'][1]}x{r['size'][0]}, {r['frames']} frames, window {r['config']['window']}, flow "
+          f"{r['config']['flow']}: {r['fps']:.2f} frames/s on one core, peak RSS {r['peak_rss_mb']:.0f} MB\n  time: {shares}")
+    if args.json:
+        write_json(args.json, r)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hoi", description="Occlusion-aware, temporally consistent amodal completion of "
+                                "human-object interaction video (see README for the data contract).")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="complete the hidden regions of one sequence, in-process (no services)",
+                       description="Run flow -> BTF warping -> fusion attention -> occlusion identification -> "
+                       "completion over INPUT (a data-contract directory) and write OUT.")
+    r.add_argument("input", help="input directory: frames/ or video.mp4, masks/target, masks/occluder, meta.json")
+    r.add_argument("--out", required=True, help="output directory (replaced only when the run succeeds)")
+    r.add_argument("--window", type=int, help="n, frames on each side of t in the support set (default 7)")
+    r.add_argument("--flow", help="flow backend: dis-medium (default), dis-fast, dis-ultrafast")
+    r.add_argument("--attention", choices=("per_position", "paper", "mean"), help="fusion attention form")
+    r.add_argument("--motion", choices=("target", "flow"), help="target-layer motion (default) or raw flow")
+    r.add_argument("--completer", choices=("temporal", "spatial"), help="completion backend")
+    r.add_argument("--config", help="JSON file of pipeline config fields (flags override it)")
+    r.add_argument("--threads", action="store_true", help="limit OpenCV and BLAS to one thread")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("synth", help="write a sequence with exact ground truth",
+                       description="A procedural HOI sequence (textured box carried by an articulated figure), or "
+                       "with --from-video real footage with the figure composited over its target.")
+    s.add_argument("out", help="output sequence directory")
+    s.add_argument("--frames", type=int, help="number of frames (default 48; with --from-video: all)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--size", type=_size, default=(240, 320), help="WxH of a procedural sequence (default 320x240)")
+    s.add_argument("--from-video", nargs=2, metavar=("FRAMES", "MASKS"),
+                   help="directories of real frames and target masks (0/255 PNG)")
+    s.set_defaults(func=cmd_synth)
+
+    e = sub.add_parser("eval", help="score an output directory against the input's ground truth")
+    e.add_argument("input", help="input sequence with gt/")
+    e.add_argument("output", help="output directory of `hoi run`")
+    e.add_argument("--json", help="write the scores here")
+    e.set_defaults(func=cmd_eval)
+
+    b = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
+    ba = b.add_parser("amodal", help="ablation table on the synthetic suite or given sequences")
+    ba.add_argument("--data", action="append", help="sequence directory with gt/ (repeatable; default: synthetic suite)")
+    ba.add_argument("--json", help="write the full results here")
+    ba.set_defaults(func=cmd_bench_amodal)
+    bs = b.add_parser("speed", help="frames/s and peak memory of the default pipeline on one core")
+    bs.add_argument("--size", type=_size, default=(480, 854), help="WxH (default 854x480)")
+    bs.add_argument("--frames", type=int, default=60)
+    bs.add_argument("--data", help="use this sequence instead of synthesising one")
+    bs.add_argument("--json", help="write the results here")
+    bs.set_defaults(func=cmd_bench_speed)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (InputError, ValueError, FileNotFoundError) as e:
+        print(f"hoi {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,348 @@
+"""The data contract: the one reader of an input sequence directory and the one writer of an output directory.
+
+Input directory (see README, "Data contract"):
+    frames/00000.png ... | video.mp4
+    masks/target/00000.png ...      visible mask of the target (the occludee), 0/255
+    masks/occluder/00000.png ...    mask of whatever occludes it, 0/255
+    meta.json                       {"prompt": "a chair", "fps": 30}
+    camera.json                     optional: {"K": 3x3, "poses": [T x 4x4 camera-from-object], "points_frame": "object"|"camera"}
+    points/00000.ply ...            optional: full-shape point cloud per frame
+    gt/amodal/, gt/target_rgb/      optional ground truth, read only by the benchmark
+
+Output directory:
+    completed/00000.png ...         RGBA; alpha is the predicted amodal mask
+    masks/amodal/, masks/occlusion/ M_union and M_occlusion, 0/255
+    completed.mp4                   preview
+    manifest.json                   what ran, or that the run failed and why
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+
+
+class InputError(ValueError):
+    """Bad input: the message names the file or field and the problem."""
+
+
+def frame_name(t: int) -> str:
+    return f"{t:05d}.png"
+
+
+def _list_images(d: Path) -> list[Path]:
+    return sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXTS)
+
+
+@dataclass
+class Camera:
+    K: np.ndarray  # [3, 3]
+    poses: np.ndarray  # [T, 4, 4] camera-from-object
+    points_frame: str = "object"
+
+
+@dataclass
+class Sequence:
+    """A validated input sequence. Frames and masks are read on demand so memory does not grow with length."""
+
+    root: Path
+    name: str
+    n_frames: int
+    height: int
+    width: int
+    prompt: str
+    fps: float
+    camera: Camera | None
+    frame_files: list[Path] | None  # None when the frames come from video.mp4
+    target_files: list[Path]
+    occluder_files: list[Path]
+    points_files: list[Path] | None = None
+    _video: "_VideoReader | None" = field(default=None, repr=False)
+
+    # -- frames and masks -------------------------------------------------------------------------
+    def frame(self, t: int) -> np.ndarray:
+        """RGB uint8 [H, W, 3]."""
+        if self.frame_files is None:
+            return self._video.read(t)
+        img = _read_image(self.frame_files[t], self.height, self.width)
+        return img
+
+    def target_mask(self, t: int) -> np.ndarray:
+        return read_mask(self.target_files[t], self.height, self.width)
+
+    def occluder_mask(self, t: int) -> np.ndarray:
+        return read_mask(self.occluder_files[t], self.height, self.width)
+
+    def points(self, t: int) -> np.ndarray | None:
+        """Full-shape point cloud of frame t in camera coordinates [N, 3], or None."""
+        if self.points_files is None or self.camera is None:
+            return None
+        import trimesh
+
+        path = self.points_files[t]
+        try:
+            pts = np.asarray(trimesh.load(path, file_type="ply").vertices, dtype=np.float64)
+        except Exception as e:  # trimesh raises many kinds
+            raise InputError(f"{path}: cannot read point cloud ({e})") from None
+        if self.camera.points_frame == "object":
+            pose = self.camera.poses[t]
+            pts = pts @ pose[:3, :3].T + pose[:3, 3]
+        return pts
+
+    # -- ground truth (benchmark only) ------------------------------------------------------------
+    def has_ground_truth(self) -> bool:
+        return (self.root / "gt" / "amodal").is_dir() and (self.root / "gt" / "target_rgb").is_dir()
+
+    def gt_amodal(self, t: int) -> np.ndarray:
+        return read_mask(self.root / "gt" / "amodal" / frame_name(t), self.height, self.width)
+
+    def gt_target_rgb(self, t: int) -> np.ndarray:
+        return _read_image(self.root / "gt" / "target_rgb" / frame_name(t), self.height, self.width)
+
+
+def _read_image(path: Path, height: int | None = None, width: int | None = None) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"{path}: cannot decode image")
+    if height is not None and img.shape[:2] != (height, width):
+        raise InputError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, expected {width}x{height} like the first frame")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_mask(path: Path, height: int | None = None, width: int | None = None) -> np.ndarray:
+    """A 0/255 mask as bool [H, W]; any other value is an error (a JPEG-compressed or soft mask is not a mask)."""
+    if not path.is_file():
+        raise InputError(f"{path}: mask file is missing")
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise InputError(f"{path}: cannot decode mask")
+    if m.ndim == 3:
+        if not (m[..., :3] == m[..., :1]).all():
+            raise InputError(f"{path}: mask has colour; expected a single-channel 0/255 image")
+        m = m[..., 0]
+    if height is not None and m.shape != (height, width):
+        raise InputError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, expected {width}x{height} like the frames")
+    values = np.unique(m)
+    if not np.isin(values, (0, 255)).all():
+        bad = values[~np.isin(values, (0, 255))]
+        raise InputError(f"{path}: mask is not binary (values {bad[:5].tolist()}... besides 0/255); expected 0/255")
+    return m > 0
+
+
+class _VideoReader:
+    """Sequential decoder with a small cache; seeking backwards reopens, because container seeks are not exact."""
+
+    def __init__(self, path: Path, keep: int = 32):
+        self.path = path
+        self.keep = keep
+        self._cap = None
+        self._next = 0
+        self._cache: dict[int, np.ndarray] = {}
+
+    def _open(self):
+        self._cap = cv2.VideoCapture(str(self.path))
+        self._next = 0
+
+    def read(self, t: int) -> np.ndarray:
+        if t in self._cache:
+            return self._cache[t]
+        if self._cap is None or t < self._next:
+            self._open()
+        while self._next <= t:
+            ok, img = self._cap.read()
+            if not ok:
+                raise InputError(f"{self.path}: cannot decode frame {self._next}")
+            self._cache[self._next] = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            self._next += 1
+            for old in [k for k in self._cache if k < self._next - self.keep]:
+                del self._cache[old]
+        return self._cache[t]
+
+
+def probe_video(path: Path) -> tuple[int, int, int, float]:
+    """(frame count, height, width, fps) by decoding the whole video once; an undecodable video is an InputError."""
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise InputError(f"{path}: cannot open video")
+    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+    n, shape = 0, None
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        if shape is None:
+            shape = img.shape[:2]
+        n += 1
+    cap.release()
+    if n == 0:
+        raise InputError(f"{path}: video has no decodable frames")
+    return n, shape[0], shape[1], float(fps)
+
+
+def load_sequence(root: str | os.PathLike, check_masks: bool = True) -> Sequence:
+    """Open and validate an input directory; every problem is an InputError naming the file."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: input directory does not exist")
+
+    meta_path = root / "meta.json"
+    if not meta_path.is_file():
+        raise InputError(f"{meta_path}: missing (it must hold at least {{\"prompt\": \"...\"}})")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"{meta_path}: not valid JSON ({e})") from None
+    prompt = meta.get("prompt") if isinstance(meta, dict) else None
+    if not isinstance(prompt, str) or not prompt.strip():
+        raise InputError(f"{meta_path}: field 'prompt' is missing or empty")
+
+    frames_dir, video = root / "frames", root / "video.mp4"
+    video_reader = None
+    if frames_dir.is_dir():
+        frame_files = _list_images(frames_dir)
+        if not frame_files:
+            raise InputError(f"{frames_dir}: no frames (expected 00000.png ...)")
+        first = _read_image(frame_files[0])
+        n, (h, w) = len(frame_files), first.shape[:2]
+        fps = float(meta.get("fps", 30.0))
+    elif video.is_file():
+        frame_files = None
+        n, h, w, vfps = probe_video(video)
+        fps = float(meta.get("fps", vfps))
+        video_reader = _VideoReader(video)
+    else:
+        raise InputError(f"{root}: neither frames/ nor video.mp4 found")
+
+    mask_lists = []
+    for kind in ("target", "occluder"):
+        d = root / "masks" / kind
+        if not d.is_dir():
+            raise InputError(f"{d}: missing mask directory")
+        files = _list_images(d)
+        if len(files) != n:
+            raise InputError(f"{d}: {len(files)} masks for {n} frames; frames and masks must pair up")
+        if frame_files is not None:
+            for f, m in zip(frame_files, files):
+                if f.stem != m.stem:
+                    raise InputError(f"{m}: does not pair with frame {f.name} (names must match)")
+        mask_lists.append(files)
+    if check_masks:
+        for files in mask_lists:
+            for f in files:
+                read_mask(f, h, w)
+
+    camera = None
+    cam_path = root / "camera.json"
+    if cam_path.is_file():
+        camera = _read_camera(cam_path, n)
+    points_files = None
+    pdir = root / "points"
+    if pdir.is_dir():
+        points_files = sorted(pdir.glob("*.ply"))
+        if len(points_files) != n:
+            raise InputError(f"{pdir}: {len(points_files)} point clouds for {n} frames")
+        if camera is None:
+            raise InputError(f"{pdir}: point clouds given without camera.json to project them")
+
+    return Sequence(
+        root=root, name=str(meta.get("name", root.name)), n_frames=n, height=h, width=w, prompt=prompt.strip(),
+        fps=fps, camera=camera, frame_files=frame_files, target_files=mask_lists[0],
+        occluder_files=mask_lists[1], points_files=points_files, _video=video_reader,
+    )
+
+
+def _read_camera(path: Path, n: int) -> Camera:
+    try:
+        cam = json.loads(path.read_text())
+        K = np.asarray(cam["K"], dtype=np.float64)
+        poses = np.asarray(cam["poses"], dtype=np.float64)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise InputError(f"{path}: expected {{\"K\": 3x3, \"poses\": [T x 4x4]}} ({e!r})") from None
+    if K.shape != (3, 3):
+        raise InputError(f"{path}: field 'K' has shape {K.shape}, expected 3x3")
+    if poses.shape != (n, 4, 4):
+        raise InputError(f"{path}: field 'poses' has shape {poses.shape}, expected ({n}, 4, 4)")
+    frame = cam.get("points_frame", "object")
+    if frame not in ("object", "camera"):
+        raise InputError(f"{path}: field 'points_frame' must be 'object' or 'camera', not {frame!r}")
+    return Camera(K=K, poses=poses, points_frame=frame)
+
+
+# ------------------------------------------------------------------------------------------------
+# Output
+# ------------------------------------------------------------------------------------------------
+def encode_png(img: np.ndarray) -> bytes:
+    """PNG bytes of an RGB(A) uint8 or bool mask image; deterministic for equal input."""
+    if img.dtype == bool:
+        img = img.astype(np.uint8) * 255
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
+    elif img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+class OutputWriter:
+    """Writes an output directory atomically: everything goes to a staging directory that replaces `out`
+    only when the run finished. A failed run leaves `out/manifest.json` saying why, and nothing else."""
+
+    def __init__(self, out: str | os.PathLike):
+        self.out = Path(out)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=self.out.parent))
+        for d in ("completed", "masks/amodal", "masks/occlusion"):
+            (self.stage / d).mkdir(parents=True)
+
+    def write_frame(self, t: int, completed_rgba: np.ndarray, amodal: np.ndarray, occlusion: np.ndarray) -> None:
+        name = frame_name(t)
+        (self.stage / "completed" / name).write_bytes(encode_png(completed_rgba))
+        (self.stage / "masks" / "amodal" / name).write_bytes(encode_png(amodal))
+        (self.stage / "masks" / "occlusion" / name).write_bytes(encode_png(occlusion))
+
+    def finish(self, manifest: dict, fps: float) -> Path:
+        write_preview(sorted((self.stage / "completed").glob("*.png")), self.stage / "completed.mp4", fps)
+        (self.stage / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        if self.out.exists():
+            shutil.rmtree(self.out)
+        os.replace(self.stage, self.out)
+        return self.out
+
+    def fail(self, manifest: dict) -> None:
+        shutil.rmtree(self.stage, ignore_errors=True)
+        if self.out.exists():
+            shutil.rmtree(self.out)
+        self.out.mkdir(parents=True)
+        (self.out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+
+
+def preview_frame(rgba: np.ndarray) -> np.ndarray:
+    """RGBA over a grey checkerboard, as BGR for the video writer."""
+    h, w = rgba.shape[:2]
+    yy, xx = np.mgrid[:h, :w]
+    board = np.where(((yy // 16 + xx // 16) % 2)[..., None] == 0, 96, 160).astype(np.float32)
+    a = rgba[..., 3:4].astype(np.float32) / 255.0
+    rgb = rgba[..., :3].astype(np.float32) * a + board * (1 - a)
+    return cv2.cvtColor(rgb.astype(np.uint8), cv2.COLOR_RGB2BGR)
+
+
+def write_preview(pngs: list[Path], path: Path, fps: float) -> None:
+    """Stream the completed frames into an mp4 (mp4v, which every OpenCV build can write)."""
+    writer = None
+    for p in pngs:
+        rgba = cv2.cvtColor(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGBA)
+        if writer is None:
+            h, w = rgba.shape[:2]
+            writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        writer.write(preview_frame(rgba))
+    if writer is not None:
+        writer.release()

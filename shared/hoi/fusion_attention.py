@@ -1,0 +1,87 @@
+"""Step 3 of the method: Temporal Fusion Attention (TFA) over the warped support set.
+
+Three forms, chosen by name:
+- "paper": as published. Q = z^t as one token of dimension d, K = V = the 2n warped neighbours,
+  z_fused = softmax(Q K^T / sqrt(d)) V. One weight per neighbour for the whole region.
+  Tokens are compared on the target's visible pixels of frame t only, since z^t shows the occluder elsewhere.
+- "per_position" (default): at every point, attention only over the neighbours in which that point of the target
+  was visible (warped visible mask and forward-backward flow check). A hidden point has no usable query of its own
+  (z^t there is the occluder), so its query is the visible context around it: the logit of neighbour tau is
+  minus its matching residual against z^t on visible pixels in a local window (the global residual where the window
+  holds no visible pixel), relative to the best neighbour's, with a small penalty on temporal distance because
+  composed flow drifts.
+- "mean": no attention, a plain average of the valid neighbours (the ablation).
+
+Each returns (fused [h, w, C] float32, valid [h, w] bool): valid where the fused value rests on at least one
+neighbour that saw the point.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .btf_warping import WarpedSupport
+
+MODES = ("per_position", "paper", "mean")
+
+
+def fuse(mode: str, z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarray, t: int,
+         window: int = 21, distance_penalty: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    if mode not in MODES:
+        raise ValueError(f"attention must be one of {MODES}, not {mode!r}")
+    if len(support.taus) == 0:
+        return np.zeros_like(z_t, dtype=np.float32), np.zeros(z_t.shape[:2], bool)
+    if mode == "paper":
+        return paper_attention(z_t, support, visible_t)
+    if mode == "mean":
+        return _weighted(support, support.visible)
+    return per_position_attention(z_t, support, visible_t, t, window, distance_penalty)
+
+
+def _weighted(support: WarpedSupport, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    total = weights.sum(0)
+    valid = total > 1e-6
+    fused = np.einsum("khw,khwc->hwc", weights, support.features) / np.maximum(total, 1e-6)[..., None]
+    return fused.astype(np.float32), valid
+
+
+def paper_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    m = visible_t.astype(np.float32)[None, ..., None]
+    q = (z_t[None] * m).reshape(1, -1)
+    k = (support.features * m).reshape(len(support.taus), -1)
+    d = q.shape[1]
+    logits = (q @ k.T)[0] / np.sqrt(d)
+    w = np.exp(logits - logits.max())
+    w /= w.sum()
+    fused = np.einsum("k,khwc->hwc", w, support.features).astype(np.float32)
+    # the weighted share of neighbours that really saw each point
+    valid = np.einsum("k,khw->hw", w, support.visible) >= 0.5
+    return fused, valid
+
+
+def per_position_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarray, t: int,
+                           window: int = 21, distance_penalty: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    vis_t = visible_t.astype(np.float32)
+    K = len(support.taus)
+    residual = ((support.features - z_t[None]) ** 2).sum(-1)  # [K, h, w]
+    logits = np.empty_like(residual)
+    global_err = np.empty(K, np.float32)
+    for i in range(K):
+        m = vis_t * support.visible[i]
+        global_err[i] = (residual[i] * m).sum() / m.sum() if m.sum() > 0 else np.inf
+    finite = global_err[np.isfinite(global_err)]
+    scale = max(float(finite.min()) if finite.size else 1.0, 1e-3)
+    for i, tau in enumerate(support.taus):
+        m = vis_t * support.visible[i]
+        num = cv2.boxFilter(residual[i] * m, -1, (window, window), normalize=True)
+        den = cv2.boxFilter(m, -1, (window, window), normalize=True)
+        g = global_err[i] if np.isfinite(global_err[i]) else 10 * scale
+        local = np.where(den > 0.05, num / np.maximum(den, 1e-6), g)
+        logits[i] = -local / scale - distance_penalty * abs(tau - t)
+    logits = np.where(support.visible > 0.5, logits, -np.inf)
+    top = logits.max(0)
+    valid = np.isfinite(top)
+    w = np.exp(logits - np.where(valid, top, 0)[None])
+    w = np.where(valid[None], w, 0.0).astype(np.float32)
+    fused, _ = _weighted(support, w)
+    return fused, valid

@@ -1,0 +1,72 @@
+"""Step 4 of the method: template-free occlusion identification.
+
+M_projected: the concave hull (alpha shape) of the projected full-shape point cloud when points/ and camera.json
+exist; otherwise a temporal estimate from the window: the target's visible masks of the neighbours warped into t,
+a point counting as target when most neighbours that saw it (target or background, not occluder) saw the target.
+
+M_union = M_visible | (M_projected & dilate(M_occluder)); outside the occluder the target is observed directly, so
+the visible mask is the truth there. M_occlusion = M_union & dilate(M_occluder): the dilation keeps occluder pixels
+at its edge from leaking into the result, the main cause of bad completions.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.spatial import Delaunay
+
+from .btf_warping import WarpedSupport, dilate
+
+
+def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """[N, 3] camera coordinates -> [M, 2] pixel coordinates of the points in front of the camera."""
+    pts = points_cam[points_cam[:, 2] > 1e-6]
+    uv = pts @ K.T
+    return uv[:, :2] / uv[:, 2:3]
+
+
+def alpha_shape_mask(uv: np.ndarray, height: int, width: int, alpha_factor: float = 4.0,
+                     max_points: int = 4000) -> np.ndarray:
+    """Rasterised alpha shape of 2D points: the Delaunay triangles whose circumradius is below
+    alpha_factor x the median circumradius (so the threshold follows the point density)."""
+    mask = np.zeros((height, width), np.uint8)
+    if len(uv) < 3:
+        return mask > 0
+    # one point per pixel is all the hull needs; the order is fixed so the result is repeatable
+    px = np.unique(np.round(uv).astype(np.int64), axis=0)
+    if len(px) > max_points:
+        px = px[np.linspace(0, len(px) - 1, max_points).astype(np.int64)]
+    if len(px) < 3:
+        return mask > 0
+    try:
+        tri = Delaunay(px.astype(np.float64))
+    except Exception:  # all points collinear
+        return mask > 0
+    a, b, c = (px[tri.simplices[:, i]].astype(np.float64) for i in range(3))
+    la, lb, lc = np.linalg.norm(b - c, axis=1), np.linalg.norm(a - c, axis=1), np.linalg.norm(a - b, axis=1)
+    area = 0.5 * np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+    radius = la * lb * lc / np.maximum(4 * area, 1e-9)
+    keep = radius < alpha_factor * np.median(radius)
+    polys = [p.reshape(-1, 1, 2).astype(np.int32) for p in np.stack([a, b, c], 1)[keep]]
+    cv2.fillPoly(mask, polys, 1)
+    for p in polys:  # fillPoly leaves slivers of thin triangles unfilled
+        cv2.polylines(mask, [p], True, 1)
+    return mask > 0
+
+
+def temporal_projected_mask(support: WarpedSupport, min_share: float = 0.5) -> np.ndarray:
+    """Amodal estimate from the window: the share of observing neighbours that saw the target at each point."""
+    if len(support.taus) == 0:
+        return np.zeros(support.visible.shape[1:], bool)
+    votes = support.visible.sum(0)
+    observed = support.observed.sum(0)
+    est = (observed >= 1) & (votes >= min_share * np.maximum(observed, 1))
+    est = cv2.morphologyEx(est.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    return est > 0
+
+
+def identify_occlusion(visible: np.ndarray, occluder: np.ndarray, projected: np.ndarray,
+                       occluder_dilation: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """(M_union, M_occlusion) from the visible mask, the occluder mask and M_projected."""
+    occ = dilate(occluder, occluder_dilation)
+    union = visible | (projected & occ)
+    return union, union & occ

@@ -1,0 +1,287 @@
+"""The whole method over a sequence, or over one chunk of it, streaming a window of frames.
+
+For core frames [a, b) the pipeline reads frames [a - n, b + n) (clamped), computes 2 flows per adjacent pair,
+and for each core frame t: BTF warping of S(t) -> temporal fusion attention -> occlusion identification ->
+completion. Every quantity of frame t depends only on frames t - n .. t + n, so a job's output does not depend on
+how it was chunked. Memory holds one window, whatever the video's length.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+
+from . import __version__
+from .btf_warping import PairMotion, dilate, erode, fit_target_motion, support_set, warp_support
+from .completion import CompletionRequest, frame_seed, make_completer
+from .contract import InputError, OutputWriter, Sequence, load_sequence
+from .encoders import make_encoder
+from .flow import make_flow
+from .fusion_attention import MODES as ATTENTION_MODES
+from .fusion_attention import fuse
+from .occlusion import alpha_shape_mask, identify_occlusion, project_points, temporal_projected_mask
+
+
+@dataclass
+class PipelineConfig:
+    window: int = 7  # n: S(t) holds up to n frames on each side
+    flow: str = "dis-medium"
+    motion: str = "target"  # "target": target-layer motion; "flow": raw flow everywhere (ablation)
+    warping: bool = True  # False: neighbours read at the same pixel (ablation)
+    attention: str = "per_position"  # "per_position" | "paper" | "mean" (no attention)
+    encoder: str = "identity"
+    completer: str = "temporal"  # "temporal" | "spatial" (per-frame baseline)
+    masks: str = "estimated"  # "estimated" | "gt" (upper bound, needs gt/amodal)
+    projection: str = "auto"  # "auto": points/ when present, else temporal estimate | "temporal"
+    completion_region: str = "occlusion"  # "occlusion": M_occlusion | "occluder": the whole occluder (ablation)
+    occluder_dilation: int = 3
+    fb_check: bool = True
+    roi_margin: int = 16
+
+    def validate(self) -> "PipelineConfig":
+        def bad(field_name, allowed):
+            raise ValueError(f"config field {field_name!r} = {getattr(self, field_name)!r}; expected one of {allowed}")
+
+        if not isinstance(self.window, int) or self.window < 1:
+            raise ValueError(f"config field 'window' = {self.window!r}; expected an integer >= 1")
+        if self.motion not in ("target", "flow"):
+            bad("motion", ("target", "flow"))
+        if self.attention not in ATTENTION_MODES:
+            bad("attention", ATTENTION_MODES)
+        if self.masks not in ("estimated", "gt"):
+            bad("masks", ("estimated", "gt"))
+        if self.projection not in ("auto", "temporal"):
+            bad("projection", ("auto", "temporal"))
+        if self.completion_region not in ("occlusion", "occluder"):
+            bad("completion_region", ("occlusion", "occluder"))
+        make_flow(self.flow), make_encoder(self.encoder)
+        make_completer(self.completer, make_encoder(self.encoder))
+        return self
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PipelineConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown config field(s): {sorted(unknown)}")
+        return cls(**d).validate()
+
+
+@dataclass
+class FrameResult:
+    t: int
+    completed: np.ndarray  # uint8 RGBA [H, W, 4]; alpha = M_union
+    amodal: np.ndarray  # bool [H, W], M_union
+    occlusion: np.ndarray  # bool [H, W], M_occlusion
+
+
+@dataclass
+class StageTimer:
+    seconds: dict = field(default_factory=lambda: defaultdict(float))
+
+    def add(self, stage: str, since: float) -> float:
+        now = time.perf_counter()
+        self.seconds[stage] += now - since
+        return now
+
+
+def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    ys = np.flatnonzero(mask.any(1))
+    if ys.size == 0:
+        return None
+    xs = np.flatnonzero(mask.any(0))
+    return int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+
+
+class _Window:
+    """Frames, masks, features and pair motions of the frames around t; drops what falls out of the window."""
+
+    def __init__(self, seq: Sequence, config: PipelineConfig, timer: StageTimer):
+        self.seq, self.cfg, self.timer = seq, config, timer
+        self.flow = make_flow(config.flow)
+        self.encoder = make_encoder(config.encoder)
+        self.frames, self.visible, self.occluder, self.features, self.boxes = {}, {}, {}, {}, {}
+        self.forward: dict[int, PairMotion] = {}
+        self.backward: dict[int, PairMotion] = {}
+
+    def load(self, k: int) -> None:
+        if k in self.frames:
+            return
+        t0 = time.perf_counter()
+        seq = self.seq
+        self.frames[k] = seq.frame(k)
+        self.visible[k] = seq.target_mask(k)
+        self.occluder[k] = seq.occluder_mask(k)
+        self.boxes[k] = _bbox(self.visible[k])
+        t0 = self.timer.add("read", t0)
+        self.features[k] = self.encoder.encode(self.frames[k])
+        self.timer.add("encode", t0)
+
+    def pair(self, k: int) -> None:
+        """Motions k -> k+1 and k+1 -> k."""
+        if k in self.forward:
+            return
+        self.load(k), self.load(k + 1)
+        t0 = time.perf_counter()
+        f = self.flow(self.frames[k], self.frames[k + 1])
+        b = self.flow(self.frames[k + 1], self.frames[k])
+        t0 = self.timer.add("flow", t0)
+        if self.cfg.motion == "target":
+            self.forward[k] = fit_target_motion(f, self.visible[k], self.occluder[k])
+            self.backward[k] = fit_target_motion(b, self.visible[k + 1], self.occluder[k + 1])
+        else:
+            self.forward[k], self.backward[k] = PairMotion(f), PairMotion(b)
+        self.timer.add("motion", t0)
+
+    def evict_before(self, k: int) -> None:
+        for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.forward, self.backward):
+            for old in [i for i in store if i < k]:
+                del store[old]
+
+
+def _roi(boxes: Iterable, extra: Iterable, h: int, w: int, margin: int) -> tuple[int, int, int, int] | None:
+    bs = [b for b in list(boxes) + list(extra) if b is not None]
+    if not bs:
+        return None
+    y0, y1 = min(b[0] for b in bs), max(b[1] for b in bs)
+    x0, x1 = min(b[2] for b in bs), max(b[3] for b in bs)
+    return max(0, y0 - margin), min(h, y1 + margin), max(0, x0 - margin), min(w, x1 + margin)
+
+
+def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = None,
+                    on_frame: Callable[[FrameResult], None] | None = None,
+                    should_stop: Callable[[], bool] | None = None) -> dict:
+    """Run the method on core frames `core` (default: all) and hand each FrameResult to on_frame, in order.
+    Returns per-stage seconds. `should_stop` is checked at every frame boundary (cancellation)."""
+    config.validate()
+    if config.masks == "gt" and not seq.has_ground_truth():
+        raise InputError(f"{seq.root}: masks='gt' needs gt/amodal and gt/target_rgb")
+    T, H, W, n = seq.n_frames, seq.height, seq.width, config.window
+    core = core if core is not None else range(T)
+    timer = StageTimer()
+    win = _Window(seq, config, timer)
+    completer = make_completer(config.completer, win.encoder)
+    use_points = config.projection == "auto" and seq.points_files is not None
+    for t in core:
+        if should_stop is not None and should_stop():
+            break
+        lo, hi = max(0, t - n), min(T - 1, t + n)
+        win.evict_before(lo)
+        for k in range(lo, hi + 1):
+            win.load(k)
+        t0 = time.perf_counter()
+        projected_full = gt_amodal = None
+        if use_points:
+            projected_full = alpha_shape_mask(project_points(seq.points(t), seq.camera.K), H, W)
+        if config.masks == "gt":
+            gt_amodal = seq.gt_amodal(t)
+        t0 = timer.add("occlusion", t0)
+        roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
+                   [_bbox(m) for m in (projected_full, gt_amodal) if m is not None], H, W, config.roi_margin)
+
+        frame, visible, occluder = win.frames[t], win.visible[t], win.occluder[t]
+        completed = np.zeros((H, W, 4), np.uint8)
+        amodal = np.zeros((H, W), bool)
+        occlusion = np.zeros((H, W), bool)
+        if roi is not None:
+            for k in range(lo, hi):
+                win.pair(k)
+            t0 = time.perf_counter()
+            y0, y1, x0, x1 = roi
+            sl = np.s_[y0:y1, x0:x1]
+            taus = support_set(t, n, T)
+            support = warp_support(
+                t, taus, roi, (H, W), win.forward, win.backward, win.features,
+                {k: erode(win.visible[k], 1) for k in taus}, {k: dilate(win.occluder[k], 1) for k in taus},
+                feature_scale=win.encoder.scale, use_flow=config.warping, fb_check=config.fb_check,
+            )
+            t0 = timer.add("btf_warping", t0)
+            z_t = win.features[t][sl]
+            fused, fused_valid = fuse(config.attention, z_t, support, visible[sl], t)
+            t0 = timer.add("fusion_attention", t0)
+
+            vis_r, occ_r = visible[sl], occluder[sl]
+            occ_dilated = dilate(occ_r, config.occluder_dilation)
+            if gt_amodal is not None:
+                union = gt_amodal[sl] | vis_r
+                occl = union & occ_dilated
+            else:
+                projected = projected_full[sl] if projected_full is not None else temporal_projected_mask(support)
+                union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
+            if config.completion_region == "occluder":
+                occl = occ_dilated.copy()
+                union = vis_r | occl
+            t0 = timer.add("occlusion", t0)
+
+            req = CompletionRequest(
+                frame=frame[sl], occludee=frame[sl] * union[..., None], occlusion_mask=occl,
+                occluder_mask=occ_dilated, union_mask=union, fused=fused * union[..., None],
+                fused_valid=fused_valid, prompt=seq.prompt, seed=frame_seed(seq.name, t),
+            )
+            rgb = completer(req)
+            completed[sl] = np.dstack([rgb * union[..., None], union.astype(np.uint8) * 255])
+            amodal[sl], occlusion[sl] = union, occl
+            timer.add("completion", t0)
+        if on_frame is not None:
+            t0 = time.perf_counter()
+            on_frame(FrameResult(t, completed, amodal, occlusion))
+            timer.add("write", t0)
+    return dict(timer.seconds)
+
+
+def versions() -> dict:
+    import scipy
+
+    return {"hoi": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "opencv": cv2.__version__, "scipy": scipy.__version__}
+
+
+def backends(config: PipelineConfig) -> dict:
+    return {"flow": config.flow, "encoder": make_encoder(config.encoder).name, "completer": config.completer,
+            "attention": config.attention, "motion": config.motion}
+
+
+def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig | None = None,
+                 progress: bool = False) -> dict:
+    """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not."""
+    config = config or PipelineConfig()
+    out = Path(out)
+    writer = OutputWriter(out)
+    started = time.time()
+    manifest = {"status": "running", "input": str(input_dir), "config": asdict(config), "versions": versions(),
+                "backends": backends(config)}
+    try:
+        seq = load_sequence(input_dir)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=seq.n_frames, unit="frame", desc="completing")
+
+        def on_frame(r: FrameResult):
+            writer.write_frame(r.t, r.completed, r.amodal, r.occlusion)
+            if bar is not None:
+                bar.update(1)
+
+        timings = complete_frames(seq, config, on_frame=on_frame)
+        if bar is not None:
+            bar.close()
+        manifest.update(status="succeeded", sequence=seq.name, frames=seq.n_frames, size=[seq.height, seq.width],
+                        prompt=seq.prompt, stage_seconds={k: round(v, 4) for k, v in timings.items()},
+                        wall_seconds=round(time.time() - started, 3))
+        writer.finish(manifest, seq.fps)
+    except Exception as e:
+        manifest.update(status="failed", error=f"{type(e).__name__}: {e}", wall_seconds=round(time.time() - started, 3))
+        writer.fail(manifest)
+        raise
+    return manifest
+
+
+def read_manifest(out: str | Path) -> dict:
+    return json.loads((Path(out) / "manifest.json").read_text())
