@@ -64,9 +64,11 @@ class TemporalCompleter:
         out[take] = decoded[take]
         rest = req.occlusion_mask & ~take
         if rest.any():
-            context = req.frame.copy()
-            context[take] = decoded[take]
-            filled = spatial_fill(context, (req.occluder_mask | rest) & ~take)
+            # fill what no neighbour saw from the target alone (its visible and temporally filled pixels):
+            # the background is not the target's colour
+            context = out.copy()
+            known = (req.union_mask & ~req.occlusion_mask) | take
+            filled = spatial_fill(context, ~known)
             out[rest] = filled[rest]
         return out
 

@@ -43,6 +43,7 @@ def rasterize(verts: np.ndarray, faces: np.ndarray, attrs: np.ndarray, K: np.nda
             continue
         region[win] = d[win]
         face_id[y0:y1, x0:x1][win] = f
-        p0, p1, p2 = (w0 / z[i] * d)[win], (w1 / z[j] * d)[win], (w2 / z[k] * d)[win]
+        dw = d[win]
+        p0, p1, p2 = w0[win] / z[i] * dw, w1[win] / z[j] * dw, w2[win] / z[k] * dw
         out[y0:y1, x0:x1][win] = p0[:, None] * attrs[f, 0] + p1[:, None] * attrs[f, 1] + p2[:, None] * attrs[f, 2]
     return depth, face_id, out

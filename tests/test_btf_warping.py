@@ -1,0 +1,70 @@
+import numpy as np
+
+from hoi.btf_warping import PairMotion, compose_positions, fit_target_motion, sample_at, support_set, warp_support
+
+
+def test_support_set_is_bidirectional_and_truncated():
+    assert support_set(10, 3, 100) == [9, 8, 7, 11, 12, 13]
+    assert support_set(0, 3, 100) == [1, 2, 3]
+    assert support_set(99, 2, 100) == [98, 97]
+    assert support_set(0, 7, 1) == []
+
+
+def _const(h, w, dx, dy):
+    f = np.zeros((h, w, 2), np.float32)
+    f[..., 0], f[..., 1] = dx, dy
+    return PairMotion(f)
+
+
+def test_composed_flow_adds_up_and_checks_consistency():
+    h, w = 40, 50
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    steps = [_const(h, w, 1.0, 0.5)] * 3
+    back = [_const(h, w, -1.0, -0.5)] * 3
+    out = list(compose_positions(steps, back, gx, gy, (h, w)))
+    x, y, ok = out[-1]
+    np.testing.assert_allclose(x, gx + 3.0, atol=1e-5)
+    np.testing.assert_allclose(y, gy + 1.5, atol=1e-5)
+    assert ok[: h - 2, : w - 4].all() and not ok[:, -1].any() and not ok[-1].any()  # points that leave the frame are invalid
+    # a backward flow that disagrees fails the forward-backward check
+    _, _, ok_bad = list(compose_positions(steps, [_const(h, w, 2.0, 0.0)] * 3, gx, gy, (h, w)))[-1]
+    assert not ok_bad.any()
+
+
+def test_target_layer_follows_the_target_under_the_occluder():
+    """Flow of a target moving right, with an occluder moving left over its middle: the target-layer motion in the
+    occluded region moves right with the target, the raw flow does not."""
+    h, w = 60, 80
+    flow = np.zeros((h, w, 2), np.float32)
+    target = np.zeros((h, w), bool)
+    target[10:50, 10:70] = True
+    occluder = np.zeros((h, w), bool)
+    occluder[:, 30:50] = True
+    flow[target] = (2.0, 0.0)
+    flow[occluder] = (-5.0, 0.0)
+    layer = fit_target_motion(flow, target & ~occluder, occluder)
+    np.testing.assert_allclose(layer.flow[30, 40], (2.0, 0.0), atol=1e-3)
+    np.testing.assert_allclose(flow[30, 40], (-5.0, 0.0))
+
+
+def test_warp_support_brings_neighbours_into_frame_t():
+    h, w = 30, 40
+    rng = np.random.default_rng(0)
+    base = rng.random((h, w + 10, 3)).astype(np.float32)
+    frames = {k: np.ascontiguousarray(base[:, k:k + w]) for k in range(3)}  # content shifts left by 1 px per frame
+    fwd = {k: _const(h, w, -1.0, 0.0) for k in range(2)}
+    bwd = {k: _const(h, w, 1.0, 0.0) for k in range(2)}
+    ones = {k: np.ones((h, w), bool) for k in range(3)}
+    zeros = {k: np.zeros((h, w), bool) for k in range(3)}
+    sup = warp_support(1, [0, 2], (0, h, 0, w), (h, w), fwd, bwd, frames, ones, zeros)
+    inner = np.s_[:, 2:-2]
+    for i in range(2):
+        np.testing.assert_allclose(sup.features[i][inner], frames[1][inner], atol=1e-5)
+    assert sup.visible[:, :, 2:-2].all()
+
+
+def test_sample_at_rescales_positions_to_the_feature_grid():
+    feat = np.arange(16, dtype=np.float32).reshape(4, 4)
+    x = np.array([[1.5, 5.5]], np.float32)  # image pixel centres that fall on feature cells 0 and 2 at scale 1/2
+    y = np.array([[1.5, 1.5]], np.float32)
+    np.testing.assert_allclose(sample_at(feat, x, y, scale=0.5), [[2.5, 4.5]], atol=1e-5)

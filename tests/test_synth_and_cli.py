@@ -1,0 +1,57 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hoi.contract import load_sequence
+from hoi.synth import synth_from_video
+
+from conftest import SHARED_DATA
+
+
+def test_synthetic_ground_truth_is_consistent(tiny_seq):
+    seq = load_sequence(tiny_seq)
+    ratios = np.array(json.loads((tiny_seq / "meta.json").read_text())["occlusion_ratio"])
+    assert ((ratios >= 0.15) & (ratios <= 0.7)).mean() >= 0.6
+    for t in (0, 8, 15):
+        vis, occ, amodal = seq.target_mask(t), seq.occluder_mask(t), seq.gt_amodal(t)
+        assert not (vis & occ).any() and not (vis & ~amodal).any()
+        free = ~occ
+        np.testing.assert_array_equal(seq.frame(t)[free], seq.gt_target_rgb(t)[free])
+
+
+def _hoi(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "hoi.cli", *map(str, args)], capture_output=True, text=True, **kw)
+
+
+def test_cli_help_explains_each_command():
+    r = _hoi("--help")
+    assert r.returncode == 0 and all(c in r.stdout for c in ("run", "synth", "eval", "bench"))
+    assert "--window" in _hoi("run", "--help").stdout
+
+
+def test_cli_run_and_eval(tiny_seq, tmp_path):
+    r = _hoi("run", tiny_seq, "--out", tmp_path / "out", "--quiet")
+    assert r.returncode == 0, r.stderr
+    r = _hoi("eval", tiny_seq, tmp_path / "out", "--json", tmp_path / "scores.json")
+    assert r.returncode == 0 and "IoU" in r.stdout
+    assert json.loads((tmp_path / "scores.json").read_text())["frames"] == 16
+
+
+def test_cli_bad_input_is_a_clear_error(tmp_path):
+    (tmp_path / "in").mkdir()
+    r = _hoi("run", tmp_path / "in", "--out", tmp_path / "out")
+    assert r.returncode == 2 and "meta.json: missing" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "davis-bmx-trees").is_dir(), reason="../shared/data/davis-bmx-trees is not here")
+def test_from_video_keeps_the_hidden_pixels(tmp_path):
+    src = SHARED_DATA / "davis-bmx-trees"
+    out = synth_from_video(src / "frames", src / "masks", tmp_path / "real", max_frames=6)
+    seq = load_sequence(out)
+    assert seq.n_frames == 6 and seq.has_ground_truth()
+    t = 3
+    hidden = seq.gt_amodal(t) & seq.occluder_mask(t)
+    assert hidden.any() and not (seq.target_mask(t) & seq.occluder_mask(t)).any()
