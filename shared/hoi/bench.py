@@ -1,6 +1,6 @@
 """Benchmarks (commands, not timed tests): `hoi bench amodal` and `hoi bench speed`.
 
-Every (method, sequence) pair runs in a forked child process so its peak memory is its own.
+Every (method, sequence) pair runs in a fresh child process, so its peak memory is its own.
 """
 from __future__ import annotations
 
@@ -67,7 +67,8 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
 
 
 def run_isolated(seq_dir: str, config: dict) -> dict:
-    ctx = mp.get_context("fork")
+    # spawn, not fork: a forked child can deadlock in the thread pool OpenCV started in the parent
+    ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
     p = ctx.Process(target=_score_child, args=(str(seq_dir), config, child))
     p.start()
