@@ -18,7 +18,7 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _config(args) -> "PipelineConfig":
+def _config(args):
     from .pipeline import PipelineConfig
 
     fields = json.loads(Path(args.config).read_text()) if args.config else {}

@@ -7,7 +7,6 @@ how it was chunked. Memory holds one window, whatever the video's length.
 """
 from __future__ import annotations
 
-import json
 import platform
 import time
 from collections import defaultdict
@@ -282,6 +281,3 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
         raise
     return manifest
 
-
-def read_manifest(out: str | Path) -> dict:
-    return json.loads((Path(out) / "manifest.json").read_text())
