@@ -106,6 +106,9 @@ class _Window:
         self.flow = make_flow(config.flow)
         self.encoder = make_encoder(config.encoder)
         self.frames, self.visible, self.occluder, self.features, self.boxes = {}, {}, {}, {}, {}
+        # what a neighbour contributes to warping: its visible mask shrunk and its occluder grown by a pixel, so
+        # samples on either edge count as unseen; made once per frame, not once per frame that uses it
+        self.visible_core, self.occluder_wide = {}, {}
         self.forward: dict[int, PairMotion] = {}
         self.backward: dict[int, PairMotion] = {}
 
@@ -118,6 +121,8 @@ class _Window:
         self.visible[k] = seq.target_mask(k)
         self.occluder[k] = seq.occluder_mask(k)
         self.boxes[k] = _bbox(self.visible[k])
+        self.visible_core[k] = erode(self.visible[k], 1)
+        self.occluder_wide[k] = dilate(self.occluder[k], 1)
         t0 = self.timer.add("read", t0)
         self.features[k] = self.encoder.encode(self.frames[k])
         self.timer.add("encode", t0)
@@ -139,7 +144,8 @@ class _Window:
         self.timer.add("motion", t0)
 
     def evict_before(self, k: int) -> None:
-        for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.forward, self.backward):
+        for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.visible_core,
+                      self.occluder_wide, self.forward, self.backward):
             for old in [i for i in store if i < k]:
                 del store[old]
 
@@ -197,7 +203,7 @@ def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = 
             taus = support_set(t, n, T)
             support = warp_support(
                 t, taus, roi, (H, W), win.forward, win.backward, win.features,
-                {k: erode(win.visible[k], 1) for k in taus}, {k: dilate(win.occluder[k], 1) for k in taus},
+                win.visible_core, win.occluder_wide,
                 feature_scale=win.encoder.scale, use_flow=config.warping, fb_check=config.fb_check,
             )
             t0 = timer.add("btf_warping", t0)
