@@ -66,9 +66,8 @@ class TemporalCompleter:
         if rest.any():
             # fill what no neighbour saw from the target alone (its visible and temporally filled pixels):
             # the background is not the target's colour
-            context = out.copy()
             known = (req.union_mask & ~req.occlusion_mask) | take
-            filled = spatial_fill(context, ~known)
+            filled = spatial_fill(out, ~known)  # returns a new image; `out` is not touched
             out[rest] = filled[rest]
         return out
 
