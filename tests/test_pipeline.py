@@ -75,3 +75,34 @@ def test_config_errors_name_the_field():
         PipelineConfig.from_dict({"windw": 3})
     with pytest.raises(ValueError, match="'window'"):
         PipelineConfig(window=0).validate()
+
+
+def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq):
+    """What the chunked service does: flow stage -> packed motions, masking stage -> masks, then completion."""
+    from hoi.btf_warping import pack_motions, unpack_motions
+    from hoi.contract import encode_png
+    from hoi.pipeline import identify_frames, pair_motions
+    import cv2
+
+    seq = load_sequence(tiny_seq)
+    cfg = PipelineConfig()
+    stored, masks = {}, {}
+    for a in range(0, seq.n_frames - 1, 6):  # flow chunks of 6 pairs
+        pair_motions(seq, cfg, range(a, min(a + 6, seq.n_frames - 1)),
+                     lambda k, f, b: stored.__setitem__(k, pack_motions(f, b)))
+    assert sorted(stored) == list(range(seq.n_frames - 1))
+
+    def motions(k):
+        return unpack_motions(stored[k])
+
+    def keep(m):  # masks travel as PNG
+        dec = lambda a: cv2.imdecode(np.frombuffer(encode_png(a), np.uint8), cv2.IMREAD_UNCHANGED) > 0
+        masks[m.t] = type(m)(m.t, m.roi, dec(m.amodal), dec(m.occlusion))
+
+    staged = []
+    for a in range(0, seq.n_frames, 5):
+        core = range(a, min(a + 5, seq.n_frames))
+        identify_frames(seq, cfg, core, keep, motions=motions)
+        complete_frames(seq, cfg, core=core, on_frame=staged.append, motions=motions, masks=masks.__getitem__)
+    assert len(stored[3]) < 2000  # a parametric pair travels as two 3x3 matrices, not two dense flows
+    assert _digest(staged) == _digest(_run(seq))

@@ -10,6 +10,7 @@ pixels away from the occluder, so that a hidden target point is carried along wi
 """
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 
 import cv2
@@ -25,9 +26,19 @@ def support_set(t: int, n: int, n_frames: int) -> list[int]:
 
 @dataclass
 class PairMotion:
-    """Motion from one frame to an adjacent one as followed by a layer: a dense flow [H, W, 2]."""
+    """Motion from one frame to an adjacent one as followed by a layer: a dense flow [H, W, 2]. When the motion
+    is parametric, H (3x3) is kept too: it is all a worker downstream needs to rebuild the same field."""
 
     flow: np.ndarray
+    H: np.ndarray | None = None
+
+    @classmethod
+    def parametric(cls, H: np.ndarray, size: tuple[int, int]) -> "PairMotion":
+        h, w = size
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        grid = np.stack([gx, gy], -1)
+        moved = cv2.perspectiveTransform(grid.reshape(-1, 1, 2), H).reshape(h, w, 2)
+        return cls((moved - grid).astype(np.float32), H)
 
     def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Displacement at positions (x, y) [h, w] float32 (pixel coordinates of the source frame)."""
@@ -89,11 +100,36 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     if len(xs) == 0:
         return PairMotion(flow)
     H = fit_parametric(np.stack([xs, ys], 1).astype(np.float32), flow[ys, xs], model)
-    h, w = flow.shape[:2]
-    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    grid = np.stack([gx, gy], -1)
-    moved = cv2.perspectiveTransform(grid.reshape(-1, 1, 2), H).reshape(h, w, 2)
-    return PairMotion((moved - grid).astype(np.float32))
+    return PairMotion.parametric(H, flow.shape[:2])
+
+
+def pack_motions(forward: PairMotion, backward: PairMotion) -> bytes:
+    """The two motions of a frame pair as compressed npz bytes, for a worker downstream.
+
+    A parametric motion travels as its 3x3 matrix (a few hundred bytes); a dense one (raw-flow ablation, or a pair
+    with no trusted target pixels) as float32, lossless, so a chunked job gives the same bytes as an in-process run.
+    """
+    arrays = {}
+    for key, m in (("forward", forward), ("backward", backward)):
+        if m.H is not None:
+            arrays[f"{key}_H"] = m.H
+            arrays[f"{key}_size"] = np.array(m.flow.shape[:2])
+        else:
+            arrays[f"{key}_flow"] = m.flow
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def unpack_motions(data: bytes) -> tuple[PairMotion, PairMotion]:
+    z = np.load(io.BytesIO(data))
+    out = []
+    for key in ("forward", "backward"):
+        if f"{key}_H" in z:
+            out.append(PairMotion.parametric(z[f"{key}_H"], tuple(int(v) for v in z[f"{key}_size"])))
+        else:
+            out.append(PairMotion(z[f"{key}_flow"]))
+    return out[0], out[1]
 
 
 @dataclass

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from . import __version__
-from .btf_warping import PairMotion, dilate, erode, fit_target_motion, support_set, warp_support
+from .btf_warping import PairMotion, WarpedSupport, dilate, erode, fit_target_motion, support_set, warp_support
 from .completion import CompletionRequest, frame_seed, make_completer
 from .contract import InputError, OutputWriter, Sequence, load_sequence
 from .encoders import make_encoder
@@ -98,12 +98,34 @@ def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     return int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
 
 
-class _Window:
-    """Frames, masks, features and pair motions of the frames around t; drops what falls out of the window."""
+MotionSource = Callable[[int], "tuple[PairMotion, PairMotion]"]
 
-    def __init__(self, seq: Sequence, config: PipelineConfig, timer: StageTimer):
-        self.seq, self.cfg, self.timer = seq, config, timer
-        self.flow = make_flow(config.flow)
+
+@dataclass
+class FrameMasks:
+    """What occlusion identification decides for frame t; roi is None when no target is in the window."""
+
+    t: int
+    roi: tuple[int, int, int, int] | None
+    amodal: np.ndarray  # bool [H, W], M_union
+    occlusion: np.ndarray  # bool [H, W], M_occlusion
+
+
+def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
+    """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1."""
+    f, b_ = flow(a[0], b[0]), flow(b[0], a[0])
+    if config.motion == "target":
+        return fit_target_motion(f, a[1], a[2]), fit_target_motion(b_, b[1], b[2])
+    return PairMotion(f), PairMotion(b_)
+
+
+class _Window:
+    """Frames, masks, features and pair motions of the frames around t; drops what falls out of the window.
+    Pair motions are computed here, or read from `motions` (a chunked job's flow stage wrote them)."""
+
+    def __init__(self, seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None = None):
+        self.seq, self.cfg, self.timer, self.motions = seq, config, timer, motions
+        self.flow = make_flow(config.flow) if motions is None else None
         self.encoder = make_encoder(config.encoder)
         self.frames, self.visible, self.occluder, self.features, self.boxes = {}, {}, {}, {}, {}
         # what a neighbour contributes to warping: its visible mask shrunk and its occluder grown by a pixel, so
@@ -127,21 +149,44 @@ class _Window:
         self.features[k] = self.encoder.encode(self.frames[k])
         self.timer.add("encode", t0)
 
+    def around(self, t: int) -> tuple[int, int]:
+        """Load frames t - n .. t + n (clamped), forget older ones; returns (lo, hi) inclusive."""
+        n, T = self.cfg.window, self.seq.n_frames
+        lo, hi = max(0, t - n), min(T - 1, t + n)
+        self.evict_before(lo)
+        for k in range(lo, hi + 1):
+            self.load(k)
+        return lo, hi
+
     def pair(self, k: int) -> None:
         """Motions k -> k+1 and k+1 -> k."""
         if k in self.forward:
             return
-        self.load(k), self.load(k + 1)
         t0 = time.perf_counter()
-        f = self.flow(self.frames[k], self.frames[k + 1])
-        b = self.flow(self.frames[k + 1], self.frames[k])
-        t0 = self.timer.add("flow", t0)
-        if self.cfg.motion == "target":
-            self.forward[k] = fit_target_motion(f, self.visible[k], self.occluder[k])
-            self.backward[k] = fit_target_motion(b, self.visible[k + 1], self.occluder[k + 1])
-        else:
-            self.forward[k], self.backward[k] = PairMotion(f), PairMotion(b)
-        self.timer.add("motion", t0)
+        if self.motions is not None:
+            self.forward[k], self.backward[k] = self.motions(k)
+            self.timer.add("motion_read", t0)
+            return
+        self.load(k), self.load(k + 1)
+        self.forward[k], self.backward[k] = pair_motion(
+            self.flow, self.cfg, (self.frames[k], self.visible[k], self.occluder[k]),
+            (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]))
+        self.timer.add("flow", t0)
+
+    def support(self, t: int, roi: tuple[int, int, int, int]) -> WarpedSupport:
+        """BTF warping of S(t) into t over roi."""
+        lo, hi = max(0, t - self.cfg.window), min(self.seq.n_frames - 1, t + self.cfg.window)
+        for k in range(lo, hi):
+            self.pair(k)
+        t0 = time.perf_counter()
+        seq, cfg = self.seq, self.cfg
+        support = warp_support(
+            t, support_set(t, cfg.window, seq.n_frames), roi, (seq.height, seq.width), self.forward, self.backward,
+            self.features, self.visible_core, self.occluder_wide,
+            feature_scale=self.encoder.scale, use_flow=cfg.warping, fb_check=cfg.fb_check,
+        )
+        self.timer.add("btf_warping", t0)
+        return support
 
     def evict_before(self, k: int) -> None:
         for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.visible_core,
@@ -159,83 +204,139 @@ def _roi(boxes: Iterable, extra: Iterable, h: int, w: int, margin: int) -> tuple
     return max(0, y0 - margin), min(h, y1 + margin), max(0, x0 - margin), min(w, x1 + margin)
 
 
-def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = None,
-                    on_frame: Callable[[FrameResult], None] | None = None,
-                    should_stop: Callable[[], bool] | None = None) -> dict:
-    """Run the method on core frames `core` (default: all) and hand each FrameResult to on_frame, in order.
-    Returns per-stage seconds. `should_stop` is checked at every frame boundary (cancellation)."""
+def _check(seq: Sequence, config: PipelineConfig) -> None:
     config.validate()
     if config.masks == "gt" and not seq.has_ground_truth():
         raise InputError(f"{seq.root}: masks='gt' needs gt/amodal and gt/target_rgb")
-    T, H, W, n = seq.n_frames, seq.height, seq.width, config.window
-    core = core if core is not None else range(T)
+
+
+def _frame_masks(win: _Window, t: int) -> tuple[FrameMasks, WarpedSupport | None]:
+    """Occlusion identification of frame t; also returns the warped support when it had to warp for it."""
+    seq, config, timer = win.seq, win.cfg, win.timer
+    H, W = seq.height, seq.width
+    lo, hi = win.around(t)
+    t0 = time.perf_counter()
+    projected_full = gt_amodal = None
+    if config.projection == "auto" and seq.points_files is not None:
+        projected_full = alpha_shape_mask(project_points(seq.points(t), seq.camera.K), H, W)
+    if config.masks == "gt":
+        gt_amodal = seq.gt_amodal(t)
+    timer.add("occlusion", t0)
+    roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
+               [_bbox(m) for m in (projected_full, gt_amodal) if m is not None], H, W, config.roi_margin)
+    amodal, occlusion = np.zeros((H, W), bool), np.zeros((H, W), bool)
+    if roi is None:
+        return FrameMasks(t, None, amodal, occlusion), None
+    support = None
+    if gt_amodal is None and projected_full is None and config.completion_region == "occlusion":
+        support = win.support(t, roi)
+    t0 = time.perf_counter()
+    sl = np.s_[roi[0]:roi[1], roi[2]:roi[3]]
+    vis_r, occ_r = win.visible[t][sl], win.occluder[t][sl]
+    occ_dilated = dilate(occ_r, config.occluder_dilation)
+    if config.completion_region == "occluder":
+        occl = occ_dilated
+        union = vis_r | occl
+    elif gt_amodal is not None:
+        union = gt_amodal[sl] | vis_r
+        occl = union & occ_dilated
+    else:
+        projected = projected_full[sl] if projected_full is not None else temporal_projected_mask(support)
+        union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
+    amodal[sl], occlusion[sl] = union, occl
+    timer.add("occlusion", t0)
+    return FrameMasks(t, roi, amodal, occlusion), support
+
+
+def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedSupport | None) -> FrameResult:
+    """Temporal fusion attention and completion of one frame whose occlusion is identified."""
+    seq, config, timer, t = win.seq, win.cfg, win.timer, masks.t
+    completed = np.zeros((seq.height, seq.width, 4), np.uint8)
+    if masks.roi is None:
+        return FrameResult(t, completed, masks.amodal, masks.occlusion)
+    win.around(t)
+    if support is None:
+        support = win.support(t, masks.roi)
+    y0, y1, x0, x1 = masks.roi
+    sl = np.s_[y0:y1, x0:x1]
+    frame, visible = win.frames[t], win.visible[t]
+    union, occl = masks.amodal[sl], masks.occlusion[sl]
+    t0 = time.perf_counter()
+    fused, fused_valid = fuse(config.attention, win.features[t][sl], support, visible[sl], t)
+    t0 = timer.add("fusion_attention", t0)
+    req = CompletionRequest(
+        frame=frame[sl], occludee=frame[sl] * union[..., None], occlusion_mask=occl,
+        occluder_mask=dilate(win.occluder[t][sl], config.occluder_dilation), union_mask=union,
+        fused=fused * union[..., None], fused_valid=fused_valid, prompt=seq.prompt, seed=frame_seed(seq.name, t),
+    )
+    rgb = completer(req)
+    completed[sl] = np.dstack([rgb * union[..., None], union.astype(np.uint8) * 255])
+    timer.add("completion", t0)
+    return FrameResult(t, completed, masks.amodal, masks.occlusion)
+
+
+def _each(frames: Iterable[int], should_stop: Callable[[], bool] | None):
+    for t in frames:
+        if should_stop is not None and should_stop():
+            return
+        yield t
+
+
+def pair_motions(seq: Sequence, config: PipelineConfig, pairs: range,
+                 on_pair: Callable[[int, PairMotion, PairMotion], None],
+                 should_stop: Callable[[], bool] | None = None) -> dict:
+    """The flow stage: motions k -> k+1 and back for each k in `pairs`, handed to on_pair. Per-stage seconds."""
+    _check(seq, config)
     timer = StageTimer()
     win = _Window(seq, config, timer)
-    completer = make_completer(config.completer, win.encoder)
-    use_points = config.projection == "auto" and seq.points_files is not None
-    for t in core:
-        if should_stop is not None and should_stop():
-            break
-        lo, hi = max(0, t - n), min(T - 1, t + n)
-        win.evict_before(lo)
-        for k in range(lo, hi + 1):
-            win.load(k)
+    for k in _each(pairs, should_stop):
+        win.evict_before(k)
+        win.pair(k)
         t0 = time.perf_counter()
-        projected_full = gt_amodal = None
-        if use_points:
-            projected_full = alpha_shape_mask(project_points(seq.points(t), seq.camera.K), H, W)
-        if config.masks == "gt":
-            gt_amodal = seq.gt_amodal(t)
-        t0 = timer.add("occlusion", t0)
-        roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
-                   [_bbox(m) for m in (projected_full, gt_amodal) if m is not None], H, W, config.roi_margin)
+        on_pair(k, win.forward[k], win.backward[k])
+        timer.add("write", t0)
+    return dict(timer.seconds)
 
-        frame, visible, occluder = win.frames[t], win.visible[t], win.occluder[t]
-        completed = np.zeros((H, W, 4), np.uint8)
-        amodal = np.zeros((H, W), bool)
-        occlusion = np.zeros((H, W), bool)
-        if roi is not None:
-            for k in range(lo, hi):
-                win.pair(k)
+
+def identify_frames(seq: Sequence, config: PipelineConfig, core: range, on_frame: Callable[[FrameMasks], None],
+                    motions: MotionSource | None = None, should_stop: Callable[[], bool] | None = None) -> dict:
+    """The masking stage: occlusion identification of core frames, handed to on_frame. Per-stage seconds."""
+    _check(seq, config)
+    timer = StageTimer()
+    win = _Window(seq, config, timer, motions)
+    for t in _each(core, should_stop):
+        masks, _ = _frame_masks(win, t)
+        t0 = time.perf_counter()
+        on_frame(masks)
+        timer.add("write", t0)
+    return dict(timer.seconds)
+
+
+def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = None,
+                    on_frame: Callable[[FrameResult], None] | None = None,
+                    should_stop: Callable[[], bool] | None = None, motions: MotionSource | None = None,
+                    masks: Callable[[int], FrameMasks] | None = None) -> dict:
+    """Run the method on core frames `core` (default: all) and hand each FrameResult to on_frame, in order.
+    Returns per-stage seconds. `should_stop` is checked at every frame boundary (cancellation).
+
+    In-process, every step runs here. A chunked job passes what its earlier stages stored: `motions` (flow stage)
+    and `masks` (masking stage); the result is the same bytes either way.
+    """
+    _check(seq, config)
+    timer = StageTimer()
+    win = _Window(seq, config, timer, motions)
+    completer = make_completer(config.completer, win.encoder)
+    for t in _each(core if core is not None else range(seq.n_frames), should_stop):
+        if masks is not None:
             t0 = time.perf_counter()
-            y0, y1, x0, x1 = roi
-            sl = np.s_[y0:y1, x0:x1]
-            taus = support_set(t, n, T)
-            support = warp_support(
-                t, taus, roi, (H, W), win.forward, win.backward, win.features,
-                win.visible_core, win.occluder_wide,
-                feature_scale=win.encoder.scale, use_flow=config.warping, fb_check=config.fb_check,
-            )
-            t0 = timer.add("btf_warping", t0)
-            z_t = win.features[t][sl]
-            fused, fused_valid = fuse(config.attention, z_t, support, visible[sl], t)
-            t0 = timer.add("fusion_attention", t0)
-
-            vis_r, occ_r = visible[sl], occluder[sl]
-            occ_dilated = dilate(occ_r, config.occluder_dilation)
-            if gt_amodal is not None:
-                union = gt_amodal[sl] | vis_r
-                occl = union & occ_dilated
-            else:
-                projected = projected_full[sl] if projected_full is not None else temporal_projected_mask(support)
-                union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
-            if config.completion_region == "occluder":
-                occl = occ_dilated.copy()
-                union = vis_r | occl
-            t0 = timer.add("occlusion", t0)
-
-            req = CompletionRequest(
-                frame=frame[sl], occludee=frame[sl] * union[..., None], occlusion_mask=occl,
-                occluder_mask=occ_dilated, union_mask=union, fused=fused * union[..., None],
-                fused_valid=fused_valid, prompt=seq.prompt, seed=frame_seed(seq.name, t),
-            )
-            rgb = completer(req)
-            completed[sl] = np.dstack([rgb * union[..., None], union.astype(np.uint8) * 255])
-            amodal[sl], occlusion[sl] = union, occl
-            timer.add("completion", t0)
+            fm, support = masks(t), None
+            timer.add("mask_read", t0)
+        else:
+            fm, support = _frame_masks(win, t)
+        result = _complete_frame(win, completer, fm, support)
         if on_frame is not None:
             t0 = time.perf_counter()
-            on_frame(FrameResult(t, completed, amodal, occlusion))
+            on_frame(result)
             timer.add("write", t0)
     return dict(timer.seconds)
 
