@@ -259,6 +259,41 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True) -> Sequence
     )
 
 
+def describe_sequence(seq: Sequence) -> dict:
+    """What validating a frames/ sequence found, as JSON: a worker that holds only some of its files (a chunk and
+    its halo) reopens it with `open_described` without validating, or reading, the rest again."""
+    if seq.frame_files is None:
+        raise ValueError("describe_sequence needs frames/, not video.mp4 (see frames_from_video)")
+    rel = lambda files: None if files is None else [p.relative_to(seq.root).as_posix() for p in files]
+    return {"name": seq.name, "n_frames": seq.n_frames, "height": seq.height, "width": seq.width,
+            "prompt": seq.prompt, "fps": seq.fps, "camera": seq.camera is not None,
+            "frames": rel(seq.frame_files), "target": rel(seq.target_files), "occluder": rel(seq.occluder_files),
+            "points": rel(seq.points_files)}
+
+
+def open_described(root: str | os.PathLike, desc: dict) -> Sequence:
+    root = Path(root)
+    paths = lambda names: None if names is None else [root / n for n in names]
+    camera = _read_camera(root / "camera.json", desc["n_frames"]) if desc["camera"] else None
+    return Sequence(root=root, name=desc["name"], n_frames=desc["n_frames"], height=desc["height"],
+                    width=desc["width"], prompt=desc["prompt"], fps=desc["fps"], camera=camera,
+                    frame_files=paths(desc["frames"]), target_files=paths(desc["target"]),
+                    occluder_files=paths(desc["occluder"]), points_files=paths(desc["points"]))
+
+
+def frames_from_video(seq: Sequence) -> None:
+    """Decode video.mp4 of a sequence into frames/*.png next to it (lossless, so the frames are the ones `hoi run`
+    decodes) and switch the sequence to them; the video is removed. Workers then fetch single frames."""
+    out = seq.root / "frames"
+    out.mkdir(exist_ok=True)
+    files = []
+    for t in range(seq.n_frames):
+        files.append(out / seq.target_files[t].with_suffix(".png").name)
+        files[-1].write_bytes(encode_png(seq.frame(t)))
+    (seq.root / "video.mp4").unlink()
+    seq.frame_files, seq._video = files, None
+
+
 def _read_camera(path: Path, n: int) -> Camera:
     try:
         cam = json.loads(path.read_text())

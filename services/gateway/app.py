@@ -1,0 +1,301 @@
+"""The REST gateway: submit jobs, watch them, cancel them, fetch their artifacts. `uvicorn services.gateway.app:app`.
+
+Blocking work (unpacking, validation, S3 transfers) runs in FastAPI's thread pool, not on the event loop.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, HTTPException, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import BaseModel, Field, ValidationError
+
+from hoi import __version__
+from hoi.contract import InputError
+
+from .. import jobs, metrics
+from ..settings import settings
+from ..storage import Store, job_prefix
+from . import ingest
+
+app = FastAPI(title="hoi job service", version=__version__,
+              description="Temporally consistent amodal completion of human-object interaction video, as jobs. "
+                          "Upload a data-contract sequence, poll its state, fetch its artifacts.")
+metrics.register_job_collector()
+_store: Store | None = None
+
+
+def store() -> Store:
+    global _store
+    if _store is None:
+        _store = Store()
+    return _store
+
+
+# -- models (they are the OpenAPI schema) ---------------------------------------------------------------
+class JsonJob(BaseModel):
+    input: str = Field(description="s3://bucket/prefix/ of a data-contract directory already uploaded")
+    config: dict[str, Any] = Field(default_factory=dict, description="pipeline config fields (see `hoi run --help`)")
+    chunk_size: int | None = Field(None, description="core frames per chunk (default from HOI_CHUNK_SIZE)")
+
+
+class JobAccepted(BaseModel):
+    id: str
+    state: str
+    frames: int
+    n_chunks: int
+    status_url: str
+
+
+class JobError(BaseModel):
+    stage: str
+    chunk: int
+    message: str
+
+
+class StageProgress(BaseModel):
+    chunks_done: int
+    chunks: int
+    frames_done: int
+    per_chunk: list[dict[str, Any]]
+
+
+class JobStatus(BaseModel):
+    id: str
+    state: str = Field(description="queued | running | succeeded | failed | cancelled")
+    stage: str
+    name: str | None = None
+    frames: int | None = None
+    chunk_size: int | None = None
+    n_chunks: int | None = None
+    created: float | None = None
+    updated: float | None = None
+    config: dict[str, Any] | None = None
+    progress: dict[str, StageProgress] = Field(default_factory=dict)
+    error: JobError | None = None
+
+
+class JobList(BaseModel):
+    jobs: list[JobStatus]
+    total: int
+    offset: int
+    limit: int
+    next: str | None
+
+
+class Artifact(BaseModel):
+    name: str = Field(description="path under the job's output, e.g. completed/00000.png")
+    key: str
+    size: int
+    md5: str = Field(description="MD5 of the content (the object's ETag)")
+    url: str = Field(description="presigned GET URL")
+    expires_at: str
+
+
+class Artifacts(BaseModel):
+    id: str
+    state: str
+    artifacts: list[Artifact]
+
+
+# -- middleware: request metrics ------------------------------------------------------------------------
+@app.middleware("http")
+async def count_requests(request: Request, call_next):
+    response = await call_next(request)
+    route = request.scope.get("route")
+    metrics.REQUESTS.labels(getattr(route, "path", "unmatched"), request.method, str(response.status_code)).inc()
+    return response
+
+
+# -- jobs -------------------------------------------------------------------------------------------------
+_UPLOAD_DOC = {
+    "requestBody": {"required": True, "content": {
+        "multipart/form-data": {"schema": {"type": "object", "properties": {
+            "archive": {"type": "string", "format": "binary",
+                        "description": "zip or tar of a data-contract directory (frames/ or video.mp4, masks/, meta.json)"},
+            "video": {"type": "string", "format": "binary", "description": "instead of archive: the video"},
+            "masks": {"type": "string", "format": "binary",
+                      "description": "with video: zip or tar holding target/ and occluder/ mask folders"},
+            "prompt": {"type": "string", "description": "with video: what the target is, e.g. 'a chair'"},
+            "config": {"type": "string", "description": "JSON object of pipeline config fields"},
+            "chunk_size": {"type": "integer"}}}},
+        "application/json": {"schema": JsonJob.model_json_schema()},
+    }},
+}
+
+
+def _job_or_404(job_id: str) -> dict:
+    job = jobs.get(job_id)
+    if job is None:  # Redis lost it (it keeps nothing on disk): rebuild from the durable manifest
+        try:
+            manifest = json.loads(store().get(job_prefix(job_id) + "manifest.json"))
+        except KeyError:
+            raise HTTPException(404, f"job {job_id!r} not found") from None
+        jobs.restore(job_id, manifest)
+        job = jobs.get(job_id)
+    return job
+
+
+def _accept(root: Path, tmp: Path, label: str, config, chunk_size) -> JobAccepted:
+    s = settings()
+    if config is None:
+        config = {}
+    elif isinstance(config, str):
+        try:
+            config = json.loads(config) if config.strip() else {}
+        except json.JSONDecodeError as e:
+            raise InputError(f"field 'config': not valid JSON ({e})") from None
+    if not isinstance(config, dict):
+        raise InputError("field 'config': expected a JSON object of pipeline config fields")
+    if chunk_size in (None, ""):
+        chunk_size = s.chunk_size
+    elif isinstance(chunk_size, str):
+        try:
+            chunk_size = int(chunk_size)
+        except ValueError:
+            raise InputError(f"field 'chunk_size' = {chunk_size!r}; expected an integer >= 1") from None
+    rec = ingest.submit(root, tmp, label, config, chunk_size, store())
+    return JobAccepted(id=rec["id"], state="queued", frames=rec["frames"], n_chunks=rec["n_chunks"],
+                       status_url=f"/v1/jobs/{rec['id']}")
+
+
+def _too_large(size: int, what: str):
+    limit = settings().max_upload_mb
+    if size > limit * 2 ** 20:
+        raise HTTPException(413, f"{what}: {size / 2 ** 20:.1f} MB is over the upload limit of {limit:g} MB "
+                                 "(HOI_MAX_UPLOAD_MB)")
+
+
+@app.post("/v1/jobs", status_code=202, response_model=JobAccepted, openapi_extra=_UPLOAD_DOC,
+          responses={400: {"description": "malformed request"}, 413: {"description": "upload over the limit"},
+                     422: {"description": "the input breaks the data contract; the message names the file"}})
+async def create_job(request: Request) -> JobAccepted:
+    """Submit a sequence: multipart (an archive, or a video plus a masks archive) or JSON naming s3:// input."""
+    length = request.headers.get("content-length")
+    if length and length.isdigit():
+        _too_large(int(length), "request body")
+    ctype = request.headers.get("content-type", "")
+    tmp = Path(tempfile.mkdtemp(prefix="hoi-upload-"))
+    try:
+        if ctype.startswith("application/json"):
+            try:
+                body = JsonJob.model_validate_json(await request.body())
+            except ValidationError as e:
+                first = e.errors()[0]
+                where = ".".join(str(p) for p in first["loc"]) or "body"
+                raise HTTPException(400, f"malformed JSON body: {where}: {first['msg']}") from None
+            root = await run_in_threadpool(ingest.fetch_s3_input, body.input, tmp, store())
+            return await run_in_threadpool(_accept, root, tmp, body.input, body.config, body.chunk_size)
+        if not ctype.startswith("multipart/form-data"):
+            raise HTTPException(415, f"content-type {ctype or '(none)'!r}: send multipart/form-data or application/json")
+        try:
+            form = await request.form(max_part_size=int(settings().max_upload_mb * 2 ** 20))
+        except Exception as e:  # starlette's multipart errors
+            raise HTTPException(400, f"malformed multipart body: {e}") from None
+        files = {k: v for k, v in form.multi_items() if hasattr(v, "filename")}
+        fields = {k: v for k, v in form.multi_items() if not hasattr(v, "filename")}
+        for name, f in files.items():
+            _too_large(f.size or 0, f"file {name!r}")
+
+        def save(name: str) -> Path:
+            f = files[name]
+            path = tmp / f"upload-{name}"
+            with path.open("wb") as out:
+                shutil.copyfileobj(f.file, out)
+            return path
+
+        def build() -> JobAccepted:
+            if "archive" in files:
+                label = files["archive"].filename or "archive"
+                unpacked = tmp / "unpacked"
+                ingest.unpack(save("archive"), unpacked, label)
+                return _accept(ingest.find_root(unpacked, label), unpacked, label, fields.get("config"),
+                               fields.get("chunk_size"))
+            if "video" in files:
+                if "masks" not in files:
+                    raise InputError("field 'masks': a video upload needs a masks archive (target/ and occluder/)")
+                root = ingest.assemble_video_job(save("video"), save("masks"), fields.get("prompt", ""), tmp)
+                return _accept(root, root, files["video"].filename or "video", fields.get("config"),
+                               fields.get("chunk_size"))
+            raise InputError("field 'archive': missing (or send 'video' with 'masks' and 'prompt')")
+
+        return await run_in_threadpool(build)
+    except InputError as e:
+        raise HTTPException(422, str(e)) from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@app.get("/v1/jobs/{job_id}", response_model=JobStatus, responses={404: {"description": "unknown job"}})
+def get_job(job_id: str) -> JobStatus:
+    """State, per-stage and per-chunk progress, and the error (with stage and chunk) of a failed job."""
+    return JobStatus(**_job_or_404(job_id))
+
+
+@app.get("/v1/jobs", response_model=JobList)
+def list_jobs(offset: int = Query(0, ge=0), limit: int = Query(20, ge=1, le=200)) -> JobList:
+    """Jobs, newest first."""
+    ids, total = jobs.list_jobs(offset, limit)
+    found = [j for j in (jobs.get(i) for i in ids) if j is not None]
+    nxt = f"/v1/jobs?offset={offset + limit}&limit={limit}" if offset + limit < total else None
+    return JobList(jobs=[JobStatus(**j) for j in found], total=total, offset=offset, limit=limit, next=nxt)
+
+
+@app.delete("/v1/jobs/{job_id}", status_code=202, response_model=JobStatus,
+            responses={404: {"description": "unknown job"}, 409: {"description": "the job already ended"}})
+def cancel_job(job_id: str) -> JobStatus:
+    """Cancel: queued chunks are dropped when they come up, running ones stop at the next frame boundary."""
+    job = _job_or_404(job_id)
+    if not jobs.set_state(job_id, "cancelled"):
+        raise HTTPException(409, f"job {job_id!r} already {job['state']}")
+    from ..worker import discard_partial, write_manifest
+
+    discard_partial(job_id)
+    write_manifest(job_id)
+    return JobStatus(**jobs.get(job_id))
+
+
+@app.get("/v1/jobs/{job_id}/artifacts", response_model=Artifacts, responses={404: {"description": "unknown job"}})
+def artifacts(job_id: str) -> Artifacts:
+    """Every output object of the job (and its manifest), each with size, MD5 and a presigned URL."""
+    job = _job_or_404(job_id)
+    prefix = job_prefix(job_id)
+    objects = store().list(prefix + "output/") + [o for o in store().list(prefix + "manifest.json")]
+    out = []
+    for o in objects:
+        url, expires = store().presign(o["Key"])
+        name = o["Key"][len(prefix):]
+        out.append(Artifact(name=name[len("output/"):] if name.startswith("output/") else name, key=o["Key"],
+                            size=o["Size"], md5=o["ETag"].strip('"'), url=url, expires_at=expires))
+    return Artifacts(id=job_id, state=job["state"], artifacts=out)
+
+
+# -- operations -------------------------------------------------------------------------------------------
+@app.get("/healthz")
+def healthz() -> dict:
+    return {"status": "ok", "time": time.time()}
+
+
+@app.get("/readyz", responses={503: {"description": "Redis or S3 unreachable"}})
+def readyz(response: Response) -> dict:
+    checks = {}
+    for name, check in (("redis", lambda: jobs.db().ping()), ("s3", lambda: store().check())):
+        try:
+            check()
+            checks[name] = "ok"
+        except Exception as e:
+            checks[name] = f"{type(e).__name__}: {e}"
+    ready = all(v == "ok" for v in checks.values())
+    response.status_code = 200 if ready else 503
+    return {"ready": ready, "checks": checks, "workers": sorted(jobs.db().smembers("hoi:workers")) if ready else []}
+
+
+@app.get("/metrics")
+def prometheus_metrics() -> Response:
+    return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,141 @@
+"""From an upload to a queued job: unpack, validate with the core's contract reader, store in S3, record, queue.
+
+Everything that can be wrong with the input is found here, before the job exists, so a rejected upload leaves no
+job and no objects behind. (Frames after the first are decoded by the workers; a frame that turns out corrupt there
+fails the job with its stage and chunk named.)
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import tarfile
+import uuid
+import zipfile
+from dataclasses import asdict
+from pathlib import Path, PurePosixPath
+
+from hoi.contract import InputError, describe_sequence, frames_from_video, load_sequence
+from hoi.pipeline import PipelineConfig
+
+from .. import jobs
+from ..queue import enqueue
+from ..storage import Store, job_prefix
+
+
+def unpack(archive: Path, dest: Path, label: str) -> None:
+    """Extract a zip or tar (any compression) into dest; members that would land outside dest are refused."""
+    try:
+        if zipfile.is_zipfile(archive):
+            with zipfile.ZipFile(archive) as z:
+                for name in z.namelist():
+                    p = PurePosixPath(name)
+                    if p.is_absolute() or ".." in p.parts:
+                        raise InputError(f"{label}: member {name!r} points outside the archive")
+                z.extractall(dest)
+        elif tarfile.is_tarfile(archive):
+            with tarfile.open(archive) as t:
+                t.extractall(dest, filter="data")  # refuses absolute paths, '..', links outside and devices
+        else:
+            raise InputError(f"{label}: not a zip or tar archive (or a corrupt one)")
+    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, ValueError) as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(f"{label}: corrupt archive ({e})") from None
+
+
+def find_root(dest: Path, label: str) -> Path:
+    """The data-contract directory: the archive's top, or its one folder holding meta.json."""
+    if (dest / "meta.json").is_file():
+        return dest
+    found = [p.parent for p in dest.glob("*/meta.json")]
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise InputError(f"{label}: no meta.json at the top of the archive or in a folder of it")
+    raise InputError(f"{label}: {len(found)} folders with a meta.json; one job takes one sequence")
+
+
+def relabel(error: Exception, tmp: Path, label: str) -> InputError:
+    """An InputError from the contract names a temporary path; name the upload's own path instead."""
+    return InputError(str(error).replace(str(tmp) + "/", f"{label}:").replace(str(tmp), label))
+
+
+def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: int, store: Store) -> dict:
+    """Validate the sequence at root (a directory under tmp) and create its job; returns the job record."""
+    try:
+        cfg = PipelineConfig.from_dict(config or {})
+    except (TypeError, ValueError) as e:
+        raise InputError(f"field 'config': {e}") from None
+    if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
+        raise InputError(f"field 'chunk_size' = {chunk_size!r}; expected an integer >= 1")
+    try:
+        seq = load_sequence(root)
+        if seq.frame_files is None:
+            frames_from_video(seq)
+    except InputError as e:
+        raise relabel(e, tmp, label) from None
+    desc = describe_sequence(seq)
+    if root == tmp:  # an archive without a top folder: the sequence is named after the upload
+        meta = json.loads((root / "meta.json").read_text())
+        desc["name"] = str(meta.get("name", PurePosixPath(label).name.split(".")[0]))
+
+    job_id = uuid.uuid4().hex
+    prefix = job_prefix(job_id) + "input/"
+    names = ["meta.json"] + (["camera.json"] if desc["camera"] else [])
+    for kind in ("frames", "target", "occluder", "points"):
+        names += desc[kind] or []
+    n_chunks = len(jobs.chunk_ranges(desc["n_frames"], chunk_size))
+    record = {"name": desc["name"], "frames": desc["n_frames"], "height": desc["height"], "width": desc["width"],
+              "prompt": desc["prompt"], "chunk_size": chunk_size, "n_chunks": n_chunks, "config": asdict(cfg)}
+    try:
+        store.put_many({prefix + n: (root / n).read_bytes() for n in names})
+        store.put(prefix + "sequence.json", json.dumps(desc).encode(), "application/json")
+        jobs.create(job_id, record)
+        from ..worker import write_manifest
+
+        write_manifest(job_id)
+        enqueue(job_id, jobs.STAGES[0], n_chunks)
+    except Exception:
+        store.delete_prefix(job_prefix(job_id))
+        jobs.db().delete(f"hoi:job:{job_id}")
+        jobs.db().zrem("hoi:jobs", job_id)
+        jobs.db().srem("hoi:state:queued", job_id)
+        raise
+    return {"id": job_id, **record}
+
+
+def assemble_video_job(video: Path, masks: Path, prompt: str, dest: Path) -> Path:
+    """A video plus an archive of masks (target/ and occluder/, or masks/target and masks/occluder) -> a
+    data-contract directory."""
+    root = dest / "sequence"
+    (root / "masks").mkdir(parents=True)
+    shutil.move(str(video), root / "video.mp4")
+    unpacked = dest / "masks-archive"
+    unpack(masks, unpacked, "masks")
+    for kind in ("target", "occluder"):
+        found = [p for p in (unpacked / kind, unpacked / "masks" / kind) if p.is_dir()]
+        found += [p for p in unpacked.glob(f"*/{kind}") if p.is_dir()] + \
+                 [p for p in unpacked.glob(f"*/masks/{kind}") if p.is_dir()]
+        if not found:
+            raise InputError(f"masks: archive has no {kind}/ folder (expected target/ and occluder/)")
+        shutil.move(str(found[0]), root / "masks" / kind)
+    if not prompt or not prompt.strip():
+        raise InputError("field 'prompt': missing or empty (required with a video upload)")
+    (root / "meta.json").write_text(json.dumps({"prompt": prompt}))
+    return root
+
+
+def fetch_s3_input(url: str, dest: Path, store: Store) -> Path:
+    """An s3://bucket/prefix/ already uploaded (in the service's bucket) -> a local data-contract directory."""
+    if not url.startswith("s3://"):
+        raise InputError(f"field 'input' = {url!r}; expected s3://bucket/prefix/")
+    bucket, _, prefix = url[5:].partition("/")
+    if bucket != store.bucket:
+        raise InputError(f"field 'input': bucket {bucket!r} is not the service's bucket {store.bucket!r}")
+    prefix = prefix.rstrip("/") + "/" if prefix else ""
+    keys = [o["Key"] for o in store.list(prefix)]
+    if not keys:
+        raise InputError(f"field 'input': nothing under {url}")
+    root = dest / (PurePosixPath(prefix.rstrip("/")).name or "sequence")
+    store.download({k: root / k[len(prefix):] for k in keys if not k.endswith("/")})
+    return root

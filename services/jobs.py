@@ -1,0 +1,152 @@
+"""Job state in Redis, chunk planning, and the coordinator that moves a job from stage to stage.
+
+Redis holds what changes often (state, per-chunk progress); `jobs/{id}/manifest.json` in S3 is the durable record,
+written when the job is accepted and when it ends, and enough to rebuild the Redis entry.
+
+Keys: hoi:job:{id} (hash), hoi:job:{id}:chunks (hash "stage:i" -> JSON), hoi:job:{id}:done:{stage} (set of
+finished chunk indices), hoi:jobs (sorted set by submission time), hoi:state:{state} (set of ids, for metrics).
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import redis
+
+from .settings import settings
+
+STAGES = ("flow", "masking", "inpainting", "reconstruction")
+STATES = ("queued", "running", "succeeded", "failed", "cancelled")
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+def chunk_ranges(n_frames: int, chunk_size: int) -> list[range]:
+    """Core frames of each chunk. The halo (window frames on each side) is read, never written."""
+    return [range(a, min(a + chunk_size, n_frames)) for a in range(0, n_frames, chunk_size)]
+
+
+def stage_chunks(stage: str, n_chunks: int) -> int:
+    return 1 if stage == "reconstruction" else n_chunks
+
+
+_redis = None
+
+
+def db() -> redis.Redis:
+    global _redis
+    if _redis is None:
+        _redis = redis.Redis.from_url(settings().redis_url, decode_responses=True)
+    return _redis
+
+
+def _key(job_id: str, *parts: str) -> str:
+    return ":".join(("hoi:job", job_id) + parts)
+
+
+def create(job_id: str, record: dict) -> None:
+    now = time.time()
+    fields = {**record, "id": job_id, "state": "queued", "stage": STAGES[0], "created": now, "updated": now}
+    p = db().pipeline()
+    p.hset(_key(job_id), mapping={k: json.dumps(v) for k, v in fields.items()})
+    p.zadd("hoi:jobs", {job_id: now})
+    p.sadd("hoi:state:queued", job_id)
+    p.execute()
+
+
+def get(job_id: str) -> dict | None:
+    raw = db().hgetall(_key(job_id))
+    if not raw:
+        return None
+    job = {k: json.loads(v) for k, v in raw.items()}
+    chunks = {k: json.loads(v) for k, v in db().hgetall(_key(job_id, "chunks")).items()}
+    job["progress"] = {}
+    for stage in STAGES:
+        n = stage_chunks(stage, job["n_chunks"])
+        per = [chunks.get(f"{stage}:{i}", {"state": "pending"}) for i in range(n)]
+        job["progress"][stage] = {"chunks_done": sum(c["state"] == "done" for c in per), "chunks": n,
+                                  "frames_done": sum(c.get("frames_done", 0) for c in per), "per_chunk": per}
+    return job
+
+
+def state(job_id: str) -> str | None:
+    v = db().hget(_key(job_id), "state")
+    return json.loads(v) if v else None
+
+
+def update(job_id: str, **fields) -> None:
+    fields["updated"] = time.time()
+    db().hset(_key(job_id), mapping={k: json.dumps(v) for k, v in fields.items()})
+
+
+def set_state(job_id: str, new: str, **fields) -> bool:
+    """Move to `new` unless the job already ended; True when it moved. Watched, so two workers can't both end it."""
+    with db().pipeline() as p:
+        while True:
+            try:
+                p.watch(_key(job_id))
+                old = p.hget(_key(job_id), "state")
+                old = json.loads(old) if old else None
+                if old is None or old in TERMINAL:
+                    p.unwatch()
+                    return False
+                p.multi()
+                p.hset(_key(job_id), mapping={k: json.dumps(v) for k, v in
+                                              {**fields, "state": new, "updated": time.time()}.items()})
+                p.srem(f"hoi:state:{old}", job_id)
+                p.sadd(f"hoi:state:{new}", job_id)
+                p.execute()
+                return True
+            except redis.WatchError:
+                continue
+
+
+def chunk_update(job_id: str, stage: str, chunk: int, **fields) -> None:
+    key, field = _key(job_id, "chunks"), f"{stage}:{chunk}"
+    old = db().hget(key, field)
+    db().hset(key, field, json.dumps({**(json.loads(old) if old else {}), **fields}))
+
+
+def chunk_done(job_id: str, stage: str, chunk: int) -> bool:
+    """Record a finished chunk; True for exactly one call: the one that finished the stage's last chunk
+    (a redelivered chunk adds nothing to the set, so it can't trigger the next stage twice)."""
+    p = db().pipeline()
+    p.sadd(_key(job_id, "done", stage), chunk)
+    p.scard(_key(job_id, "done", stage))
+    added, count = p.execute()
+    n = stage_chunks(stage, json.loads(db().hget(_key(job_id), "n_chunks")))
+    return bool(added) and count == n
+
+
+def list_jobs(offset: int, limit: int) -> tuple[list[str], int]:
+    return db().zrevrange("hoi:jobs", offset, offset + limit - 1), db().zcard("hoi:jobs")
+
+
+def count_by_state() -> dict[str, int]:
+    p = db().pipeline()
+    for s in STATES:
+        p.scard(f"hoi:state:{s}")
+    return dict(zip(STATES, p.execute()))
+
+
+def queue_depths() -> dict[str, int]:
+    """Messages waiting per stage queue (Celery's Redis transport keeps each queue as a list of that name)."""
+    p = db().pipeline()
+    for q in STAGES:
+        p.llen(q)
+    return dict(zip(STAGES, p.execute()))
+
+
+def restore(job_id: str, manifest: dict) -> None:
+    """Rebuild the Redis entry of a job from its S3 manifest (Redis keeps nothing on disk)."""
+    record = {k: manifest[k] for k in ("name", "frames", "height", "width", "chunk_size", "n_chunks", "config",
+                                       "prompt") if k in manifest}
+    now = manifest.get("created", time.time())
+    fields = {**record, "id": job_id, "state": manifest["status"], "stage": manifest.get("stage", STAGES[-1]),
+              "created": now, "updated": manifest.get("updated", now)}
+    if manifest.get("error"):
+        fields["error"] = manifest["error"]
+    p = db().pipeline()
+    p.hset(_key(job_id), mapping={k: json.dumps(v) for k, v in fields.items()})
+    p.zadd("hoi:jobs", {job_id: now})
+    p.sadd(f"hoi:state:{manifest['status']}", job_id)
+    p.execute()

@@ -1,0 +1,41 @@
+"""Every service setting, from environment variables (one object; `Settings()` reads them)."""
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def _env(*names: str):
+    return AliasChoices(*names)
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HOI_", populate_by_name=True)
+
+    redis_url: str = Field("redis://127.0.0.1:6379/0", validation_alias=_env("HOI_REDIS_URL", "REDIS_URL"))
+    s3_endpoint_url: str | None = Field(None, validation_alias=_env("HOI_S3_ENDPOINT_URL", "S3_ENDPOINT_URL"))
+    # presigned URLs are signed for this endpoint: the address users reach, when the workers reach S3 by another
+    s3_public_endpoint_url: str | None = Field(None, validation_alias=_env("HOI_S3_PUBLIC_ENDPOINT_URL",
+                                                                          "S3_PUBLIC_ENDPOINT_URL"))
+    s3_bucket: str = Field("hoi", validation_alias=_env("HOI_S3_BUCKET", "S3_BUCKET"))
+    # None: boto3's usual chain (environment, ~/.aws, instance role)
+    s3_access_key: str | None = Field(None, validation_alias=_env("HOI_S3_ACCESS_KEY", "AWS_ACCESS_KEY_ID"))
+    s3_secret_key: str | None = Field(None, validation_alias=_env("HOI_S3_SECRET_KEY", "AWS_SECRET_ACCESS_KEY"))
+    s3_region: str = Field("us-east-1", validation_alias=_env("HOI_S3_REGION", "AWS_DEFAULT_REGION"))
+
+    chunk_size: int = Field(32, ge=1, description="core frames per chunk")
+    max_upload_mb: float = Field(2048, gt=0, description="largest accepted upload")
+    presign_seconds: int = Field(3600, ge=1, description="lifetime of artifact URLs")
+    task_time_limit: int = Field(3600, ge=1, description="seconds a chunk task may run before it is killed")
+    task_max_retries: int = Field(2, ge=0)
+    retry_backoff: float = Field(2.0, ge=0, description="seconds before the first retry; doubles each time")
+    metrics_port: int = Field(0, ge=0, description="worker metrics port; 0: none")
+    transfer_threads: int = Field(8, ge=1, description="parallel S3 transfers per process")
+    one_thread: bool = Field(True, description="limit OpenCV and BLAS to one thread per worker process")
+
+
+@lru_cache
+def settings() -> Settings:
+    return Settings()

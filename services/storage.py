@@ -1,0 +1,119 @@
+"""S3-compatible object storage (boto3): the key layout of a job and the transfers.
+
+jobs/{id}/input/...           the validated data-contract directory (a video arrives here as frames/*.png)
+jobs/{id}/input/sequence.json what the gateway learned validating it: size, frame count, file names
+jobs/{id}/work/motion/K.npz   pair motions k -> k+1 and back (flow stage)
+jobs/{id}/work/rois/C.json    each core frame's region of interest (masking stage, chunk C)
+jobs/{id}/output/...          completed/, masks/amodal/, masks/occlusion/, completed.mp4
+jobs/{id}/manifest.json       the durable record of the job
+"""
+from __future__ import annotations
+
+import datetime as dt
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import boto3
+from botocore.config import Config
+from botocore.exceptions import ClientError
+
+from .settings import Settings, settings
+
+
+def job_prefix(job_id: str) -> str:
+    return f"jobs/{job_id}/"
+
+
+def _client(s: Settings, endpoint: str | None):
+    return boto3.client("s3", endpoint_url=endpoint, region_name=s.s3_region, aws_access_key_id=s.s3_access_key,
+                        aws_secret_access_key=s.s3_secret_key,
+                        config=Config(max_pool_connections=max(10, s.transfer_threads * 2),
+                                      retries={"max_attempts": 3, "mode": "standard"}))
+
+
+class Store:
+    """One bucket. Counts the bytes it moves, so the benchmark can report bytes per frame."""
+
+    def __init__(self, s: Settings | None = None):
+        self.s = s or settings()
+        self.bucket = self.s.s3_bucket
+        self.client = _client(self.s, self.s.s3_endpoint_url)
+        self._presigner = _client(self.s, self.s.s3_public_endpoint_url or self.s.s3_endpoint_url)
+        self.bytes_in = self.bytes_out = 0
+
+    def ensure_bucket(self) -> None:
+        try:
+            self.client.head_bucket(Bucket=self.bucket)
+        except ClientError:
+            self.client.create_bucket(Bucket=self.bucket)
+
+    def check(self) -> None:
+        self.client.head_bucket(Bucket=self.bucket)
+
+    def put(self, key: str, data: bytes, content_type: str = "application/octet-stream") -> None:
+        self.client.put_object(Bucket=self.bucket, Key=key, Body=data, ContentType=content_type)
+        self.bytes_out += len(data)
+
+    def get(self, key: str) -> bytes:
+        try:
+            data = self.client.get_object(Bucket=self.bucket, Key=key)["Body"].read()
+        except ClientError as e:
+            if e.response.get("Error", {}).get("Code") in ("NoSuchKey", "404"):
+                raise KeyError(f"s3://{self.bucket}/{key} does not exist") from None
+            raise
+        self.bytes_in += len(data)
+        return data
+
+    def exists(self, key: str) -> bool:
+        try:
+            self.client.head_object(Bucket=self.bucket, Key=key)
+            return True
+        except ClientError:
+            return False
+
+    def get_many(self, keys: list[str]) -> dict[str, bytes]:
+        with ThreadPoolExecutor(self.s.transfer_threads) as pool:
+            return dict(zip(keys, pool.map(self.get, keys)))
+
+    def put_many(self, items: dict[str, bytes]) -> None:
+        with ThreadPoolExecutor(self.s.transfer_threads) as pool:
+            list(pool.map(lambda kv: self.put(*kv), items.items()))
+
+    def upload_dir(self, local: Path, prefix: str) -> int:
+        files = [p for p in sorted(local.rglob("*")) if p.is_file()]
+        self.put_many({prefix + p.relative_to(local).as_posix(): p.read_bytes() for p in files})
+        return len(files)
+
+    def download(self, keys_to_paths: dict[str, Path]) -> None:
+        def one(item):
+            key, path = item
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(self.get(key))
+
+        with ThreadPoolExecutor(self.s.transfer_threads) as pool:
+            list(pool.map(one, keys_to_paths.items()))
+
+    def list(self, prefix: str) -> list[dict]:
+        out, token = [], None
+        while True:
+            kw = {"Bucket": self.bucket, "Prefix": prefix}
+            if token:
+                kw["ContinuationToken"] = token
+            page = self.client.list_objects_v2(**kw)
+            out += page.get("Contents", [])
+            if not page.get("IsTruncated"):
+                return out
+            token = page["NextContinuationToken"]
+
+    def delete_prefix(self, prefix: str) -> None:
+        keys = [o["Key"] for o in self.list(prefix)]
+        for i in range(0, len(keys), 1000):
+            self.client.delete_objects(Bucket=self.bucket,
+                                       Delete={"Objects": [{"Key": k} for k in keys[i:i + 1000]], "Quiet": True})
+
+    def presign(self, key: str) -> tuple[str, str]:
+        """(URL, expiry time in ISO 8601 UTC)."""
+        url = self._presigner.generate_presigned_url("get_object", Params={"Bucket": self.bucket, "Key": key},
+                                                     ExpiresIn=self.s.presign_seconds)
+        expires = dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=self.s.presign_seconds)
+        return url, expires.isoformat(timespec="seconds")

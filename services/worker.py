@@ -1,0 +1,225 @@
+"""What every stage worker does around its step: fetch the chunk's inputs from S3, run the core function, store
+the results, report progress, retry or fail the job, and hand the job to the next stage.
+
+A chunk's task is idempotent: it writes the same keys with the same bytes whenever it runs.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from hoi.btf_warping import unpack_motions
+from hoi.contract import Sequence, open_described
+from hoi.pipeline import PipelineConfig, backends, versions
+
+from . import jobs, metrics
+from .queue import enqueue
+from .settings import settings
+from .storage import Store, job_prefix
+
+log = logging.getLogger("hoi.worker")
+
+
+def motion_key(job_id: str, k: int) -> str:
+    return f"{job_prefix(job_id)}work/motion/{k:05d}.npz"
+
+
+def rois_key(job_id: str, chunk: int) -> str:
+    return f"{job_prefix(job_id)}work/rois/{chunk:04d}.json"
+
+
+def output_key(job_id: str, rel: str) -> str:
+    return f"{job_prefix(job_id)}output/{rel}"
+
+
+@dataclass
+class Chunk:
+    """One chunk of one job, as a stage task sees it."""
+
+    job_id: str
+    stage: str
+    index: int
+    job: dict  # the Redis record
+    desc: dict  # input/sequence.json
+    store: Store
+    workdir: Path
+    stopped: bool = False
+
+    @property
+    def config(self) -> PipelineConfig:
+        return PipelineConfig.from_dict(self.job["config"])
+
+    @property
+    def core(self) -> range:
+        return jobs.chunk_ranges(self.desc["n_frames"], self.job["chunk_size"])[self.index]
+
+    def halo(self) -> range:
+        """Core frames plus the window on each side, clamped: every core frame sees its full window."""
+        n, T = self.config.window, self.desc["n_frames"]
+        return range(max(0, self.core.start - n), min(T, self.core.stop + n))
+
+    def sequence(self, frames: range) -> Sequence:
+        """The input, with only `frames` (and the job-wide files) fetched to local disk."""
+        d, prefix = self.desc, job_prefix(self.job_id) + "input/"
+        names = ["meta.json"] + (["camera.json"] if d["camera"] else [])
+        for kind in ("frames", "target", "occluder", "points"):
+            if d[kind] is not None:
+                names += [d[kind][t] for t in frames]
+        root = self.workdir / "input"
+        self.store.download({prefix + n: root / n for n in names})
+        return open_described(root, d)
+
+    def motions(self, pairs: range) -> Callable:
+        """A MotionSource reading the flow stage's pair motions; fetched all at once on first use."""
+        cache: dict[int, bytes] = {}
+
+        def source(k: int):
+            if not cache:
+                keys = {motion_key(self.job_id, j): j for j in pairs}
+                cache.update({keys[key]: v for key, v in self.store.get_many(list(keys)).items()})
+            return unpack_motions(cache[k])
+
+        return source
+
+    def should_stop(self) -> bool:
+        """Checked at every frame boundary: a cancelled or failed job stops its running chunks."""
+        self.stopped = self.stopped or jobs.state(self.job_id) in jobs.TERMINAL
+        return self.stopped
+
+    def progress(self, frames_done: int) -> None:
+        jobs.chunk_update(self.job_id, self.stage, self.index, frames_done=frames_done)
+
+
+class Uploader:
+    """Puts objects in the background while the chunk computes the next frame."""
+
+    def __init__(self, store: Store):
+        self.store, self.pool, self.pending = store, ThreadPoolExecutor(settings().transfer_threads), []
+
+    def put(self, key: str, data: bytes, content_type: str = "image/png") -> None:
+        self.pending.append(self.pool.submit(self.store.put, key, data, content_type))
+
+    def wait(self) -> None:
+        try:
+            for f in self.pending:
+                f.result()
+        finally:
+            self.pool.shutdown()
+
+
+_store: Store | None = None
+
+
+def store() -> Store:
+    global _store
+    if _store is None:
+        _store = Store()
+    return _store
+
+
+def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk], tuple[int, dict]]) -> None:
+    """Run `work` on one chunk. work returns (frames finished, per-step seconds)."""
+    s = settings()
+    current = jobs.state(job_id)
+    if current is None or current in jobs.TERMINAL:
+        log.info("job %s is %s: chunk %s:%d dropped", job_id, current or "unknown", stage, index)
+        return
+    jobs.set_state(job_id, "running", stage=stage)
+    attempt = task.request.retries + 1
+    jobs.chunk_update(job_id, stage, index, state="running", worker=task.request.hostname or socket.gethostname(),
+                      attempt=attempt)
+    st = store()
+    before = (st.bytes_in, st.bytes_out)
+    started = time.perf_counter()
+    try:
+        with tempfile.TemporaryDirectory(prefix=f"hoi-{stage}-") as tmp:
+            chunk = Chunk(job_id, stage, index, jobs.get(job_id), json.loads(
+                st.get(job_prefix(job_id) + "input/sequence.json")), st, Path(tmp))
+            frames, steps = work(chunk)
+    except Exception as e:  # any failure of a chunk: retried a bounded number of times, then the job fails
+        if jobs.state(job_id) in jobs.TERMINAL:
+            return
+        message = f"{type(e).__name__}: {e}"
+        if task.request.retries < s.task_max_retries:
+            metrics.RETRIES.labels(stage).inc()
+            jobs.chunk_update(job_id, stage, index, state="retrying", error=message)
+            log.warning("chunk %s:%d of job %s failed (attempt %d), retrying: %s", stage, index, job_id, attempt,
+                        message)
+            raise task.retry(exc=e, countdown=s.retry_backoff * 2 ** task.request.retries)
+        metrics.FAILURES.labels(stage).inc()
+        jobs.chunk_update(job_id, stage, index, state="failed", error=message)
+        fail_job(job_id, stage, index, message)
+        return
+    finally:
+        metrics.S3_BYTES.labels("in").inc(st.bytes_in - before[0])
+        metrics.S3_BYTES.labels("out").inc(st.bytes_out - before[1])
+    seconds = time.perf_counter() - started
+    if chunk.stopped:  # cancelled (or failed elsewhere) mid-chunk: remove what it may have written after cleanup
+        discard_partial(job_id)
+        return
+    metrics.CHUNK_SECONDS.labels(stage).observe(seconds)
+    metrics.FRAMES.labels(stage).inc(frames)
+    for step, v in steps.items():
+        metrics.STAGE_SECONDS.labels(stage, step).inc(v)
+    jobs.chunk_update(job_id, stage, index, state="done", frames_done=frames, seconds=round(seconds, 3),
+                      steps={k: round(v, 4) for k, v in steps.items()})
+    if jobs.chunk_done(job_id, stage, index):
+        following = jobs.STAGES.index(stage) + 1
+        if following < len(jobs.STAGES):
+            nxt = jobs.STAGES[following]
+            jobs.update(job_id, stage=nxt)
+            enqueue(job_id, nxt, jobs.stage_chunks(nxt, chunk.job["n_chunks"]))
+        else:
+            finish_job(job_id)
+
+
+def discard_partial(job_id: str) -> None:
+    st = store()
+    st.delete_prefix(job_prefix(job_id) + "work/")
+    st.delete_prefix(job_prefix(job_id) + "output/")
+
+
+def write_manifest(job_id: str, **extra) -> dict:
+    job = jobs.get(job_id) or {}
+    manifest = {k: job[k] for k in ("id", "name", "state", "stage", "frames", "height", "width", "prompt",
+                                    "chunk_size", "n_chunks", "config", "backends", "versions", "created",
+                                    "updated", "error") if k in job}
+    manifest["status"] = manifest.pop("state", None)
+    manifest.update(extra)
+    store().put(job_prefix(job_id) + "manifest.json", json.dumps(manifest, indent=2).encode(), "application/json")
+    return manifest
+
+
+def fail_job(job_id: str, stage: str, index: int, message: str) -> None:
+    """The job fails with its stage and chunk named; nothing half-written stays behind (only input and manifest)."""
+    error = {"stage": stage, "chunk": index, "message": message}
+    if jobs.set_state(job_id, "failed", error=error):
+        log.error("job %s failed in stage %s, chunk %d: %s", job_id, stage, index, message)
+        discard_partial(job_id)
+        write_manifest(job_id)
+
+
+def finish_job(job_id: str) -> None:
+    """The last stage is done: the job succeeds, its intermediates go, its manifest says what ran."""
+    job = jobs.get(job_id)
+    steps: dict[str, float] = {}
+    for stage in jobs.STAGES:
+        for c in job["progress"][stage]["per_chunk"]:
+            for k, v in c.get("steps", {}).items():
+                steps[f"{stage}.{k}"] = round(steps.get(f"{stage}.{k}", 0.0) + v, 4)
+    cfg = PipelineConfig.from_dict(job["config"])
+    if jobs.set_state(job_id, "succeeded", backends=backends(cfg), versions=versions()):
+        store().delete_prefix(job_prefix(job_id) + "work/")
+        write_manifest(job_id, stage_seconds=steps, finished=time.time())
+
+
+def task_options() -> dict:
+    """Options every chunk task shares (the time limits and acks come from the app's config)."""
+    return {"bind": True, "max_retries": settings().task_max_retries, "acks_late": True}
