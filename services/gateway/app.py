@@ -8,7 +8,7 @@ import json
 import shutil
 import tempfile
 import time
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Query, Request, Response
@@ -220,8 +220,10 @@ async def create_job(request: Request) -> JobAccepted:
             if "video" in files:
                 if "masks" not in files:
                     raise InputError("field 'masks': a video upload needs a masks archive (target/ and occluder/)")
-                root = ingest.assemble_video_job(save("video"), save("masks"), fields.get("prompt", ""), tmp)
-                return _accept(root, root, files["video"].filename or "video", fields.get("config"),
+                label = files["video"].filename or "video.mp4"
+                root = ingest.assemble_video_job(save("video"), save("masks"), fields.get("prompt", ""), tmp,
+                                                 PurePosixPath(label).stem)
+                return _accept(root, root, label, fields.get("config"),
                                fields.get("chunk_size"))
             raise InputError("field 'archive': missing (or send 'video' with 'masks' and 'prompt')")
 

@@ -104,9 +104,9 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     return {"id": job_id, **record}
 
 
-def assemble_video_job(video: Path, masks: Path, prompt: str, dest: Path) -> Path:
+def assemble_video_job(video: Path, masks: Path, prompt: str, dest: Path, name: str) -> Path:
     """A video plus an archive of masks (target/ and occluder/, or masks/target and masks/occluder) -> a
-    data-contract directory."""
+    data-contract directory; the sequence is named after the video file."""
     root = dest / "sequence"
     (root / "masks").mkdir(parents=True)
     shutil.move(str(video), root / "video.mp4")
@@ -121,7 +121,7 @@ def assemble_video_job(video: Path, masks: Path, prompt: str, dest: Path) -> Pat
         shutil.move(str(found[0]), root / "masks" / kind)
     if not prompt or not prompt.strip():
         raise InputError("field 'prompt': missing or empty (required with a video upload)")
-    (root / "meta.json").write_text(json.dumps({"prompt": prompt}))
+    (root / "meta.json").write_text(json.dumps({"prompt": prompt, "name": name}))
     return root
 
 
@@ -137,5 +137,6 @@ def fetch_s3_input(url: str, dest: Path, store: Store) -> Path:
     if not keys:
         raise InputError(f"field 'input': nothing under {url}")
     root = dest / (PurePosixPath(prefix.rstrip("/")).name or "sequence")
-    store.download({k: root / k[len(prefix):] for k in keys if not k.endswith("/")})
+    rel = {k: PurePosixPath(k[len(prefix):]) for k in keys if not k.endswith("/")}
+    store.download({k: root / r for k, r in rel.items() if ".." not in r.parts and not r.is_absolute()})
     return root

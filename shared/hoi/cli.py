@@ -103,6 +103,60 @@ def cmd_bench_speed(args) -> int:
     return 0
 
 
+def _counts(text: str) -> tuple[str, int]:
+    stage, _, n = text.partition("=")
+    try:
+        return stage, int(n)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected STAGE=COUNT like inpainting=2, not {text!r}") from None
+
+
+# The service commands live in services/ (the core never imports it); the CLI only reaches them when asked.
+def cmd_stack_up(args) -> int:
+    from services import stack
+    from services.jobs import STAGES
+
+    workers = {s: 1 for s in STAGES}
+    for stage, n in args.workers or []:
+        if stage not in STAGES:
+            raise ValueError(f"--workers: unknown stage {stage!r}; stages are {', '.join(STAGES)}")
+        workers[stage] = n
+    st = stack.up(args.state_dir, workers=workers, generalists=args.generalists, redis_db=args.redis_db)
+    print(f"stack {st.id} up; gateway {st.gateway_url}; logs and state in {st.state_dir}")
+    for p in st.processes:
+        print(f"  {p['name']:<16} pid {p['pid']}")
+    print("for a client of this stack:")
+    for k in ("HOI_REDIS_URL", "HOI_S3_ENDPOINT_URL", "HOI_S3_BUCKET", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"):
+        print(f"  export {k}={st.env[k]}")
+    print(f"  export HOI_GATEWAY_URL={st.gateway_url}")
+    return 0
+
+
+def cmd_stack_down(args) -> int:
+    from services import stack
+
+    stopped = stack.down(args.state_dir)
+    print(f"stopped {', '.join(stopped)}" if stopped else f"no stack recorded in {args.state_dir}")
+    return 0
+
+
+def cmd_bench_service(args) -> int:
+    from services.bench import bench_service
+
+    from .bench import write_json
+
+    r = bench_service(jobs=args.jobs, workers=args.workers, frames=args.frames, size=args.size,
+                      chunk_size=args.chunk_size)
+    for row in r["rows"]:
+        print(f"W={row['workers']}: {row['fps']:.2f} frames/s end to end, job latency {row['latency_mean_s']:.1f}s "
+              f"mean, {row['s3_bytes_per_frame'] / 1024:.1f} KiB/frame through S3")
+    print(f"speedup W={max(args.workers)} vs W=1: {r.get('speedup', float('nan')):.2f}x; "
+          f"service overhead vs `hoi run` (W=1, one job): {r['overhead']:+.1%}")
+    if args.json:
+        write_json(args.json, r)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hoi", description="Occlusion-aware, temporally consistent amodal completion of "
                                 "human-object interaction video (see README for the data contract).")
@@ -151,6 +205,32 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--data", help="use this sequence instead of synthesising one")
     bs.add_argument("--json", help="write the results here")
     bs.set_defaults(func=cmd_bench_speed)
+    bv = b.add_parser("service", help="throughput, latency and S3 bytes through a local stack, W=1 and W=2",
+                      description="Starts a local stack per worker count (workers that each consume every stage "
+                      "queue, one thread each), submits J synthetic jobs over HTTP, and compares with `hoi run`.")
+    bv.add_argument("--jobs", type=int, default=4, help="jobs submitted at once per worker count (default 4)")
+    bv.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="worker counts to compare (default 1 2)")
+    bv.add_argument("--frames", type=int, default=300, help="frames per job (default 300)")
+    bv.add_argument("--size", type=_size, default=(240, 320), help="WxH (default 320x240)")
+    bv.add_argument("--chunk-size", type=int, default=32)
+    bv.add_argument("--json", help="write the results here")
+    bv.set_defaults(func=cmd_bench_service)
+
+    st = sub.add_parser("stack", help="the service as local processes (Redis, S3, gateway, workers)")
+    stsub = st.add_subparsers(dest="stack", required=True)
+    su = stsub.add_parser("up", help="start the stack and wait until every worker consumes",
+                          description="Redis (the one on 127.0.0.1:6379 when present, else redis-server), S3 "
+                          "(minio when installed, else moto's server), the gateway and the workers, as processes "
+                          "recorded in STATE_DIR/stack.json.")
+    su.add_argument("--state-dir", default=".hoi-stack", help="where pids and logs go (default .hoi-stack)")
+    su.add_argument("--workers", type=_counts, action="append", metavar="STAGE=N",
+                    help="workers of one stage (repeatable; default one per stage)")
+    su.add_argument("--generalists", type=int, default=0, help="also start N workers that consume every queue")
+    su.add_argument("--redis-db", type=int, default=0, help="Redis database number (default 0)")
+    su.set_defaults(func=cmd_stack_up)
+    sd = stsub.add_parser("down", help="stop exactly what `hoi stack up` started")
+    sd.add_argument("--state-dir", default=".hoi-stack")
+    sd.set_defaults(func=cmd_stack_down)
     return p
 
 
@@ -158,7 +238,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (InputError, ValueError, FileNotFoundError) as e:
+    except (InputError, ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"hoi {args.command}: error: {e}", file=sys.stderr)
         return 2
 
