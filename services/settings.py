@@ -32,6 +32,9 @@ class Settings(BaseSettings):
     task_max_retries: int = Field(2, ge=0)
     retry_backoff: float = Field(2.0, ge=0, description="seconds before the first retry; doubles each time")
     metrics_port: int = Field(0, ge=0, description="worker metrics port; 0: none")
+    cache_dir: str | None = Field(None, description="where a worker keeps the input files it fetched; default: "
+                                  "a folder of its own under the system's temporary directory")
+    cache_jobs: int = Field(4, ge=1, description="a worker keeps the inputs of this many recent jobs")
     transfer_threads: int = Field(8, ge=1, description="parallel S3 transfers per process")
     one_thread: bool = Field(True, description="limit OpenCV and BLAS to one thread per worker process")
 

@@ -1,27 +1,73 @@
 """S3-compatible object storage (boto3): the key layout of a job and the transfers.
 
-jobs/{id}/input/...           the validated data-contract directory (a video arrives here as frames/*.png)
-jobs/{id}/input/sequence.json what the gateway learned validating it: size, frame count, file names
-jobs/{id}/work/motion/K.npz   pair motions k -> k+1 and back (flow stage)
-jobs/{id}/work/rois/C.json    each core frame's region of interest (masking stage, chunk C)
-jobs/{id}/output/...          completed/, masks/amodal/, masks/occlusion/, completed.mp4
-jobs/{id}/manifest.json       the durable record of the job
+jobs/{id}/input/meta.json, camera.json   the validated data-contract directory's job-wide files
+jobs/{id}/input/packs/G.tar              its per-frame files (frame, masks, point cloud) of frames 8G .. 8G+7
+                                         (a video arrives as frames/*.png); one object per 8 frames, not 4 per frame,
+                                         because per-request cost, not bytes, dominates a local S3 endpoint
+jobs/{id}/input/sequence.json            what the gateway learned validating it: size, frame count, file names
+jobs/{id}/work/{motion,masks,completed}/C.npz   what stage chunk C hands to the next stage (removed at the end)
+jobs/{id}/output/...                     completed/, masks/amodal/, masks/occlusion/ (one PNG per frame), completed.mp4
+jobs/{id}/manifest.json                  the durable record of the job
 """
 from __future__ import annotations
 
 import datetime as dt
+import io
+import os
+import tarfile
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import boto3
+import numpy as np
 from botocore.config import Config
 from botocore.exceptions import ClientError
 
+from .metrics import S3_BYTES
 from .settings import Settings, settings
+
+
+PACK_FRAMES = 8
 
 
 def job_prefix(job_id: str) -> str:
     return f"jobs/{job_id}/"
+
+
+def pack_key(job_id: str, group: int) -> str:
+    return f"{job_prefix(job_id)}input/packs/{group:05d}.tar"
+
+
+def pack_groups(frames: range) -> range:
+    """The input packs holding `frames`."""
+    if len(frames) == 0:
+        return range(0)
+    return range(frames.start // PACK_FRAMES, (frames.stop - 1) // PACK_FRAMES + 1)
+
+
+def tar_files(root: Path, names: list[str]) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as t:
+        for n in names:
+            t.add(root / n, arcname=n)
+    return buf.getvalue()
+
+
+def untar_files(data: bytes, root: Path) -> None:
+    with tarfile.open(fileobj=io.BytesIO(data)) as t:
+        t.extractall(root, filter="data")
+
+
+def encode_npz(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def decode_npz(data: bytes) -> dict:
+    with np.load(io.BytesIO(data)) as z:
+        return {k: z[k] for k in z.files}
 
 
 def _client(s: Settings, endpoint: str | None):
@@ -32,14 +78,13 @@ def _client(s: Settings, endpoint: str | None):
 
 
 class Store:
-    """One bucket. Counts the bytes it moves, so the benchmark can report bytes per frame."""
+    """One bucket. Every byte it moves is counted in hoi_s3_bytes_total (the benchmark's bytes per frame)."""
 
     def __init__(self, s: Settings | None = None):
         self.s = s or settings()
         self.bucket = self.s.s3_bucket
         self.client = _client(self.s, self.s.s3_endpoint_url)
         self._presigner = _client(self.s, self.s.s3_public_endpoint_url or self.s.s3_endpoint_url)
-        self.bytes_in = self.bytes_out = 0
 
     def ensure_bucket(self) -> None:
         try:
@@ -52,7 +97,7 @@ class Store:
 
     def put(self, key: str, data: bytes, content_type: str = "application/octet-stream") -> None:
         self.client.put_object(Bucket=self.bucket, Key=key, Body=data, ContentType=content_type)
-        self.bytes_out += len(data)
+        S3_BYTES.labels("out").inc(len(data))
 
     def get(self, key: str) -> bytes:
         try:
@@ -61,7 +106,7 @@ class Store:
             if e.response.get("Error", {}).get("Code") in ("NoSuchKey", "404"):
                 raise KeyError(f"s3://{self.bucket}/{key} does not exist") from None
             raise
-        self.bytes_in += len(data)
+        S3_BYTES.labels("in").inc(len(data))
         return data
 
     def exists(self, key: str) -> bool:
@@ -85,10 +130,12 @@ class Store:
         return len(files)
 
     def download(self, keys_to_paths: dict[str, Path]) -> None:
-        def one(item):
+        def one(item):  # write then rename: a reader never sees half a file
             key, path = item
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(self.get(key))
+            part = path.with_name(f".{path.name}.part-{os.getpid()}-{threading.get_ident()}")
+            part.write_bytes(self.get(key))
+            os.replace(part, path)
 
         with ThreadPoolExecutor(self.s.transfer_threads) as pool:
             list(pool.map(one, keys_to_paths.items()))
@@ -117,3 +164,14 @@ class Store:
                                                      ExpiresIn=self.s.presign_seconds)
         expires = dt.datetime.now(dt.timezone.utc) + dt.timedelta(seconds=self.s.presign_seconds)
         return url, expires.isoformat(timespec="seconds")
+
+
+_shared: Store | None = None
+
+
+def shared_store() -> Store:
+    """The process's one Store (boto3 clients are thread-safe and pool their connections)."""
+    global _shared
+    if _shared is None:
+        _shared = Store()
+    return _shared

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
 import socket
 import tempfile
 import time
@@ -15,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from hoi.btf_warping import unpack_motions
 from hoi.contract import Sequence, open_described
 from hoi.pipeline import PipelineConfig, backends, versions
@@ -22,17 +26,14 @@ from hoi.pipeline import PipelineConfig, backends, versions
 from . import jobs, metrics
 from .queue import enqueue
 from .settings import settings
-from .storage import Store, job_prefix
+from .storage import Store, decode_npz, shared_store, encode_npz, job_prefix, pack_groups, pack_key, untar_files
 
 log = logging.getLogger("hoi.worker")
 
 
-def motion_key(job_id: str, k: int) -> str:
-    return f"{job_prefix(job_id)}work/motion/{k:05d}.npz"
-
-
-def rois_key(job_id: str, chunk: int) -> str:
-    return f"{job_prefix(job_id)}work/rois/{chunk:04d}.json"
+def handoff_key(job_id: str, kind: str, chunk: int) -> str:
+    """What stage chunk `chunk` hands on: kind 'motion' (flow), 'masks' (masking), 'completed' (inpainting)."""
+    return f"{job_prefix(job_id)}work/{kind}/{chunk:04d}.npz"
 
 
 def output_key(job_id: str, rel: str) -> str:
@@ -66,25 +67,43 @@ class Chunk:
         return range(max(0, self.core.start - n), min(T, self.core.stop + n))
 
     def sequence(self, frames: range) -> Sequence:
-        """The input, with only `frames` (and the job-wide files) fetched to local disk."""
+        """The input, with only the packs holding `frames` (and the job-wide files) on local disk. Packs this
+        worker fetched for an earlier chunk of the job are not fetched again."""
         d, prefix = self.desc, job_prefix(self.job_id) + "input/"
+        root = input_cache(self.job_id)
         names = ["meta.json"] + (["camera.json"] if d["camera"] else [])
-        for kind in ("frames", "target", "occluder", "points"):
-            if d[kind] is not None:
-                names += [d[kind][t] for t in frames]
-        root = self.workdir / "input"
-        self.store.download({prefix + n: root / n for n in names})
+        self.store.download({prefix + n: root / n for n in names if not (root / n).exists()})
+        missing = [g for g in pack_groups(frames) if not (root / f".pack-{g}").exists()]
+        for g, data in zip(missing, self.store.get_many([pack_key(self.job_id, g) for g in missing]).values()):
+            untar_files(data, root)
+            (root / f".pack-{g}").touch()  # after the files: a pack is there whole or not at all
         return open_described(root, d)
 
+    def chunks_of(self, frames: range) -> list[int]:
+        """Indices of the chunks whose core frames meet `frames`."""
+        return [i for i, r in enumerate(jobs.chunk_ranges(self.desc["n_frames"], self.job["chunk_size"]))
+                if r.start < frames.stop and frames.start < r.stop]
+
+    def handed(self, kind: str, frames: range) -> dict[str, np.ndarray]:
+        """What the previous stage's chunks meeting `frames` handed on, merged."""
+        keys = [handoff_key(self.job_id, kind, i) for i in self.chunks_of(frames)]
+        out = {}
+        for data in self.store.get_many(keys).values():
+            out.update(decode_npz(data))
+        return out
+
+    def hand_on(self, kind: str, arrays: dict[str, np.ndarray]) -> None:
+        self.store.put(handoff_key(self.job_id, kind, self.index), encode_npz(arrays))
+
     def motions(self, pairs: range) -> Callable:
-        """A MotionSource reading the flow stage's pair motions; fetched all at once on first use."""
-        cache: dict[int, bytes] = {}
+        """A MotionSource reading the flow stage's pair motions; fetched on first use (with points, the masking
+        stage never asks)."""
+        cache: dict[str, np.ndarray] = {}
 
         def source(k: int):
             if not cache:
-                keys = {motion_key(self.job_id, j): j for j in pairs}
-                cache.update({keys[key]: v for key, v in self.store.get_many(list(keys)).items()})
-            return unpack_motions(cache[k])
+                cache.update(self.handed("motion", pairs))
+            return unpack_motions(cache[f"{k:05d}"].tobytes())
 
         return source
 
@@ -95,6 +114,19 @@ class Chunk:
 
     def progress(self, frames_done: int) -> None:
         jobs.chunk_update(self.job_id, self.stage, self.index, frames_done=frames_done)
+
+
+def input_cache(job_id: str) -> Path:
+    """This worker's folder of a job's input files; the folders of all but the most recent jobs are removed."""
+    s = settings()
+    base = Path(s.cache_dir or Path(tempfile.gettempdir()) / f"hoi-cache-{os.getpid()}")
+    root = base / job_id / "input"
+    root.mkdir(parents=True, exist_ok=True)
+    os.utime(root.parent)
+    jobs_by_use = sorted(base.iterdir(), key=lambda p: p.stat().st_mtime, reverse=True)
+    for old in jobs_by_use[s.cache_jobs:]:
+        shutil.rmtree(old, ignore_errors=True)
+    return root
 
 
 class Uploader:
@@ -114,14 +146,7 @@ class Uploader:
             self.pool.shutdown()
 
 
-_store: Store | None = None
-
-
-def store() -> Store:
-    global _store
-    if _store is None:
-        _store = Store()
-    return _store
+store = shared_store
 
 
 def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk], tuple[int, dict]]) -> None:
@@ -136,7 +161,6 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
     jobs.chunk_update(job_id, stage, index, state="running", worker=task.request.hostname or socket.gethostname(),
                       attempt=attempt)
     st = store()
-    before = (st.bytes_in, st.bytes_out)
     started = time.perf_counter()
     try:
         with tempfile.TemporaryDirectory(prefix=f"hoi-{stage}-") as tmp:
@@ -157,9 +181,6 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
         jobs.chunk_update(job_id, stage, index, state="failed", error=message)
         fail_job(job_id, stage, index, message)
         return
-    finally:
-        metrics.S3_BYTES.labels("in").inc(st.bytes_in - before[0])
-        metrics.S3_BYTES.labels("out").inc(st.bytes_out - before[1])
     seconds = time.perf_counter() - started
     if chunk.stopped:  # cancelled (or failed elsewhere) mid-chunk: remove what it may have written after cleanup
         discard_partial(job_id)

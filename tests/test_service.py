@@ -117,7 +117,7 @@ def test_end_to_end_equals_hoi_run(stack, tiny_seq, local_run):
         {"flow": 4, "masking": 4, "inpainting": 4, "reconstruction": 1}
     # intermediates are gone once the job succeeded; the input stays
     keys = [o["Key"] for o in stack.store().list(f"jobs/{job['id']}/")]
-    assert not [k for k in keys if "/work/" in k] and any("/input/frames/" in k for k in keys)
+    assert not [k for k in keys if "/work/" in k] and any("/input/packs/" in k for k in keys)
 
 
 @pytest.mark.parametrize("chunk_size", [5, 32])

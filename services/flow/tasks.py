@@ -1,27 +1,30 @@
 """Flow worker (queue `flow`): pair motions k -> k+1 and back for the pairs that start in the chunk's core frames.
 
-Each pair is computed by exactly one chunk and stored as its packed motions (a parametric target-layer motion is
-two 3x3 matrices), which the masking and inpainting workers compose over their windows.
+Each pair is computed by exactly one chunk; the chunk hands on its pairs' packed motions (a parametric
+target-layer motion is two 3x3 matrices) in one object, which the masking and inpainting workers compose over their
+windows.
 """
+import numpy as np
+
 from hoi.btf_warping import pack_motions
 from hoi.pipeline import pair_motions
 
 from ..queue import app
-from ..worker import Chunk, Uploader, motion_key, run_chunk, task_options
+from ..worker import Chunk, run_chunk, task_options
 
 
 def work(chunk: Chunk) -> tuple[int, dict]:
     T = chunk.desc["n_frames"]
     pairs = range(chunk.core.start, min(chunk.core.stop, T - 1))
     seq = chunk.sequence(range(pairs.start, pairs.stop + 1) if len(pairs) else range(0))
-    up = Uploader(chunk.store)
+    packed = {}
 
     def on_pair(k, forward, backward):
-        up.put(motion_key(chunk.job_id, k), pack_motions(forward, backward), "application/x-npz")
-        chunk.progress(k - pairs.start + 1)
+        packed[f"{k:05d}"] = np.frombuffer(pack_motions(forward, backward), np.uint8)
+        chunk.progress(len(packed))
 
     steps = pair_motions(seq, chunk.config, pairs, on_pair, should_stop=chunk.should_stop)
-    up.wait()
+    chunk.hand_on("motion", packed)
     return len(pairs), steps
 
 

@@ -21,21 +21,14 @@ from hoi.contract import InputError
 
 from .. import jobs, metrics
 from ..settings import settings
-from ..storage import Store, job_prefix
+from ..storage import job_prefix, shared_store
 from . import ingest
 
 app = FastAPI(title="hoi job service", version=__version__,
               description="Temporally consistent amodal completion of human-object interaction video, as jobs. "
                           "Upload a data-contract sequence, poll its state, fetch its artifacts.")
 metrics.register_job_collector()
-_store: Store | None = None
-
-
-def store() -> Store:
-    global _store
-    if _store is None:
-        _store = Store()
-    return _store
+store = shared_store
 
 
 # -- models (they are the OpenAPI schema) ---------------------------------------------------------------

@@ -19,7 +19,7 @@ from hoi.pipeline import PipelineConfig
 
 from .. import jobs
 from ..queue import enqueue
-from ..storage import Store, job_prefix
+from ..storage import PACK_FRAMES, Store, job_prefix, pack_groups, pack_key, tar_files
 
 
 def unpack(archive: Path, dest: Path, label: str) -> None:
@@ -66,6 +66,8 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
         cfg = PipelineConfig.from_dict(config or {})
     except (TypeError, ValueError) as e:
         raise InputError(f"field 'config': {e}") from None
+    if cfg.masks == "gt":
+        raise InputError("field 'config': masks='gt' is the benchmark's upper bound; the service takes no gt/")
     if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
         raise InputError(f"field 'chunk_size' = {chunk_size!r}; expected an integer >= 1")
     try:
@@ -81,14 +83,16 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
 
     job_id = uuid.uuid4().hex
     prefix = job_prefix(job_id) + "input/"
-    names = ["meta.json"] + (["camera.json"] if desc["camera"] else [])
-    for kind in ("frames", "target", "occluder", "points"):
-        names += desc[kind] or []
+    objects = {prefix + n: (root / n).read_bytes() for n in ["meta.json"] + (["camera.json"] if desc["camera"] else [])}
+    for g in pack_groups(range(desc["n_frames"])):
+        frames = range(g * PACK_FRAMES, min((g + 1) * PACK_FRAMES, desc["n_frames"]))
+        objects[pack_key(job_id, g)] = tar_files(root, [desc[kind][t] for kind in ("frames", "target", "occluder",
+                                                                                 "points") if desc[kind] for t in frames])
     n_chunks = len(jobs.chunk_ranges(desc["n_frames"], chunk_size))
     record = {"name": desc["name"], "frames": desc["n_frames"], "height": desc["height"], "width": desc["width"],
               "prompt": desc["prompt"], "chunk_size": chunk_size, "n_chunks": n_chunks, "config": asdict(cfg)}
     try:
-        store.put_many({prefix + n: (root / n).read_bytes() for n in names})
+        store.put_many(objects)
         store.put(prefix + "sequence.json", json.dumps(desc).encode(), "application/json")
         jobs.create(job_id, record)
         from ..worker import write_manifest

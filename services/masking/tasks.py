@@ -1,33 +1,35 @@
 """Masking worker (queue `masking`): occlusion identification of the chunk's core frames.
 
-Writes M_union and M_occlusion of each core frame as the job's output masks, and each frame's region of interest,
-which the inpainting worker of the same chunk needs to crop exactly as an in-process run does.
+Writes M_union and M_occlusion of each core frame as the job's output masks (PNG), and hands the same masks with each
+frame's region of interest to the inpainting worker of the same chunk, which must crop exactly as an in-process run.
 """
-import json
+import numpy as np
 
 from hoi.contract import encode_png, frame_name
 from hoi.pipeline import identify_frames
 
 from ..queue import app
-from ..worker import Chunk, Uploader, output_key, rois_key, run_chunk, task_options
+from ..worker import Chunk, Uploader, output_key, run_chunk, task_options
 
 
 def work(chunk: Chunk) -> tuple[int, dict]:
     halo = chunk.halo()
     seq = chunk.sequence(halo)
-    up, rois = Uploader(chunk.store), {}
+    up, handed = Uploader(chunk.store), {}
 
     def on_frame(m):
         up.put(output_key(chunk.job_id, f"masks/amodal/{frame_name(m.t)}"), encode_png(m.amodal))
         up.put(output_key(chunk.job_id, f"masks/occlusion/{frame_name(m.t)}"), encode_png(m.occlusion))
-        rois[m.t] = m.roi
-        chunk.progress(len(rois))
+        key = f"{m.t:05d}"
+        handed.update({f"{key}_amodal": m.amodal, f"{key}_occlusion": m.occlusion,
+                       f"{key}_roi": np.array(m.roi if m.roi is not None else [], np.int64)})
+        chunk.progress(len(handed) // 3)
 
     steps = identify_frames(seq, chunk.config, chunk.core, on_frame,
                             motions=chunk.motions(range(halo.start, halo.stop - 1)), should_stop=chunk.should_stop)
-    up.put(rois_key(chunk.job_id, chunk.index), json.dumps(rois).encode(), "application/json")
+    chunk.hand_on("masks", handed)
     up.wait()
-    return len(rois), steps
+    return len(handed) // 3, steps
 
 
 @app.task(name="hoi.masking", **task_options())

@@ -15,8 +15,9 @@ def work(chunk: Chunk) -> tuple[int, dict]:
     t0 = time.perf_counter()
     T = chunk.desc["n_frames"]
     local = chunk.workdir / "completed"
-    chunk.store.download({output_key(chunk.job_id, f"completed/{frame_name(t)}"): local / frame_name(t)
-                          for t in range(T)})
+    local.mkdir()
+    for key, png in chunk.handed("completed", range(T)).items():
+        (local / frame_name(int(key))).write_bytes(png.tobytes())
     t1 = time.perf_counter()
     write_preview([local / frame_name(t) for t in range(T)], chunk.workdir / "completed.mp4", chunk.desc["fps"])
     chunk.store.put(output_key(chunk.job_id, "completed.mp4"), (chunk.workdir / "completed.mp4").read_bytes(),

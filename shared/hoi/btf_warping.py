@@ -24,21 +24,29 @@ def support_set(t: int, n: int, n_frames: int) -> list[int]:
     return before + after
 
 
-@dataclass
 class PairMotion:
-    """Motion from one frame to an adjacent one as followed by a layer: a dense flow [H, W, 2]. When the motion
-    is parametric, H (3x3) is kept too: it is all a worker downstream needs to rebuild the same field."""
+    """Motion from one frame to an adjacent one as followed by a layer: a dense flow [H, W, 2]. A parametric motion
+    keeps its 3x3 matrix H and makes the dense field only when it is first sampled: the flow stage of a chunked job
+    stores H alone, and the field a worker downstream rebuilds from it is the same bytes."""
 
-    flow: np.ndarray
-    H: np.ndarray | None = None
+    def __init__(self, flow: np.ndarray | None = None, H: np.ndarray | None = None,
+                 size: tuple[int, int] | None = None):
+        self._flow, self.H = flow, H
+        self.size = tuple(size) if size is not None else flow.shape[:2]
 
     @classmethod
     def parametric(cls, H: np.ndarray, size: tuple[int, int]) -> "PairMotion":
-        h, w = size
-        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-        grid = np.stack([gx, gy], -1)
-        moved = cv2.perspectiveTransform(grid.reshape(-1, 1, 2), H).reshape(h, w, 2)
-        return cls((moved - grid).astype(np.float32), H)
+        return cls(None, H, size)
+
+    @property
+    def flow(self) -> np.ndarray:
+        if self._flow is None:
+            h, w = self.size
+            gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+            grid = np.stack([gx, gy], -1)
+            moved = cv2.perspectiveTransform(grid.reshape(-1, 1, 2), self.H).reshape(h, w, 2)
+            self._flow = (moved - grid).astype(np.float32)
+        return self._flow
 
     def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Displacement at positions (x, y) [h, w] float32 (pixel coordinates of the source frame)."""
@@ -113,7 +121,7 @@ def pack_motions(forward: PairMotion, backward: PairMotion) -> bytes:
     for key, m in (("forward", forward), ("backward", backward)):
         if m.H is not None:
             arrays[f"{key}_H"] = m.H
-            arrays[f"{key}_size"] = np.array(m.flow.shape[:2])
+            arrays[f"{key}_size"] = np.array(m.size)
         else:
             arrays[f"{key}_flow"] = m.flow
     buf = io.BytesIO()
@@ -137,7 +145,7 @@ class WarpedSupport:
     """The support set of frame t warped into t over a region of interest (all arrays [K, h, w] or [K, h, w, C])."""
 
     taus: list[int]
-    features: np.ndarray  # warped z^tau
+    features: np.ndarray | None  # warped z^tau (None when only the masks were warped)
     visible: np.ndarray  # float32 0/1: the point lands on the target's visible mask in tau, flow consistent
     observed: np.ndarray  # float32 0/1: the point lands where tau saw target or background (not the occluder)
 
@@ -176,9 +184,10 @@ def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray, scale: float = 1.0,
 
 def warp_support(t: int, taus: list[int], roi: tuple[int, int, int, int], size: tuple[int, int],
                  forward: dict[int, PairMotion], backward: dict[int, PairMotion],
-                 features: dict[int, np.ndarray], visible: dict[int, np.ndarray], occluder: dict[int, np.ndarray],
-                 feature_scale: float = 1.0, use_flow: bool = True, fb_check: bool = True) -> WarpedSupport:
-    """Warp every neighbour in S(t) into frame t over roi = (y0, y1, x0, x1).
+                 features: dict[int, np.ndarray] | None, visible: dict[int, np.ndarray],
+                 occluder: dict[int, np.ndarray], feature_scale: float = 1.0, use_flow: bool = True,
+                 fb_check: bool = True) -> WarpedSupport:
+    """Warp every neighbour in S(t) into frame t over roi = (y0, y1, x0, x1); features=None warps the masks only.
 
     forward[k] is the motion k -> k+1, backward[k] the motion k+1 -> k. With use_flow=False the neighbours are
     not warped at all (the "no warping" ablation): each is read at the same pixel.
@@ -206,14 +215,15 @@ def warp_support(t: int, taus: list[int], roi: tuple[int, int, int, int], size: 
     feats, vis, obs = [], [], []
     for tau in taus:
         x, y, ok = positions[tau]
-        feats.append(sample_at(features[tau], x, y, feature_scale))
+        if features is not None:
+            feats.append(sample_at(features[tau], x, y, feature_scale))
         v = sample_at(visible[tau].astype(np.float32), x, y) > 0.5
         o = sample_at(occluder[tau].astype(np.float32), x, y, interpolation=cv2.INTER_LINEAR) < 0.5
         vis.append((v & ok).astype(np.float32))
         obs.append((o & ok).astype(np.float32))
     if not taus:
         h, w = y1 - y0, x1 - x0
-        c = features[t].shape[2] if features[t].ndim == 3 else 1
-        return WarpedSupport([], np.zeros((0, h, w, c), np.float32), np.zeros((0, h, w), np.float32),
-                             np.zeros((0, h, w), np.float32))
-    return WarpedSupport(list(taus), np.stack(feats), np.stack(vis), np.stack(obs))
+        c = features[t].shape[2] if features is not None and features[t].ndim == 3 else 1
+        return WarpedSupport([], None if features is None else np.zeros((0, h, w, c), np.float32),
+                             np.zeros((0, h, w), np.float32), np.zeros((0, h, w), np.float32))
+    return WarpedSupport(list(taus), np.stack(feats) if features is not None else None, np.stack(vis), np.stack(obs))

@@ -134,28 +134,32 @@ class _Window:
         self.forward: dict[int, PairMotion] = {}
         self.backward: dict[int, PairMotion] = {}
 
-    def load(self, k: int) -> None:
-        if k in self.frames:
-            return
+    def load(self, k: int, image: bool = True) -> None:
+        """Masks of frame k, and with image=True its frame and features (occlusion identification from points
+        or from warped masks needs no pixels, so the masking stage never reads them)."""
         t0 = time.perf_counter()
         seq = self.seq
-        self.frames[k] = seq.frame(k)
-        self.visible[k] = seq.target_mask(k)
-        self.occluder[k] = seq.occluder_mask(k)
-        self.boxes[k] = _bbox(self.visible[k])
-        self.visible_core[k] = erode(self.visible[k], 1)
-        self.occluder_wide[k] = dilate(self.occluder[k], 1)
-        t0 = self.timer.add("read", t0)
-        self.features[k] = self.encoder.encode(self.frames[k])
-        self.timer.add("encode", t0)
+        if k not in self.visible:
+            self.visible[k] = seq.target_mask(k)
+            self.occluder[k] = seq.occluder_mask(k)
+            self.boxes[k] = _bbox(self.visible[k])
+            self.visible_core[k] = erode(self.visible[k], 1)
+            self.occluder_wide[k] = dilate(self.occluder[k], 1)
+        if image and k not in self.frames:
+            self.frames[k] = seq.frame(k)
+            t0 = self.timer.add("read", t0)
+            self.features[k] = self.encoder.encode(self.frames[k])
+            self.timer.add("encode", t0)
+        else:
+            self.timer.add("read", t0)
 
-    def around(self, t: int) -> tuple[int, int]:
+    def around(self, t: int, images: bool = True) -> tuple[int, int]:
         """Load frames t - n .. t + n (clamped), forget older ones; returns (lo, hi) inclusive."""
         n, T = self.cfg.window, self.seq.n_frames
         lo, hi = max(0, t - n), min(T - 1, t + n)
         self.evict_before(lo)
         for k in range(lo, hi + 1):
-            self.load(k)
+            self.load(k, images)
         return lo, hi
 
     def pair(self, k: int) -> None:
@@ -173,8 +177,8 @@ class _Window:
             (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]))
         self.timer.add("flow", t0)
 
-    def support(self, t: int, roi: tuple[int, int, int, int]) -> WarpedSupport:
-        """BTF warping of S(t) into t over roi."""
+    def support(self, t: int, roi: tuple[int, int, int, int], features: bool = True) -> WarpedSupport:
+        """BTF warping of S(t) into t over roi (of the masks only, with features=False)."""
         lo, hi = max(0, t - self.cfg.window), min(self.seq.n_frames - 1, t + self.cfg.window)
         for k in range(lo, hi):
             self.pair(k)
@@ -182,7 +186,7 @@ class _Window:
         seq, cfg = self.seq, self.cfg
         support = warp_support(
             t, support_set(t, cfg.window, seq.n_frames), roi, (seq.height, seq.width), self.forward, self.backward,
-            self.features, self.visible_core, self.occluder_wide,
+            self.features if features else None, self.visible_core, self.occluder_wide,
             feature_scale=self.encoder.scale, use_flow=cfg.warping, fb_check=cfg.fb_check,
         )
         self.timer.add("btf_warping", t0)
@@ -210,11 +214,12 @@ def _check(seq: Sequence, config: PipelineConfig) -> None:
         raise InputError(f"{seq.root}: masks='gt' needs gt/amodal and gt/target_rgb")
 
 
-def _frame_masks(win: _Window, t: int) -> tuple[FrameMasks, WarpedSupport | None]:
-    """Occlusion identification of frame t; also returns the warped support when it had to warp for it."""
+def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, WarpedSupport | None]:
+    """Occlusion identification of frame t; also returns the warped support when it had to warp for it (with the
+    features too when `features`, so that completion in the same process does not warp again)."""
     seq, config, timer = win.seq, win.cfg, win.timer
     H, W = seq.height, seq.width
-    lo, hi = win.around(t)
+    lo, hi = win.around(t, images=features)
     t0 = time.perf_counter()
     projected_full = gt_amodal = None
     if config.projection == "auto" and seq.points_files is not None:
@@ -229,7 +234,7 @@ def _frame_masks(win: _Window, t: int) -> tuple[FrameMasks, WarpedSupport | None
         return FrameMasks(t, None, amodal, occlusion), None
     support = None
     if gt_amodal is None and projected_full is None and config.completion_region == "occlusion":
-        support = win.support(t, roi)
+        support = win.support(t, roi, features)
     t0 = time.perf_counter()
     sl = np.s_[roi[0]:roi[1], roi[2]:roi[3]]
     vis_r, occ_r = win.visible[t][sl], win.occluder[t][sl]
@@ -305,7 +310,7 @@ def identify_frames(seq: Sequence, config: PipelineConfig, core: range, on_frame
     timer = StageTimer()
     win = _Window(seq, config, timer, motions)
     for t in _each(core, should_stop):
-        masks, _ = _frame_masks(win, t)
+        masks, _ = _frame_masks(win, t, features=False)
         t0 = time.perf_counter()
         on_frame(masks)
         timer.add("write", t0)
@@ -332,7 +337,7 @@ def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = 
             fm, support = masks(t), None
             timer.add("mask_read", t0)
         else:
-            fm, support = _frame_masks(win, t)
+            fm, support = _frame_masks(win, t, features=True)
         result = _complete_frame(win, completer, fm, support)
         if on_frame is not None:
             t0 = time.perf_counter()

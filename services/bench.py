@@ -1,0 +1,107 @@
+"""`hoi bench service`: throughput, latency and S3 traffic through a local stack, against `hoi run`.
+
+For each worker count W a fresh stack starts with W workers that each consume every stage queue (one pool process,
+one compute thread each), so the figure measures horizontal scaling, not stage pipelining. J synthetic jobs are
+submitted at once over HTTP; throughput is all their frames over the time from the first submission to the last
+job's success. The overhead row is one job alone on W = 1 against `hoi run` (one thread) on the same input.
+"""
+from __future__ import annotations
+
+import io
+import re
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+from . import stack as stack_mod
+
+BENCH_REDIS_DB = 14
+
+
+def _archive(seq: Path) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as t:
+        t.add(seq, arcname=seq.name, filter=lambda m: None if "/gt" in m.name else m)  # gt is the benchmark's
+    return buf.getvalue()
+
+
+def _s3_bytes(urls: list[str]) -> float:
+    total = 0.0
+    for url in urls:
+        text = httpx.get(url, timeout=10).text
+        total += sum(float(v) for v in re.findall(r'^hoi_s3_bytes_total\{direction="\w+"\} (\S+)$', text, re.M))
+    return total
+
+
+def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.2) -> dict:
+    gw = st.gateway_url
+    started = time.perf_counter()
+    submitted, ids = {}, []
+    for a in archives:
+        t0 = time.perf_counter()
+        r = httpx.post(gw + "/v1/jobs", files={"archive": ("seq.tar", a)}, data={"chunk_size": str(chunk_size)},
+                       timeout=300)
+        r.raise_for_status()
+        ids.append(r.json()["id"])
+        submitted[ids[-1]] = t0
+    done = {}
+    while len(done) < len(ids):
+        for i in ids:
+            if i not in done:
+                job = httpx.get(f"{gw}/v1/jobs/{i}", timeout=30).json()
+                if job["state"] in ("failed", "cancelled"):
+                    raise RuntimeError(f"benchmark job {i} {job['state']}: {job.get('error')}")
+                if job["state"] == "succeeded":
+                    done[i] = time.perf_counter()
+        time.sleep(poll)
+    lat = [done[i] - submitted[i] for i in ids]
+    return {"wall_s": max(done.values()) - started, "latency_s": lat}
+
+
+def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300, size=(240, 320),
+                  chunk_size: int = 32) -> dict:
+    import redis
+
+    from hoi.synth import synth_sequence
+
+    tmp = Path(tempfile.mkdtemp(prefix="hoi-bench-service-"))
+    seqs = [synth_sequence(tmp / f"seq{j}", frames=frames, seed=j, size=size) for j in range(jobs)]
+    archives = [_archive(s) for s in seqs]
+
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "hoi.cli", "run", str(seqs[0]), "--out", str(tmp / "local"), "--threads",
+                    "--quiet"], check=True, capture_output=True)
+    local_s = time.perf_counter() - t0
+
+    rows, overhead = [], None
+    for w in workers:
+        try:
+            redis.Redis(db=BENCH_REDIS_DB).flushdb()
+        except redis.ConnectionError:
+            pass
+        st = stack_mod.up(tmp / f"stack-w{w}", workers={}, generalists=w, redis_db=BENCH_REDIS_DB)
+        try:
+            if w == 1:
+                one = _run_jobs(st, archives[:1], chunk_size)
+                overhead = one["wall_s"] / local_s - 1
+            r = _run_jobs(st, archives, chunk_size)
+            urls = [f"{st.gateway_url}/metrics"] + [f"http://127.0.0.1:{p}/metrics"
+                                                    for p in st.worker_metrics_ports().values()]
+            moved = _s3_bytes(urls)
+        finally:
+            stack_mod.down(st.state_dir)
+        n_frames = frames * len(archives) * (2 if w == 1 else 1)  # W=1 also ran the overhead job
+        rows.append({"workers": w, "jobs": jobs, "frames_per_job": frames, "fps": frames * jobs / r["wall_s"],
+                     "wall_s": r["wall_s"], "latency_mean_s": sum(r["latency_s"]) / jobs,
+                     "latency_max_s": max(r["latency_s"]), "s3_bytes_per_frame": moved / n_frames})
+    result = {"size": list(size), "chunk_size": chunk_size, "hoi_run_s": local_s, "overhead": overhead,
+              "rows": rows}
+    base = next((r for r in rows if r["workers"] == 1), None)
+    if base is not None and len(rows) > 1:
+        result["speedup"] = rows[-1]["fps"] / base["fps"]
+    return result
