@@ -6,12 +6,14 @@ jobs/{id}/input/packs/G.tar              its per-frame files (frame, masks, poin
                                          because per-request cost, not bytes, dominates a local S3 endpoint
 jobs/{id}/input/sequence.json            what the gateway learned validating it: size, frame count, file names
 jobs/{id}/work/{motion,masks,completed}/C.npz   what stage chunk C hands to the next stage (removed at the end)
-jobs/{id}/output/...                     completed/, masks/amodal/, masks/occlusion/ (one PNG per frame), completed.mp4
+jobs/{id}/output/                        completed.tar (completed/*.png), masks.tar (masks/amodal/*.png,
+                                         masks/occlusion/*.png), completed.mp4
 jobs/{id}/manifest.json                  the durable record of the job
 """
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import io
 import os
 import tarfile
@@ -96,8 +98,20 @@ class Store:
         self.client.head_bucket(Bucket=self.bucket)
 
     def put(self, key: str, data: bytes, content_type: str = "application/octet-stream") -> None:
-        self.client.put_object(Bucket=self.bucket, Key=key, Body=data, ContentType=content_type)
+        self.client.put_object(Bucket=self.bucket, Key=key, Body=data, ContentType=content_type,
+                               Metadata={"sha256": hashlib.sha256(data).hexdigest()})
         S3_BYTES.labels("out").inc(len(data))
+
+    def upload_file(self, path: Path, key: str, content_type: str) -> None:
+        """A large file, in parts where it needs them (boto3's managed transfer). A multipart ETag is no checksum
+        of the content, so the object carries its SHA-256 as metadata."""
+        h = hashlib.sha256()
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        self.client.upload_file(str(path), self.bucket, key,
+                                ExtraArgs={"ContentType": content_type, "Metadata": {"sha256": h.hexdigest()}})
+        S3_BYTES.labels("out").inc(path.stat().st_size)
 
     def get(self, key: str) -> bytes:
         try:
@@ -108,6 +122,9 @@ class Store:
             raise
         S3_BYTES.labels("in").inc(len(data))
         return data
+
+    def sha256(self, key: str) -> str | None:
+        return self.client.head_object(Bucket=self.bucket, Key=key).get("Metadata", {}).get("sha256")
 
     def exists(self, key: str) -> bool:
         try:

@@ -12,7 +12,6 @@ import shutil
 import socket
 import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -20,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from hoi.btf_warping import unpack_motions
-from hoi.contract import Sequence, open_described
+from hoi.contract import Sequence, encode_png, open_described
 from hoi.pipeline import PipelineConfig, backends, versions
 
 from . import jobs, metrics
@@ -59,7 +58,7 @@ class Chunk:
 
     @property
     def core(self) -> range:
-        return jobs.chunk_ranges(self.desc["n_frames"], self.job["chunk_size"])[self.index]
+        return self.job_chunk(self.index)
 
     def halo(self) -> range:
         """Core frames plus the window on each side, clamped: every core frame sees its full window."""
@@ -78,6 +77,10 @@ class Chunk:
             untar_files(data, root)
             (root / f".pack-{g}").touch()  # after the files: a pack is there whole or not at all
         return open_described(root, d)
+
+    def job_chunk(self, i: int) -> range:
+        """Core frames of chunk i of this job."""
+        return jobs.chunk_ranges(self.desc["n_frames"], self.job["chunk_size"])[i]
 
     def chunks_of(self, frames: range) -> list[int]:
         """Indices of the chunks whose core frames meet `frames`."""
@@ -116,6 +119,11 @@ class Chunk:
         jobs.chunk_update(self.job_id, self.stage, self.index, frames_done=frames_done)
 
 
+def png_array(img: np.ndarray) -> np.ndarray:
+    """An image as its PNG bytes, in an array (hand-off objects are npz)."""
+    return np.frombuffer(encode_png(img), np.uint8)
+
+
 def input_cache(job_id: str) -> Path:
     """This worker's folder of a job's input files; the folders of all but the most recent jobs are removed."""
     s = settings()
@@ -127,23 +135,6 @@ def input_cache(job_id: str) -> Path:
     for old in jobs_by_use[s.cache_jobs:]:
         shutil.rmtree(old, ignore_errors=True)
     return root
-
-
-class Uploader:
-    """Puts objects in the background while the chunk computes the next frame."""
-
-    def __init__(self, store: Store):
-        self.store, self.pool, self.pending = store, ThreadPoolExecutor(settings().transfer_threads), []
-
-    def put(self, key: str, data: bytes, content_type: str = "image/png") -> None:
-        self.pending.append(self.pool.submit(self.store.put, key, data, content_type))
-
-    def wait(self) -> None:
-        try:
-            for f in self.pending:
-                f.result()
-        finally:
-            self.pool.shutdown()
 
 
 store = shared_store

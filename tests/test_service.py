@@ -75,13 +75,17 @@ def _wait(stack, job_id, timeout=180):
 
 
 def _artifacts(stack, job_id) -> dict[str, bytes]:
-    """Every artifact, fetched through its presigned URL and checked against its listed size and MD5."""
+    """Every artifact, fetched through its presigned URL and checked against its listed size and SHA-256; the
+    members of the tar artifacts are added under their own names (completed/00000.png ...)."""
     listing = httpx.get(f"{stack.gateway_url}/v1/jobs/{job_id}/artifacts").json()
     out = {}
     for a in listing["artifacts"]:
         data = httpx.get(a["url"], timeout=30).raise_for_status().content
-        assert len(data) == a["size"] and hashlib.md5(data).hexdigest() == a["md5"], a["name"]
+        assert len(data) == a["size"] and hashlib.sha256(data).hexdigest() == a["sha256"], a["name"]
         out[a["name"]] = data
+        if a["name"].endswith(".tar"):
+            with tarfile.open(fileobj=io.BytesIO(data)) as t:
+                out.update({m.name: t.extractfile(m).read() for m in t.getmembers() if m.isfile()})
     return out
 
 
@@ -109,6 +113,7 @@ def _same_as_local(arts, local_out, n=16):
 def test_end_to_end_equals_hoi_run(stack, tiny_seq, local_run):
     job, arts = _run_and_fetch(stack, _tar(tiny_seq, tiny_seq.name), chunk_size=4)
     _same_as_local(arts, local_run)
+    assert {n for n in arts if "/" not in n} == {"completed.tar", "masks.tar", "completed.mp4", "manifest.json"}
     assert arts["completed.mp4"][4:8] == b"ftyp"
     manifest = json.loads(arts["manifest.json"])
     assert manifest["status"] == "succeeded" and manifest["n_chunks"] == 4 and manifest["frames"] == 16

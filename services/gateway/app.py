@@ -86,7 +86,7 @@ class Artifact(BaseModel):
     name: str = Field(description="path under the job's output, e.g. completed/00000.png")
     key: str
     size: int
-    md5: str = Field(description="MD5 of the content (the object's ETag)")
+    sha256: str = Field(description="SHA-256 of the content")
     url: str = Field(description="presigned GET URL")
     expires_at: str
 
@@ -258,7 +258,7 @@ def cancel_job(job_id: str) -> JobStatus:
 
 @app.get("/v1/jobs/{job_id}/artifacts", response_model=Artifacts, responses={404: {"description": "unknown job"}})
 def artifacts(job_id: str) -> Artifacts:
-    """Every output object of the job (and its manifest), each with size, MD5 and a presigned URL."""
+    """Every output object of the job (and its manifest), each with size, SHA-256 and a presigned URL."""
     job = _job_or_404(job_id)
     prefix = job_prefix(job_id)
     objects = store().list(prefix + "output/") + [o for o in store().list(prefix + "manifest.json")]
@@ -267,7 +267,7 @@ def artifacts(job_id: str) -> Artifacts:
         url, expires = store().presign(o["Key"])
         name = o["Key"][len(prefix):]
         out.append(Artifact(name=name[len("output/"):] if name.startswith("output/") else name, key=o["Key"],
-                            size=o["Size"], md5=o["ETag"].strip('"'), url=url, expires_at=expires))
+                            size=o["Size"], sha256=store().sha256(o["Key"]) or "", url=url, expires_at=expires))
     return Artifacts(id=job_id, state=job["state"], artifacts=out)
 
 
