@@ -130,11 +130,12 @@ def read_mask(path: Path, height: int | None = None, width: int | None = None) -
         m = m[..., 0]
     if height is not None and m.shape != (height, width):
         raise InputError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, expected {width}x{height} like the frames")
-    values = np.unique(m)
-    if not np.isin(values, (0, 255)).all():
+    on = m == 255
+    if not (on | (m == 0)).all():  # two comparisons, not a sort: masks are read for every window they are in
+        values = np.unique(m)
         bad = values[~np.isin(values, (0, 255))]
         raise InputError(f"{path}: mask is not binary (values {bad[:5].tolist()}... besides 0/255); expected 0/255")
-    return m > 0
+    return on
 
 
 class _VideoReader:
