@@ -95,7 +95,7 @@ def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300,
             moved = _s3_bytes(urls)
         finally:
             stack_mod.down(st.state_dir)
-        n_frames = frames * len(archives) * (2 if w == 1 else 1)  # W=1 also ran the overhead job
+        n_frames = frames * (len(archives) + (1 if w == 1 else 0))  # W=1 also ran the overhead job
         rows.append({"workers": w, "jobs": jobs, "frames_per_job": frames, "fps": frames * jobs / r["wall_s"],
                      "wall_s": r["wall_s"], "latency_mean_s": sum(r["latency_s"]) / jobs,
                      "latency_max_s": max(r["latency_s"]), "s3_bytes_per_frame": moved / n_frames})
