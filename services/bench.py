@@ -3,7 +3,8 @@
 For each worker count W a fresh stack starts with W workers that each consume every stage queue (one pool process,
 one compute thread each), so the figure measures horizontal scaling, not stage pipelining. J synthetic jobs are
 submitted at once over HTTP; throughput is all their frames over the time from the first submission to the last
-job's success. The overhead row is one job alone on W = 1 against `hoi run` (one thread) on the same input.
+job's success. The overhead row is one job alone on W = 1 against `hoi run` (one thread) on the same input. Jobs
+run without 3D reconstruction (`hoi bench recon` measures that), so both sides do the same work.
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.2) -> 
     submitted, ids = {}, []
     for a in archives:
         t0 = time.perf_counter()
-        r = httpx.post(gw + "/v1/jobs", files={"archive": ("seq.tar", a)}, data={"chunk_size": str(chunk_size)},
+        r = httpx.post(gw + "/v1/jobs", files={"archive": ("seq.tar", a)}, data={"chunk_size": str(chunk_size), "reconstruction": "false"},
                        timeout=300)
         r.raise_for_status()
         ids.append(r.json()["id"])

@@ -138,7 +138,7 @@ def queue_depths() -> dict[str, int]:
 
 def restore(job_id: str, manifest: dict) -> None:
     """Rebuild the Redis entry of a job from its S3 manifest (Redis keeps nothing on disk)."""
-    record = {k: manifest[k] for k in ("name", "frames", "height", "width", "chunk_size", "n_chunks", "config",
+    record = {k: manifest[k] for k in ("name", "frames", "height", "width", "chunk_size", "n_chunks", "config", "recon",
                                        "prompt") if k in manifest}
     now = manifest.get("created", time.time())
     fields = {**record, "id": job_id, "state": manifest["status"], "stage": manifest.get("stage", STAGES[-1]),

@@ -201,7 +201,7 @@ def discard_partial(job_id: str) -> None:
 def write_manifest(job_id: str, **extra) -> dict:
     job = jobs.get(job_id) or {}
     manifest = {k: job[k] for k in ("id", "name", "state", "stage", "frames", "height", "width", "prompt",
-                                    "chunk_size", "n_chunks", "config", "backends", "versions", "created",
+                                    "chunk_size", "n_chunks", "config", "recon", "backends", "versions", "created",
                                     "updated", "error") if k in job}
     manifest["status"] = manifest.pop("state", None)
     manifest.update(extra)

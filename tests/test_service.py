@@ -60,6 +60,8 @@ def _tar(d, arcname) -> bytes:
 
 
 def _submit(stack, archive: bytes, name="seq.tar.gz", **fields):
+    """Without 3D reconstruction unless asked (its own test below): the default trains for minutes."""
+    fields.setdefault("reconstruction", "false")
     return httpx.post(stack.gateway_url + "/v1/jobs", files={"archive": (name, archive)},
                       data={k: str(v) for k, v in fields.items()}, timeout=60)
 
@@ -138,13 +140,28 @@ def test_two_inpainting_workers_share_a_job(stack, tiny_seq, local_run):
     _same_as_local(arts, local_run)
 
 
+def test_splat_files_come_through_their_urls(stack, tiny_seq, tmp_path):
+    from hoi.splat_io import read_ply, read_splat
+
+    recon = {"iterations": 15, "crop": 32, "sample_fps": 7.5, "hull_points": 300}
+    job, arts = _run_and_fetch(stack, _tar(tiny_seq, tiny_seq.name), chunk_size=8, reconstruction=json.dumps(recon))
+    for name in ("object.ply", "object.splat"):
+        (tmp_path / name).write_bytes(arts[name])
+    assert len(read_splat(tmp_path / "object.splat")) == len(read_ply(tmp_path / "object.ply")) > 0
+    assert arts["turntable.mp4"][4:8] == b"ftyp"
+    stats = json.loads(arts["reconstruction.json"])
+    assert stats["iterations"] == 15 and stats["reference"] == "completed frames" and stats["held_out"]["frames"] > 0
+    r = _submit(stack, _tar(tiny_seq, "s"), reconstruction=json.dumps({"iterations": 0}))
+    assert r.status_code == 422 and "field 'reconstruction'" in r.json()["detail"]
+
+
 def test_json_body_with_s3_input(stack, tiny_seq, local_run):
     store = stack.store()
     for p in tiny_seq.rglob("*"):
         if p.is_file():
             store.put(f"uploads/{tiny_seq.name}/{p.relative_to(tiny_seq).as_posix()}", p.read_bytes())
     r = httpx.post(stack.gateway_url + "/v1/jobs", json={"input": f"s3://hoi/uploads/{tiny_seq.name}/",
-                                                         "chunk_size": 8})
+                                                         "chunk_size": 8, "reconstruction": False})
     assert r.status_code == 202, r.text
     job = _wait(stack, r.json()["id"])
     assert job["state"] == "succeeded"

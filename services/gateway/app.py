@@ -36,6 +36,9 @@ class JsonJob(BaseModel):
     input: str = Field(description="s3://bucket/prefix/ of a data-contract directory already uploaded")
     config: dict[str, Any] = Field(default_factory=dict, description="pipeline config fields (see `hoi run --help`)")
     chunk_size: int | None = Field(None, description="core frames per chunk (default from HOI_CHUNK_SIZE)")
+    reconstruction: dict[str, Any] | bool | None = Field(
+        None, description="3D reconstruction fields (iterations, sample_fps, ...), or false for none; "
+                          "default: on when the input has camera.json")
 
 
 class JobAccepted(BaseModel):
@@ -117,7 +120,8 @@ _UPLOAD_DOC = {
                       "description": "with video: zip or tar holding target/ and occluder/ mask folders"},
             "prompt": {"type": "string", "description": "with video: what the target is, e.g. 'a chair'"},
             "config": {"type": "string", "description": "JSON object of pipeline config fields"},
-            "chunk_size": {"type": "integer"}}}},
+            "chunk_size": {"type": "integer"},
+            "reconstruction": {"type": "string", "description": "JSON object of 3D reconstruction fields, or false"}}}},
         "application/json": {"schema": JsonJob.model_json_schema()},
     }},
 }
@@ -135,7 +139,7 @@ def _job_or_404(job_id: str) -> dict:
     return job
 
 
-def _accept(root: Path, tmp: Path, label: str, config, chunk_size) -> JobAccepted:
+def _accept(root: Path, tmp: Path, label: str, config, chunk_size, reconstruction=None) -> JobAccepted:
     s = settings()
     if config is None:
         config = {}
@@ -153,7 +157,14 @@ def _accept(root: Path, tmp: Path, label: str, config, chunk_size) -> JobAccepte
             chunk_size = int(chunk_size)
         except ValueError:
             raise InputError(f"field 'chunk_size' = {chunk_size!r}; expected an integer >= 1") from None
-    rec = ingest.submit(root, tmp, label, config, chunk_size, store())
+    if isinstance(reconstruction, str):
+        try:
+            reconstruction = json.loads(reconstruction) if reconstruction.strip() else None
+        except json.JSONDecodeError as e:
+            raise InputError(f"field 'reconstruction': not valid JSON ({e})") from None
+    if not isinstance(reconstruction, (dict, bool, type(None))):
+        raise InputError("field 'reconstruction': expected a JSON object of fields, or false")
+    rec = ingest.submit(root, tmp, label, config, chunk_size, store(), reconstruction)
     return JobAccepted(id=rec["id"], state="queued", frames=rec["frames"], n_chunks=rec["n_chunks"],
                        status_url=f"/v1/jobs/{rec['id']}")
 
@@ -184,7 +195,8 @@ async def create_job(request: Request) -> JobAccepted:
                 where = ".".join(str(p) for p in first["loc"]) or "body"
                 raise HTTPException(400, f"malformed JSON body: {where}: {first['msg']}") from None
             root = await run_in_threadpool(ingest.fetch_s3_input, body.input, tmp, store())
-            return await run_in_threadpool(_accept, root, tmp, body.input, body.config, body.chunk_size)
+            return await run_in_threadpool(_accept, root, tmp, body.input, body.config, body.chunk_size,
+                                           body.reconstruction)
         if not ctype.startswith("multipart/form-data"):
             raise HTTPException(415, f"content-type {ctype or '(none)'!r}: send multipart/form-data or application/json")
         try:
@@ -209,7 +221,7 @@ async def create_job(request: Request) -> JobAccepted:
                 unpacked = tmp / "unpacked"
                 ingest.unpack(save("archive"), unpacked, label)
                 return _accept(ingest.find_root(unpacked, label), unpacked, label, fields.get("config"),
-                               fields.get("chunk_size"))
+                               fields.get("chunk_size"), fields.get("reconstruction"))
             if "video" in files:
                 if "masks" not in files:
                     raise InputError("field 'masks': a video upload needs a masks archive (target/ and occluder/)")
@@ -217,7 +229,7 @@ async def create_job(request: Request) -> JobAccepted:
                 root = ingest.assemble_video_job(save("video"), save("masks"), fields.get("prompt", ""), tmp,
                                                  PurePosixPath(label).stem)
                 return _accept(root, root, label, fields.get("config"),
-                               fields.get("chunk_size"))
+                               fields.get("chunk_size"), fields.get("reconstruction"))
             raise InputError("field 'archive': missing (or send 'video' with 'masks' and 'prompt')")
 
         return await run_in_threadpool(build)

@@ -60,12 +60,22 @@ def relabel(error: Exception, tmp: Path, label: str) -> InputError:
     return InputError(str(error).replace(str(tmp) + "/", f"{label}:").replace(str(tmp), label))
 
 
-def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: int, store: Store) -> dict:
-    """Validate the sequence at root (a directory under tmp) and create its job; returns the job record."""
+def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: int, store: Store,
+           reconstruction: dict | bool | None = None) -> dict:
+    """Validate the sequence at root (a directory under tmp) and create its job; returns the job record.
+    `reconstruction`: fields of the 3D reconstruction, or False for none (default: on when camera.json is there)."""
     try:
         cfg = PipelineConfig.from_dict(config or {})
     except (TypeError, ValueError) as e:
         raise InputError(f"field 'config': {e}") from None
+    recon = None
+    if reconstruction is not False:
+        from hoi.reconstruction import recon_config
+
+        try:
+            recon = asdict(recon_config({} if reconstruction in (None, True) else reconstruction))
+        except (TypeError, ValueError) as e:
+            raise InputError(f"field 'reconstruction': {e}") from None
     if cfg.masks == "gt":
         raise InputError("field 'config': masks='gt' is the benchmark's upper bound; the service takes no gt/")
     if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
@@ -77,6 +87,10 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     except InputError as e:
         raise relabel(e, tmp, label) from None
     desc = describe_sequence(seq)
+    if reconstruction not in (None, False) and not desc["camera"]:
+        raise InputError(f"field 'reconstruction': {label} has no camera.json, which 3D reconstruction needs")
+    if not desc["camera"]:
+        recon = None
     if root == tmp:  # an archive without a top folder: the sequence is named after the upload
         meta = json.loads((root / "meta.json").read_text())
         desc["name"] = str(meta.get("name", PurePosixPath(label).name.split(".")[0]))
@@ -90,7 +104,8 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
                                                                                  "points") if desc[kind] for t in frames])
     n_chunks = len(jobs.chunk_ranges(desc["n_frames"], chunk_size))
     record = {"name": desc["name"], "frames": desc["n_frames"], "height": desc["height"], "width": desc["width"],
-              "prompt": desc["prompt"], "chunk_size": chunk_size, "n_chunks": n_chunks, "config": asdict(cfg)}
+              "prompt": desc["prompt"], "chunk_size": chunk_size, "n_chunks": n_chunks, "config": asdict(cfg),
+              "recon": recon}
     try:
         store.put_many(objects)
         store.put(prefix + "sequence.json", json.dumps(desc).encode(), "application/json")

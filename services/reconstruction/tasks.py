@@ -2,9 +2,9 @@
 
 It gathers what the chunks handed on into the job's outputs, laid out as `hoi run`'s output directory inside
 `completed.tar` (completed/*.png) and `masks.tar` (masks/amodal/*.png, masks/occlusion/*.png), writes the preview
-video, and the job ends. One writer at the end, a few large objects: the output does not depend on the chunking,
-and workers don't spend their time on thousands of small uploads. (3D Gaussian splatting of the completed target
-belongs here too; it is not built yet, so this stage writes no splat files.)
+video, and, when the input has camera.json and the job asked for it (the default), trains the 3D Gaussian splat of
+the completed target: object.ply, object.splat, turntable.mp4 and reconstruction.json (held-out scores against the
+completed frames). One writer at the end, a few large objects: the output does not depend on the chunking.
 """
 import io
 import tarfile
@@ -40,10 +40,40 @@ def work(chunk: Chunk) -> tuple[int, dict]:
     t1 = time.perf_counter()
     write_preview([wd / "completed" / frame_name(t) for t in range(T)], wd / "completed.mp4", chunk.desc["fps"])
     t2 = time.perf_counter()
-    for name, ctype in (("completed.tar", "application/x-tar"), ("masks.tar", "application/x-tar"),
-                        ("completed.mp4", "video/mp4")):
+    outputs = [("completed.tar", "application/x-tar"), ("masks.tar", "application/x-tar"),
+               ("completed.mp4", "video/mp4")]
+    steps = {"gather": t1 - t0, "preview": t2 - t1}
+    if chunk.job.get("recon") is not None and chunk.desc["camera"]:
+        steps["splatting"] = splat(chunk, wd)
+        outputs += [("object.ply", "application/octet-stream"), ("object.splat", "application/octet-stream"),
+                    ("turntable.mp4", "video/mp4"), ("reconstruction.json", "application/json")]
+    t3 = time.perf_counter()
+    for name, ctype in outputs:
         chunk.store.upload_file(wd / name, output_key(chunk.job_id, name), ctype)
-    return T, {"gather": t1 - t0, "preview": t2 - t1, "upload": time.perf_counter() - t2}
+    steps["upload"] = time.perf_counter() - t3
+    return T, steps
+
+
+def splat(chunk: Chunk, wd) -> float:
+    """Train the splat on the completed frames in wd/completed; its files land in wd."""
+    import cv2
+    import numpy as np
+    import trimesh
+
+    from hoi.reconstruction import recon_config, reconstruct, write_outputs
+
+    t0 = time.perf_counter()
+    d = chunk.desc
+    seq = chunk.sequence(range(d["n_frames"]))  # camera.json, and the point clouds to start from
+    points = None
+    if seq.points_files is not None and seq.camera.points_frame == "object":
+        points = np.asarray(trimesh.load(seq.points_files[0], file_type="ply").vertices, dtype=np.float64)
+    frames = lambda t: cv2.cvtColor(cv2.imread(str(wd / "completed" / frame_name(t)), cv2.IMREAD_UNCHANGED),
+                                    cv2.COLOR_BGRA2RGBA)
+    cfg = recon_config(chunk.job["recon"])
+    g, stats = reconstruct(frames, d["n_frames"], seq.camera.K, seq.camera.poses, d["fps"], d["name"], cfg, points)
+    write_outputs(g, stats, wd, seq.camera.K, seq.camera.poses, (d["height"], d["width"]), d["fps"], cfg.rasterizer)
+    return time.perf_counter() - t0
 
 
 @app.task(name="hoi.reconstruction", **task_options())

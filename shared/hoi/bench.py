@@ -38,6 +38,9 @@ def limit_threads() -> None:
     cv2.setNumThreads(1)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _peak_rss_mb() -> float:

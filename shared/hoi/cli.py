@@ -35,9 +35,53 @@ def cmd_run(args) -> int:
 
     if args.threads:
         limit_threads()
+    recon = None
+    if args.reconstruct:
+        from .reconstruction import recon_config
+
+        recon = recon_config(json.loads(Path(args.recon_config).read_text()) if args.recon_config else {})
     manifest = run_sequence(args.input, args.out, _config(args), progress=not args.quiet)
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
+    if recon is not None:
+        from .reconstruction import reconstruct_output
+
+        st = reconstruct_output(args.input, args.out, recon, progress=not args.quiet)
+        h = st["held_out"]
+        score = f"; held-out PSNR-M {h['psnr_m']:.2f} dB vs {st['reference']}" if h.get("frames") else ""
+        print(f"splat: {st['gaussians']} Gaussians, {st['iterations']} iterations in {st['train_seconds']:.0f}s "
+              f"({st['rasterizer']} rasterizer){score} -> {args.out}/object.ply, object.splat, turntable.mp4")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from .contract import _read_camera
+    from .reconstruction import render_trajectory
+    from .splat_io import read_ply, read_splat
+
+    path = Path(args.splat)
+    if not path.is_file():
+        raise InputError(f"{path}: no such splat file")
+    g = read_splat(path) if path.suffix == ".splat" else read_ply(path)
+    poses_path = Path(args.poses)
+    if not poses_path.is_file():
+        raise InputError(f"{poses_path}: no such camera file")
+    n = len(json.loads(poses_path.read_text()).get("poses", []))
+    cam = _read_camera(poses_path, n)
+    h, w = args.size or (int(round(2 * cam.K[1, 2] + 1)), int(round(2 * cam.K[0, 2] + 1)))
+    render_trajectory(g, cam.K, cam.poses, (h, w), Path(args.out), args.fps, progress=not args.quiet)
+    print(f"{n} frames of {path.name} -> {args.out}")
+    return 0
+
+
+def cmd_bench_recon(args) -> int:
+    from .bench import write_json
+    from .bench_recon import bench_recon, format_recon
+
+    r = bench_recon(frames=args.frames, views=args.views, iterations=args.iterations, seeds=args.seeds)
+    print(format_recon(r))
+    if args.json:
+        write_json(args.json, r)
     return 0
 
 
@@ -175,7 +219,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="JSON file of pipeline config fields (flags override it)")
     r.add_argument("--threads", action="store_true", help="limit OpenCV and BLAS to one thread")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--reconstruct", action="store_true",
+                   help="then train a 3D Gaussian splat of the completed target (needs camera.json): writes "
+                   "object.ply, object.splat, turntable.mp4, reconstruction.json")
+    r.add_argument("--recon-config", help="JSON file of reconstruction fields (iterations, sample_fps, crop, "
+                   "sh_degree, ...)")
     r.set_defaults(func=cmd_run)
+
+    rd = sub.add_parser("render", help="render a splat along a pose trajectory (re-animation)",
+                        description="Render SPLAT (.ply or .splat) with the intrinsics and each camera-from-object "
+                        "pose of a camera.json, to a video.")
+    rd.add_argument("splat", help="object.ply or object.splat")
+    rd.add_argument("--poses", required=True, help="camera.json with K and poses")
+    rd.add_argument("--out", required=True, help="video file (.mp4)")
+    rd.add_argument("--size", type=_size, help="WxH (default: twice the principal point)")
+    rd.add_argument("--fps", type=float, default=15.0)
+    rd.add_argument("--quiet", action="store_true")
+    rd.set_defaults(func=cmd_render)
 
     s = sub.add_parser("synth", help="write a sequence with exact ground truth",
                        description="A procedural HOI sequence (textured box carried by an articulated figure), or "
@@ -215,6 +275,16 @@ def build_parser() -> argparse.ArgumentParser:
     bv.add_argument("--chunk-size", type=int, default=32)
     bv.add_argument("--json", help="write the results here")
     bv.set_defaults(func=cmd_bench_service)
+
+    br = b.add_parser("recon", help="3D reconstruction: no completion vs per-frame inpainting vs ours",
+                      description="Trains a splat on the synthetic suite from raw frames, per-frame Telea "
+                      "completions and our completions; scores held-out frames against ground truth.")
+    br.add_argument("--frames", type=int, default=90)
+    br.add_argument("--views", type=int, default=30, help="training views per sequence (default 30)")
+    br.add_argument("--iterations", type=int, default=1000)
+    br.add_argument("--seeds", type=int, nargs="+", default=[0])
+    br.add_argument("--json", help="write the results here")
+    br.set_defaults(func=cmd_bench_recon)
 
     st = sub.add_parser("stack", help="the service as local processes (Redis, S3, gateway, workers)")
     stsub = st.add_subparsers(dest="stack", required=True)
