@@ -8,6 +8,7 @@ import json
 import multiprocessing as mp
 import os
 import resource
+import sys
 import tempfile
 import time
 from dataclasses import asdict
@@ -38,9 +39,10 @@ def limit_threads() -> None:
     cv2.setNumThreads(1)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    import torch
-
-    torch.set_num_threads(1)
+    # torch reads OMP_NUM_THREADS when it is imported; one already imported is told directly (importing it here
+    # would add its memory to runs that never use it)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
 
 
 def _peak_rss_mb() -> float:

@@ -55,7 +55,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .contract import _read_camera
+    from .contract import read_camera
     from .reconstruction import render_trajectory
     from .splat_io import read_ply, read_splat
 
@@ -66,8 +66,11 @@ def cmd_render(args) -> int:
     poses_path = Path(args.poses)
     if not poses_path.is_file():
         raise InputError(f"{poses_path}: no such camera file")
-    n = len(json.loads(poses_path.read_text()).get("poses", []))
-    cam = _read_camera(poses_path, n)
+    try:
+        n = len(json.loads(poses_path.read_text())["poses"])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise InputError(f"{poses_path}: expected {{\"K\": 3x3, \"poses\": [T x 4x4]}} ({e!r})") from None
+    cam = read_camera(poses_path, n)
     h, w = args.size or (int(round(2 * cam.K[1, 2] + 1)), int(round(2 * cam.K[0, 2] + 1)))
     render_trajectory(g, cam.K, cam.poses, (h, w), Path(args.out), args.fps, progress=not args.quiet)
     print(f"{n} frames of {path.name} -> {args.out}")

@@ -243,7 +243,7 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True) -> Sequence
     camera = None
     cam_path = root / "camera.json"
     if cam_path.is_file():
-        camera = _read_camera(cam_path, n)
+        camera = read_camera(cam_path, n)
     points_files = None
     pdir = root / "points"
     if pdir.is_dir():
@@ -275,7 +275,7 @@ def describe_sequence(seq: Sequence) -> dict:
 def open_described(root: str | os.PathLike, desc: dict) -> Sequence:
     root = Path(root)
     paths = lambda names: None if names is None else [root / n for n in names]
-    camera = _read_camera(root / "camera.json", desc["n_frames"]) if desc["camera"] else None
+    camera = read_camera(root / "camera.json", desc["n_frames"]) if desc["camera"] else None
     return Sequence(root=root, name=desc["name"], n_frames=desc["n_frames"], height=desc["height"],
                     width=desc["width"], prompt=desc["prompt"], fps=desc["fps"], camera=camera,
                     frame_files=paths(desc["frames"]), target_files=paths(desc["target"]),
@@ -295,7 +295,7 @@ def frames_from_video(seq: Sequence) -> None:
     seq.frame_files, seq._video = files, None
 
 
-def _read_camera(path: Path, n: int) -> Camera:
+def read_camera(path: Path, n: int) -> Camera:
     try:
         cam = json.loads(path.read_text())
         K = np.asarray(cam["K"], dtype=np.float64)
