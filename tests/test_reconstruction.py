@@ -81,3 +81,22 @@ def test_run_reconstruct_then_render_another_trajectory(tiny_seq, tmp_path):
     r = subprocess.run([sys.executable, "-m", "hoi.cli", "render", str(tmp_path / "nope.ply"), "--poses",
                         str(tiny_seq / "camera.json"), "--out", str(video)], capture_output=True, text=True)
     assert r.returncode == 2 and "nope.ply: no such splat file" in r.stderr
+
+
+def test_short_clips_get_enough_views():
+    from hoi.reconstruction import sample_frames
+
+    assert sample_frames(48, 15.0, 1.0, 47) == [0, 15, 30, 45]
+    short = sample_frames(48, 15.0, 1.0, 47, min_views=15)
+    assert len(short) == 15 and short[0] == 0 and short[-1] == 47
+    assert len(sample_frames(10, 15.0, 1.0, 47, min_views=15)) == 5  # half the frames, the rest held out
+
+
+def test_gsplat_backend_where_cuda_is():
+    import pytest
+
+    from hoi.rasterizer import gsplat_available, make_rasterizer
+
+    if not gsplat_available():
+        pytest.skip("gsplat needs CUDA and the gsplat package; neither is on this machine")
+    assert make_rasterizer("auto")[0] == "gsplat"

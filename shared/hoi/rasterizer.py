@@ -222,7 +222,9 @@ def make_rasterizer(name: str = "auto"):
 
 
 def _gsplat_render(means, scales, quats, opacities, colors, cam: Camera, background=None, memory_mb=0.0):
-    """gsplat's CUDA rasteriser through the same call (not exercised on machines without CUDA)."""
+    """gsplat's CUDA rasteriser through the same call; its screen-space means, radii and depths come back as a
+    Projected, so density control reads them as it reads ours. Written against gsplat's documented
+    `rasterization` API; it has not run on a machine of this project (none has had CUDA)."""
     from gsplat import rasterization
 
     dev = torch.device("cuda")
@@ -230,4 +232,26 @@ def _gsplat_render(means, scales, quats, opacities, colors, cam: Camera, backgro
                                      colors.to(dev), cam.pose[None].to(dev).float(), cam.K[None].to(dev).float(),
                                      cam.width, cam.height,
                                      backgrounds=None if background is None else background[None].to(dev))
-    return img[0].to(means.device), alpha[0, ..., 0].to(means.device), meta
+    mean2d = meta["means2d"]
+    if mean2d.requires_grad:
+        mean2d.retain_grad()
+    radii = meta["radii"][0]
+    radius = radii.max(dim=-1).values if radii.dim() == 2 else radii  # per axis in newer gsplat
+    proj = Projected(index=torch.arange(len(means)), mean2d=_Squeezed(mean2d), conic=None,
+                     radius=radius.float().cpu(), depth=meta["depths"][0].cpu(), opacity=opacities, color=colors)
+    return img[0].to(means.device), alpha[0, ..., 0].to(means.device), proj
+
+
+class _Squeezed:
+    """gsplat's means2d [1, N, 2] seen as [N, 2], with its gradient on the CPU, for density control."""
+
+    def __init__(self, t):
+        self.t = t
+
+    @property
+    def grad(self):
+        return None if self.t.grad is None else self.t.grad[0].cpu()
+
+    @property
+    def requires_grad(self):
+        return self.t.requires_grad

@@ -26,6 +26,7 @@ from .rasterizer import Camera, make_rasterizer
 @dataclass
 class ReconConfig:
     sample_fps: float = 1.0  # training views per second of video
+    min_views: int = 15  # a short clip is sampled more densely than sample_fps, to this many views (or half its frames)
     max_views: int = 47
     crop: int = 128  # side of the square training crops
     iterations: int = 1000
@@ -77,9 +78,12 @@ def make_view(t: int, rgba: np.ndarray, K: np.ndarray, pose: np.ndarray, size: i
     return View(t, torch.from_numpy(out), cam)
 
 
-def sample_frames(n_frames: int, fps: float, sample_fps: float, max_views: int) -> list[int]:
+def sample_frames(n_frames: int, fps: float, sample_fps: float, max_views: int, min_views: int = 0) -> list[int]:
     step = max(1, int(round(fps / sample_fps))) if sample_fps > 0 else 1
     frames = list(range(0, n_frames, step))
+    floor = min(min_views, n_frames // 2)
+    if len(frames) < floor:  # every other frame at most, so that held-out frames remain
+        frames = sorted({int(v) for v in np.linspace(0, n_frames - 1, floor).round()})
     if len(frames) > max_views:
         frames = [frames[i] for i in np.linspace(0, len(frames) - 1, max_views).round().astype(int)]
     return frames
@@ -254,7 +258,7 @@ def recon_config(d: dict | None) -> ReconConfig:
 
 def split_frames(n_frames: int, fps: float, cfg: ReconConfig) -> tuple[list[int], list[int]]:
     """Training frames (sampled at sample_fps) and held-out frames (the ones half-way between them)."""
-    train_t = sample_frames(n_frames, fps, cfg.sample_fps, cfg.max_views)
+    train_t = sample_frames(n_frames, fps, cfg.sample_fps, cfg.max_views, cfg.min_views)
     held = sorted({(a + b) // 2 for a, b in zip(train_t, train_t[1:])} - set(train_t))
     return train_t, held
 
