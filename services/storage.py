@@ -141,11 +141,6 @@ class Store:
         with ThreadPoolExecutor(self.s.transfer_threads) as pool:
             list(pool.map(lambda kv: self.put(*kv), items.items()))
 
-    def upload_dir(self, local: Path, prefix: str) -> int:
-        files = [p for p in sorted(local.rglob("*")) if p.is_file()]
-        self.put_many({prefix + p.relative_to(local).as_posix(): p.read_bytes() for p in files})
-        return len(files)
-
     def download(self, keys_to_paths: dict[str, Path]) -> None:
         def one(item):  # write then rename: a reader never sees half a file
             key, path = item
