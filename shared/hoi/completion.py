@@ -84,9 +84,20 @@ class SpatialCompleter:
         return out
 
 
+_LOADED: dict[str, Completer] = {}
+
+
 def make_completer(name: str, encoder: Encoder) -> Completer:
+    """'temporal' (default), 'spatial' (baseline), or 'diffusion:DIR' for Stable Diffusion inpainting from a local
+    diffusers directory (loaded once per process)."""
     if name == "temporal":
         return TemporalCompleter(encoder)
     if name == "spatial":
         return SpatialCompleter()
-    raise ValueError(f"unknown completer {name!r}; available: temporal, spatial")
+    if name.startswith("diffusion:"):
+        if name not in _LOADED:
+            from .diffusion import DiffusionCompleter
+
+            _LOADED[name] = DiffusionCompleter(name[len("diffusion:"):], encoder)
+        return _LOADED[name]
+    raise ValueError(f"unknown completer {name!r}; available: temporal, spatial, diffusion:DIR")

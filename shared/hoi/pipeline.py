@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from . import __version__
-from .btf_warping import PairMotion, WarpedSupport, dilate, erode, fit_target_motion, support_set, warp_support
+from .btf_warping import (PairMotion, WarpedSupport, dilate, erode, fit_target_motion, sample_at, support_set,
+                          warp_support)
 from .completion import CompletionRequest, frame_seed, make_completer
 from .contract import InputError, OutputWriter, Sequence, load_sequence
 from .encoders import make_encoder
@@ -267,7 +268,12 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
     frame, visible = win.frames[t], win.visible[t]
     union, occl = masks.amodal[sl], masks.occlusion[sl]
     t0 = time.perf_counter()
-    fused, fused_valid = fuse(config.attention, win.features[t][sl], support, visible[sl], t)
+    if win.encoder.scale == 1.0:
+        z_t = win.features[t][sl]
+    else:  # features at another resolution (a VAE latent): read at the ROI's pixels, as the neighbours were
+        gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
+        z_t = sample_at(win.features[t], gx, gy, win.encoder.scale)
+    fused, fused_valid = fuse(config.attention, z_t, support, visible[sl], t)
     t0 = timer.add("fusion_attention", t0)
     req = CompletionRequest(
         frame=frame[sl], occludee=frame[sl] * union[..., None], occlusion_mask=occl,

@@ -1,0 +1,132 @@
+"""The diffusion backends, wired up with tiny random models built here (no downloaded weights), as diffusers' own
+tests do: this checks the wiring, not the quality. Skipped, with the reason, where diffusers is not installed."""
+import json
+
+import numpy as np
+import pytest
+
+diffusers = pytest.importorskip("diffusers", reason="diffusers is not installed (pip install 'hoi-amodal[diffusion]')")
+pytest.importorskip("transformers", reason="transformers is not installed (pip install 'hoi-amodal[diffusion]')")
+
+import torch  # noqa: E402
+
+from hoi.completion import CompletionRequest  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_sd(tmp_path_factory):
+    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+    root = tmp_path_factory.mktemp("tiny-sd")
+    torch.manual_seed(0)
+    UNet2DConditionModel(block_out_channels=(8, 16), layers_per_block=1, sample_size=8, in_channels=9,
+                         out_channels=4, down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
+                         up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"), cross_attention_dim=16,
+                         norm_num_groups=4, attention_head_dim=4).save_pretrained(root / "unet")
+    AutoencoderKL(block_out_channels=(4, 4, 4, 4), in_channels=3, out_channels=3, latent_channels=4,
+                  down_block_types=["DownEncoderBlock2D"] * 4, up_block_types=["UpDecoderBlock2D"] * 4,
+                  norm_num_groups=2, sample_size=32).save_pretrained(root / "vae")
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1, "!": 2}
+    for c in letters:
+        vocab[c] = len(vocab)
+        vocab[c + "</w>"] = len(vocab)
+    tok = root / "tokenizer"
+    tok.mkdir()
+    (tok / "vocab.json").write_text(json.dumps(vocab))
+    (tok / "merges.txt").write_text("#version: 0.2\n")
+    CLIPTokenizer(str(tok / "vocab.json"), str(tok / "merges.txt"), model_max_length=16).save_pretrained(tok)
+    CLIPTextModel(CLIPTextConfig(vocab_size=len(vocab), hidden_size=16, intermediate_size=32, num_attention_heads=2,
+                                 num_hidden_layers=1, max_position_embeddings=16, bos_token_id=0, eos_token_id=1,
+                                 pad_token_id=1)).save_pretrained(root / "text_encoder")
+    DDIMScheduler(beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear", clip_sample=False,
+                  set_alpha_to_one=False).save_pretrained(root / "scheduler")
+    return root
+
+
+def _request(h=29, w=37, seed=5, shift=0):
+    rng = np.random.default_rng(seed + shift)
+    frame = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    union = np.zeros((h, w), bool)
+    union[4:25, 5:33] = True
+    occl = np.zeros((h, w), bool)
+    occl[10:20, 12:26] = True
+    fused = np.zeros((h, w, 4), np.float32)
+    fused[union] = rng.normal(size=(int(union.sum()), 4))
+    return CompletionRequest(frame=frame, occludee=frame * union[..., None], occlusion_mask=occl,
+                             occluder_mask=occl, union_mask=union, fused=fused, fused_valid=occl, prompt="a box",
+                             seed=seed)
+
+
+def test_vae_encoder_latent_grid_and_padding(tiny_sd):
+    from hoi.diffusion import VAEEncoder
+
+    enc = VAEEncoder(tiny_sd)
+    z = enc.encode(np.zeros((29, 37, 3), np.uint8))
+    assert z.shape == (4, 5, 4) and enc.scale == 1 / 8  # ceil(29/8) x ceil(37/8), 4 channels
+    assert enc.decode(np.zeros((29, 37, 4), np.float32)).shape == (29, 37, 3)  # padded and cropped back
+
+
+def test_starts_from_the_fused_latent_at_step_s_and_changes_only_the_hole(tiny_sd):
+    from hoi.diffusion import DiffusionCompleter, _to_latent_grid, pad8
+
+    comp = DiffusionCompleter(tiny_sd, steps=10, start=4, end=6)
+    req = _request()
+    out = comp(req)
+    assert out.shape == req.frame.shape and out.dtype == np.uint8
+    np.testing.assert_array_equal(out[~req.occlusion_mask], req.occludee[~req.occlusion_mask])
+    assert (out[req.occlusion_mask] != req.occludee[req.occlusion_mask]).any()
+    # the initial latent is the fused latent (x the downsampled union) noised to timestep s, with the frame's seed
+    z = torch.from_numpy(_to_latent_grid(pad8(req.fused, True))).permute(2, 0, 1)
+    u = torch.from_numpy(_to_latent_grid(pad8(req.union_mask.astype(np.float32), False)[..., None]) > 0.5)
+    noise = torch.randn(z.shape, generator=torch.Generator().manual_seed(req.seed))
+    comp.scheduler.set_timesteps(10)
+    expected = comp.scheduler.add_noise((z * u.permute(2, 0, 1))[None], noise[None], comp.scheduler.timesteps[4:5])
+    torch.testing.assert_close(comp.initial_latents, expected)
+
+
+def test_first_step_is_pure_noise(tiny_sd):
+    from hoi.diffusion import DiffusionCompleter
+
+    comp = DiffusionCompleter(tiny_sd, steps=10, start=0, end=2)
+    req = _request()
+    comp(req)
+    noise = torch.randn(comp.initial_latents.shape[1:], generator=torch.Generator().manual_seed(req.seed))
+    torch.testing.assert_close(comp.initial_latents[0], noise * comp.scheduler.init_noise_sigma)
+
+
+def test_seeds_and_batches(tiny_sd):
+    from hoi.diffusion import DiffusionCompleter
+
+    comp = DiffusionCompleter(tiny_sd, steps=10, start=5, end=8)
+    a, b = _request(seed=1), _request(seed=2, shift=7)
+    np.testing.assert_array_equal(comp(a), comp(a))
+    assert (comp(a) != comp(_request(seed=9))).any()
+    one_by_one = [comp(a), comp(b)]
+    batched = comp.batch([a, b])
+    for x, y in zip(batched, one_by_one):
+        assert np.abs(x.astype(int) - y.astype(int)).max() <= 1  # batched float32 arithmetic, rounded to 8 bits
+
+
+def test_clear_errors(tiny_sd, tmp_path):
+    from hoi.diffusion import DiffusionCompleter
+    from hoi.pipeline import PipelineConfig
+
+    with pytest.raises(ValueError, match="not a diffusers model directory"):
+        PipelineConfig(completer=f"diffusion:{tmp_path}").validate()
+    with pytest.raises(ValueError, match="start < end"):
+        DiffusionCompleter(tiny_sd, steps=10, start=8, end=4)
+
+
+def test_pipeline_runs_with_the_vae_and_the_diffusion_completer(tiny_sd, tiny_seq):
+    from hoi.contract import load_sequence
+    from hoi.pipeline import PipelineConfig, complete_frames
+
+    seq = load_sequence(tiny_seq)
+    out = []
+    cfg = PipelineConfig(encoder=f"vae:{tiny_sd}", completer=f"diffusion:{tiny_sd}")
+    complete_frames(seq, cfg, core=range(7, 9), on_frame=out.append)
+    for r in out:
+        keep = r.amodal & ~r.occlusion
+        np.testing.assert_array_equal(r.completed[..., :3][keep], seq.frame(r.t)[keep])
