@@ -130,3 +130,47 @@ def test_pipeline_runs_with_the_vae_and_the_diffusion_completer(tiny_sd, tiny_se
     for r in out:
         keep = r.amodal & ~r.occlusion
         np.testing.assert_array_equal(r.completed[..., :3][keep], seq.frame(r.t)[keep])
+
+
+@pytest.fixture(scope="module")
+def tiny_clip(tmp_path_factory, tiny_sd):
+    from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
+
+    root = tmp_path_factory.mktemp("tiny-clip")
+    torch.manual_seed(0)
+    cfg = CLIPConfig(text_config={"vocab_size": 56, "hidden_size": 16, "intermediate_size": 32,
+                                  "num_attention_heads": 2, "num_hidden_layers": 1, "max_position_embeddings": 16,
+                                  "bos_token_id": 0, "eos_token_id": 1, "pad_token_id": 1},
+                     vision_config={"image_size": 32, "patch_size": 8, "hidden_size": 16, "intermediate_size": 32,
+                                    "num_attention_heads": 2, "num_hidden_layers": 1},
+                     projection_dim=8)
+    CLIPModel(cfg).save_pretrained(root)
+    CLIPTokenizer.from_pretrained(tiny_sd / "tokenizer").save_pretrained(root)
+    return root
+
+
+def test_clip_scores(tiny_clip):
+    from hoi.clip_metrics import ClipScorer
+
+    scorer = ClipScorer(tiny_clip)
+    rng = np.random.default_rng(0)
+    a = np.zeros((40, 50, 4), np.uint8)
+    a[5:30, 10:40] = np.dstack([rng.integers(0, 255, (25, 30, 3)), np.full((25, 30), 255)])
+    b = a.copy()
+    b[5:30, 10:40, :3] = 255 - b[5:30, 10:40, :3]
+    same = scorer.scores([a, a, a], "a box")
+    assert same["tc_score"] == pytest.approx(1.0, abs=1e-5) and 0 <= same["clip_score"] <= 100
+    assert scorer.scores([a, b, a], "a box")["tc_score"] < 1 - 1e-4
+    shifted = np.zeros((60, 70, 4), np.uint8)
+    shifted[20:45, 30:60] = a[5:30, 10:40]  # the same target elsewhere in the frame: the tight box makes it equal
+    assert scorer.scores([a, shifted], "a box")["tc_score"] == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(ValueError, match="not a CLIP model directory"):
+        ClipScorer(tiny_clip / "nope")
+
+
+def test_bench_amodal_gains_clip_columns(tiny_clip, tiny_seq, monkeypatch):
+    from hoi.bench import bench_amodal, format_table
+
+    monkeypatch.setenv("HOI_CLIP_MODEL", str(tiny_clip))
+    r = bench_amodal([tiny_seq], rows={"ours": {}}, progress=False)
+    assert "clip_score" in r["rows"]["ours"] and "CLIP score" in format_table(r)

@@ -56,15 +56,26 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
         scorer = SequenceScorer(seq)
         scoring = [0.0]
 
+        clip_dir = os.environ.get("HOI_CLIP_MODEL")  # the CLIP columns, where a local CLIP model is named
+        kept = []
+
         def on_frame(r):
             t0 = time.perf_counter()
             scorer.add(r.t, r.completed)
+            if clip_dir:
+                kept.append(r.completed)
             scoring[0] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
         stages = complete_frames(seq, PipelineConfig(**config), on_frame=on_frame)
         seconds = time.perf_counter() - t0 - scoring[0]
-        conn.send({"ok": True, **scorer.result(), "seconds": seconds, "stages": stages, "peak_rss_mb": _peak_rss_mb()})
+        clip = {}
+        if clip_dir:
+            from .clip_metrics import ClipScorer
+
+            clip = ClipScorer(clip_dir).scores(kept, seq.prompt)
+        conn.send({"ok": True, **scorer.result(), **clip, "seconds": seconds, "stages": stages,
+                   "peak_rss_mb": _peak_rss_mb()})
     except Exception as e:  # the parent reports it against the row
         conn.send({"ok": False, "error": f"{type(e).__name__}: {e}"})
     finally:
@@ -123,17 +134,23 @@ def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = 
 def _pool(runs: list[dict]) -> dict:
     frames = sum(r["frames"] for r in runs)
     mean = lambda k: sum(r[k] * r["frames"] for r in runs) / frames  # noqa: E731 (frame-weighted over sequences)
-    return {"iou": mean("iou"), "psnr_hidden": mean("psnr_hidden"), "warp_err": mean("warp_err"),
-            "tc_ncc": mean("tc_ncc"), "fps": frames / sum(r["seconds"] for r in runs),
-            "peak_rss_mb": max(r["peak_rss_mb"] for r in runs), "frames": frames}
+    pooled = {"iou": mean("iou"), "psnr_hidden": mean("psnr_hidden"), "warp_err": mean("warp_err"),
+              "tc_ncc": mean("tc_ncc"), "fps": frames / sum(r["seconds"] for r in runs),
+              "peak_rss_mb": max(r["peak_rss_mb"] for r in runs), "frames": frames}
+    if all("clip_score" in r for r in runs):
+        pooled.update(clip_score=mean("clip_score"), tc_score=mean("tc_score"))
+    return pooled
 
 
 def format_table(result: dict) -> str:
-    lines = ["| method | IoU % | PSNR hidden dB | warp err x1e-3 | TC-NCC | frames/s | peak RSS MB |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    clip = all("clip_score" in r for r in result["rows"].values())
+    lines = ["| method | IoU % | PSNR hidden dB | warp err x1e-3 | TC-NCC | frames/s | peak RSS MB |"
+             + (" CLIP score | TC score |" if clip else ""),
+             "|---|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if clip else "")]
     for name, r in result["rows"].items():
         lines.append(f"| {name} | {r['iou']:.1f} | {r['psnr_hidden']:.2f} | {r['warp_err']:.1f} | {r['tc_ncc']:.3f} "
-                     f"| {r['fps']:.1f} | {r['peak_rss_mb']:.0f} |")
+                     f"| {r['fps']:.1f} | {r['peak_rss_mb']:.0f} |"
+                     + (f" {r['clip_score']:.2f} | {r['tc_score']:.4f} |" if clip else ""))
     return "\n".join(lines)
 
 
