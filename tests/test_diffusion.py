@@ -174,3 +174,27 @@ def test_bench_amodal_gains_clip_columns(tiny_clip, tiny_seq, monkeypatch):
     monkeypatch.setenv("HOI_CLIP_MODEL", str(tiny_clip))
     r = bench_amodal([tiny_seq], rows={"ours": {}}, progress=False)
     assert "clip_score" in r["rows"]["ours"] and "CLIP score" in format_table(r)
+
+
+def test_models_pull_fails_clearly_offline(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    r = subprocess.run([sys.executable, "-m", "hoi.cli", "models", "pull", "sd-inpainting", str(tmp_path / "m")],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 2 and "cannot fetch sd-inpainting" in r.stderr and "Offline?" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "hoi.cli", "models", "pull", "nope", str(tmp_path / "m")],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 2 and "unknown model 'nope'" in r.stderr
+
+
+def test_config_checks_model_directories_without_loading(tiny_sd, tmp_path):
+    from hoi.pipeline import PipelineConfig
+
+    PipelineConfig(completer=f"diffusion:{tiny_sd}", encoder=f"vae:{tiny_sd}").validate(load=False)
+    with pytest.raises(ValueError, match="missing unet/"):
+        PipelineConfig(completer=f"diffusion:{tmp_path}").validate(load=False)
+    with pytest.raises(ValueError, match="unknown completer"):
+        PipelineConfig(completer="magic").validate(load=False)

@@ -65,7 +65,7 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     """Validate the sequence at root (a directory under tmp) and create its job; returns the job record.
     `reconstruction`: fields of the 3D reconstruction, or False for none (default: on when camera.json is there)."""
     try:
-        cfg = PipelineConfig.from_dict(config or {})
+        cfg = PipelineConfig.from_dict(config or {}, load=False)  # model directories checked, loaded by workers
     except (TypeError, ValueError) as e:
         raise InputError(f"field 'config': {e}") from None
     recon = None

@@ -204,6 +204,13 @@ def cmd_bench_service(args) -> int:
     return 0
 
 
+def cmd_models_pull(args) -> int:
+    from .model_hub import pull
+
+    print(f"{args.name} -> {pull(args.name, args.dir)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hoi", description="Occlusion-aware, temporally consistent amodal completion of "
                                 "human-object interaction video (see README for the data contract).")
@@ -288,6 +295,15 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--seeds", type=int, nargs="+", default=[0])
     br.add_argument("--json", help="write the results here")
     br.set_defaults(func=cmd_bench_recon)
+
+    mo = sub.add_parser("models", help="model weights for the learned backends").add_subparsers(dest="models",
+                                                                                                  required=True)
+    mp = mo.add_parser("pull", help="download a model from its official hub (the only command that downloads)",
+                       description="Known: sd-inpainting (Stable Diffusion inpainting, for completer diffusion:DIR "
+                       "and encoder vae:DIR), clip-vit-b32 (CLIP, for HOI_CLIP_MODEL=DIR).")
+    mp.add_argument("name")
+    mp.add_argument("dir", help="where the model directory goes")
+    mp.set_defaults(func=cmd_models_pull)
 
     st = sub.add_parser("stack", help="the service as local processes (Redis, S3, gateway, workers)")
     stsub = st.add_subparsers(dest="stack", required=True)

@@ -45,7 +45,9 @@ class PipelineConfig:
     fb_check: bool = True
     roi_margin: int = 16
 
-    def validate(self) -> "PipelineConfig":
+    def validate(self, load: bool = True) -> "PipelineConfig":
+        """Check every field; with load=False, model directories are checked for their layout but not loaded
+        (the gateway validates a job this way; the workers load)."""
         def bad(field_name, allowed):
             raise ValueError(f"config field {field_name!r} = {getattr(self, field_name)!r}; expected one of {allowed}")
 
@@ -61,16 +63,21 @@ class PipelineConfig:
             bad("projection", ("auto", "temporal"))
         if self.completion_region not in ("occlusion", "occluder"):
             bad("completion_region", ("occlusion", "occluder"))
-        make_flow(self.flow), make_encoder(self.encoder)
+        make_flow(self.flow)
+        if not load:
+            from .diffusion import check_backend_name
+
+            check_backend_name(self.encoder, "encoder"), check_backend_name(self.completer, "completer")
+            return self
         make_completer(self.completer, make_encoder(self.encoder))
         return self
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PipelineConfig":
+    def from_dict(cls, d: dict, load: bool = True) -> "PipelineConfig":
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown config field(s): {sorted(unknown)}")
-        return cls(**d).validate()
+        return cls(**d).validate(load)
 
 
 @dataclass
