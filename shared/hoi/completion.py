@@ -53,6 +53,7 @@ class TemporalCompleter:
     """Default CPU completer: fused features where valid, Telea for the rest."""
 
     name = "temporal"
+    margin = 16  # pixels around the unfilled region that Telea sees (3x its radius)
 
     def __init__(self, encoder: Encoder):
         self.encoder = encoder
@@ -67,8 +68,13 @@ class TemporalCompleter:
             # fill what no neighbour saw from the target alone (its visible and temporally filled pixels):
             # the background is not the target's colour
             known = (req.union_mask & ~req.occlusion_mask) | take
-            filled = spatial_fill(out, ~known)  # returns a new image; `out` is not touched
-            out[rest] = filled[rest]
+            # Telea only inside the box around `rest` with a margin: every other unknown pixel (most of the ROI
+            # is background) would be filled and thrown away; the margin keeps the known pixels that reach `rest`
+            ys, xs = np.nonzero(rest)
+            m = self.margin
+            box = np.s_[max(0, ys.min() - m):ys.max() + 1 + m, max(0, xs.min() - m):xs.max() + 1 + m]
+            filled = spatial_fill(out[box], ~known[box])  # returns a new image; `out` is not touched
+            out[rest] = filled[rest[box]]
         return out
 
 
