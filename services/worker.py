@@ -13,6 +13,7 @@ import socket
 import tempfile
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Callable
 
@@ -52,8 +53,8 @@ class Chunk:
     workdir: Path
     stopped: bool = False
 
-    @property
-    def config(self) -> PipelineConfig:
+    @cached_property
+    def config(self) -> PipelineConfig:  # validated once per chunk: validation checks (and loads) backends
         return PipelineConfig.from_dict(self.job["config"])
 
     @property

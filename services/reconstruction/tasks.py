@@ -57,21 +57,17 @@ def work(chunk: Chunk) -> tuple[int, dict]:
 def splat(chunk: Chunk, wd) -> float:
     """Train the splat on the completed frames in wd/completed; its files land in wd."""
     import cv2
-    import numpy as np
-    import trimesh
 
     from hoi.reconstruction import recon_config, reconstruct, write_outputs
 
     t0 = time.perf_counter()
     d = chunk.desc
     seq = chunk.sequence(range(d["n_frames"]))  # camera.json, and the point clouds to start from
-    points = None
-    if seq.points_files is not None and seq.camera.points_frame == "object":
-        points = np.asarray(trimesh.load(seq.points_files[0], file_type="ply").vertices, dtype=np.float64)
     frames = lambda t: cv2.cvtColor(cv2.imread(str(wd / "completed" / frame_name(t)), cv2.IMREAD_UNCHANGED),
                                     cv2.COLOR_BGRA2RGBA)
     cfg = recon_config(chunk.job["recon"])
-    g, stats = reconstruct(frames, d["n_frames"], seq.camera.K, seq.camera.poses, d["fps"], d["name"], cfg, points)
+    g, stats = reconstruct(frames, d["n_frames"], seq.camera.K, seq.camera.poses, d["fps"], d["name"], cfg,
+                           seq.object_points(0))
     write_outputs(g, stats, wd, seq.camera.K, seq.camera.poses, (d["height"], d["width"]), d["fps"], cfg.rasterizer)
     return time.perf_counter() - t0
 

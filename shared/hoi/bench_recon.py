@@ -31,7 +31,6 @@ def _completed(seq, config: dict | None) -> dict[int, np.ndarray]:
 
 def bench_recon(frames: int = 90, views: int = 30, iterations: int = 1500, seeds=(0, 1)) -> dict:
     import torch
-    import trimesh
 
     from .bench import limit_threads
     from .contract import load_sequence
@@ -45,12 +44,11 @@ def bench_recon(frames: int = 90, views: int = 30, iterations: int = 1500, seeds
         for seed in seeds:
             seq = load_sequence(synth_sequence(Path(tmp) / f"s{seed}", frames=frames, seed=seed))
             cfg = ReconConfig(sample_fps=seq.fps * views / frames, max_views=views, iterations=iterations)
-            points = np.asarray(trimesh.load(seq.points_files[0], file_type="ply").vertices)
             gt = lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t))
             for row, config in ROWS.items():
                 rgba = _completed(seq, config)
                 _, st = reconstruct(rgba.__getitem__, seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps,
-                                    seq.name, cfg, points, gt)
+                                    seq.name, cfg, seq.object_points(0), gt)
                 runs.append({"row": row, "sequence": seq.name, **st["held_out"], "gaussians": st["gaussians"],
                              "train_seconds": st["train_seconds"], "iterations_per_second": st["iterations_per_second"],
                              "views": len(st["views"])})

@@ -81,17 +81,27 @@ class Sequence:
     def occluder_mask(self, t: int) -> np.ndarray:
         return read_mask(self.occluder_files[t], self.height, self.width)
 
-    def points(self, t: int) -> np.ndarray | None:
-        """Full-shape point cloud of frame t in camera coordinates [N, 3], or None."""
-        if self.points_files is None or self.camera is None:
-            return None
+    def _point_file(self, t: int) -> np.ndarray:
         import trimesh
 
         path = self.points_files[t]
         try:
-            pts = np.asarray(trimesh.load(path, file_type="ply").vertices, dtype=np.float64)
+            return np.asarray(trimesh.load(path, file_type="ply").vertices, dtype=np.float64)
         except Exception as e:  # trimesh raises many kinds
             raise InputError(f"{path}: cannot read point cloud ({e})") from None
+
+    def object_points(self, t: int) -> np.ndarray | None:
+        """Point cloud of frame t in object coordinates [N, 3], where points/ is stored in the object frame
+        (what 3D reconstruction starts from); otherwise None."""
+        if self.points_files is None or self.camera is None or self.camera.points_frame != "object":
+            return None
+        return self._point_file(t)
+
+    def points(self, t: int) -> np.ndarray | None:
+        """Full-shape point cloud of frame t in camera coordinates [N, 3], or None."""
+        if self.points_files is None or self.camera is None:
+            return None
+        pts = self._point_file(t)
         if self.camera.points_frame == "object":
             pose = self.camera.poses[t]
             pts = pts @ pose[:3, :3].T + pose[:3, 3]

@@ -361,16 +361,11 @@ def reconstruct_output(input_dir: str | Path, out: str | Path, cfg: ReconConfig,
             raise ValueError(f"{out / 'completed' / frame_name(t)}: missing or unreadable")
         return cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
 
-    points = None
-    if seq.points_files is not None and seq.camera.points_frame == "object":
-        import trimesh
-
-        points = np.asarray(trimesh.load(seq.points_files[0], file_type="ply").vertices, dtype=np.float64)
     reference = None
     if seq.has_ground_truth():
         reference = lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t))
-    g, stats = reconstruct(completed, seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, seq.name, cfg, points,
-                           reference, progress)
+    g, stats = reconstruct(completed, seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, seq.name, cfg,
+                           seq.object_points(0), reference, progress)
     write_outputs(g, stats, out, seq.camera.K, seq.camera.poses, (seq.height, seq.width), seq.fps, cfg.rasterizer)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["reconstruction"] = {k: stats[k] for k in ("gaussians", "iterations", "train_seconds", "rasterizer",
