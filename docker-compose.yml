@@ -19,6 +19,9 @@ x-worker: &worker
   environment:
     <<: *hoi-env
     HOI_METRICS_PORT: "9100"
+    # learned backends' weights (`hoi models pull NAME ./models/NAME`); jobs name them as e.g. diffusion:/models/NAME
+    HOI_MODELS_DIR: /models
+  volumes: ["./models:/models:ro"]
   depends_on:
     redis: {condition: service_healthy}
     minio-init: {condition: service_completed_successfully}

@@ -50,10 +50,14 @@ def _child_start(**_):
 
 @signals.worker_ready.connect
 def _ready(sender=None, **_):
-    """Tell `hoi stack up` (and /readyz) that this worker is consuming."""
+    """Tell `hoi stack up` (and /readyz) that this worker is consuming, and the gateway which models it has."""
     from . import jobs
 
-    jobs.db().sadd("hoi:workers", sender.hostname if sender is not None else "?")
+    from hoi.model_hub import scan
+
+    host = sender.hostname if sender is not None else "?"
+    jobs.db().sadd("hoi:workers", host)
+    jobs.report_models(list(app.amqp.queues.consume_from), scan(_s.models_dir), host)
 
 
 @signals.worker_shutdown.connect

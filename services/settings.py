@@ -36,6 +36,8 @@ class Settings(BaseSettings):
                                   "a folder of its own under the system's temporary directory")
     cache_jobs: int = Field(4, ge=1, description="a worker keeps the inputs of this many recent jobs")
     transfer_threads: int = Field(8, ge=1, description="parallel S3 transfers per process")
+    models_dir: str | None = Field(None, description="the weights this worker has, one file or directory each "
+                                   "(`hoi models pull NAME DIR`); a job naming others is refused at submission")
     one_thread: bool = Field(True, description="limit OpenCV and BLAS to one thread per worker process")
 
 

@@ -54,7 +54,7 @@ class Chunk:
     stopped: bool = False
 
     @cached_property
-    def config(self) -> PipelineConfig:  # validated once per chunk: validation checks (and loads) backends
+    def config(self) -> PipelineConfig:  # the gateway validated it; each stage loads only the backends it runs
         return PipelineConfig.from_dict(self.job["config"])
 
     @property

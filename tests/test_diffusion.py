@@ -111,10 +111,9 @@ def test_seeds_and_batches(tiny_sd):
 
 def test_clear_errors(tiny_sd, tmp_path):
     from hoi.diffusion import DiffusionCompleter
-    from hoi.pipeline import PipelineConfig
 
     with pytest.raises(ValueError, match="not a diffusers model directory"):
-        PipelineConfig(completer=f"diffusion:{tmp_path}").validate()
+        DiffusionCompleter(tmp_path)
     with pytest.raises(ValueError, match="start < end"):
         DiffusionCompleter(tiny_sd, steps=10, start=8, end=4)
 
@@ -190,11 +189,12 @@ def test_models_pull_fails_clearly_offline(tmp_path):
     assert r.returncode == 2 and "unknown model 'nope'" in r.stderr
 
 
-def test_config_checks_model_directories_without_loading(tiny_sd, tmp_path):
+def test_model_directories_are_checked_without_loading(tiny_sd, tmp_path):
+    from hoi.model_hub import check
     from hoi.pipeline import PipelineConfig
 
-    PipelineConfig(completer=f"diffusion:{tiny_sd}", encoder=f"vae:{tiny_sd}").validate(load=False)
+    check("diffusion", tiny_sd), check("vae", tiny_sd)
     with pytest.raises(ValueError, match="missing unet/"):
-        PipelineConfig(completer=f"diffusion:{tmp_path}").validate(load=False)
+        check("diffusion", tmp_path)
     with pytest.raises(ValueError, match="unknown completer"):
-        PipelineConfig(completer="magic").validate(load=False)
+        PipelineConfig(completer="magic").validate()

@@ -38,11 +38,16 @@ def stack(tmp_path_factory):
     except redis.ConnectionError:
         pass  # no Redis on 6379: `hoi stack up` starts its own
     state = tmp_path_factory.mktemp("stack")
-    env = {"HOI_RETRY_BACKOFF": "0.2", "HOI_MAX_UPLOAD_MB": "2", "HOI_PRESIGN_SECONDS": "600"}
+    models = tmp_path_factory.mktemp("models")  # the workers' weights: one diffusers layout, empty (never loaded)
+    for name in ("unet", "vae", "text_encoder", "tokenizer", "scheduler"):
+        (models / "sd" / name).mkdir(parents=True)
+    env = {"HOI_RETRY_BACKOFF": "0.2", "HOI_MAX_UPLOAD_MB": "2", "HOI_PRESIGN_SECONDS": "600",
+           "HOI_MODELS_DIR": str(models)}
     r = _hoi("stack", "up", "--state-dir", str(state), "--redis-db", str(REDIS_DB), "--workers", "inpainting=2",
              env=env)
     assert r.returncode == 0, r.stdout + r.stderr
     st = Stack.load(state)
+    st.models_dir = models
     yield st
     pids = [p["pid"] for p in st.processes]
     r = _hoi("stack", "down", "--state-dir", str(state))
@@ -306,3 +311,18 @@ def test_listing_health_metrics_and_openapi(stack, tiny_seq):
     assert {"/v1/jobs", "/v1/jobs/{job_id}", "/v1/jobs/{job_id}/artifacts", "/healthz", "/readyz"} <= set(api["paths"])
     body = api["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]
     assert {"multipart/form-data", "application/json"} <= set(body)
+
+
+def test_a_job_naming_weights_no_worker_has_is_refused(stack, tiny_seq):
+    before = _job_count_and_objects(stack)
+    absent = stack.models_dir / "elsewhere"
+    r = _submit(stack, _tar(tiny_seq, "s"), config=json.dumps({"completer": f"diffusion:{absent}"}))
+    assert r.status_code == 422, r.text
+    assert f"no worker has diffusion:{absent} (stage inpainting)" in r.json()["detail"]
+    assert _job_count_and_objects(stack) == before
+    ready = httpx.get(stack.gateway_url + "/readyz").json()  # what the workers reported at start
+    have = f"diffusion:{stack.models_dir / 'sd'}"
+    assert have in ready["models"]["inpainting"] and have in ready["models"]["flow"]  # the flow worker's dir too
+    r = _submit(stack, _tar(tiny_seq, "s"), config=json.dumps({"completer": have}))
+    assert r.status_code == 202, r.text
+    assert httpx.delete(f"{stack.gateway_url}/v1/jobs/{r.json()['id']}").status_code == 202

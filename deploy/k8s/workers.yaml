@@ -16,9 +16,12 @@ spec:
           image: hoi-amodal:latest
           command: ["celery", "-A", "services.flow.tasks", "worker", "-Q", "flow", "-c", "1", "--without-gossip", "--without-mingle", "-l", "info"]
           envFrom: [{configMapRef: {name: hoi-config}}, {secretRef: {name: hoi-s3}}]
-          env: [{name: HOI_METRICS_PORT, value: "9100"}]
+          env: [{name: HOI_METRICS_PORT, value: "9100"}, {name: HOI_MODELS_DIR, value: /models}]
+          volumeMounts: [{name: models, mountPath: /models, readOnly: true}]
           ports: [{name: metrics, containerPort: 9100}]
           resources: {requests: {cpu: "1", memory: 2Gi}, limits: {memory: 2Gi}}
+      # the weights of the learned backends, the same for every replica (jobs name them as KIND:/models/NAME)
+      volumes: [{name: models, persistentVolumeClaim: {claimName: hoi-models, readOnly: true}}]
 ---
 # scale flow workers on the length of their Redis list (KEDA)
 apiVersion: keda.sh/v1alpha1
@@ -50,9 +53,12 @@ spec:
           image: hoi-amodal:latest
           command: ["celery", "-A", "services.masking.tasks", "worker", "-Q", "masking", "-c", "1", "--without-gossip", "--without-mingle", "-l", "info"]
           envFrom: [{configMapRef: {name: hoi-config}}, {secretRef: {name: hoi-s3}}]
-          env: [{name: HOI_METRICS_PORT, value: "9100"}]
+          env: [{name: HOI_METRICS_PORT, value: "9100"}, {name: HOI_MODELS_DIR, value: /models}]
+          volumeMounts: [{name: models, mountPath: /models, readOnly: true}]
           ports: [{name: metrics, containerPort: 9100}]
           resources: {requests: {cpu: "1", memory: 2Gi}, limits: {memory: 2Gi}}
+      # the weights of the learned backends, the same for every replica (jobs name them as KIND:/models/NAME)
+      volumes: [{name: models, persistentVolumeClaim: {claimName: hoi-models, readOnly: true}}]
 ---
 # scale masking workers on the length of their Redis list (KEDA)
 apiVersion: keda.sh/v1alpha1
@@ -86,9 +92,12 @@ spec:
           image: hoi-amodal:latest
           command: ["celery", "-A", "services.inpainting.tasks", "worker", "-Q", "inpainting", "-c", "1", "--without-gossip", "--without-mingle", "-l", "info"]
           envFrom: [{configMapRef: {name: hoi-config}}, {secretRef: {name: hoi-s3}}]
-          env: [{name: HOI_METRICS_PORT, value: "9100"}]
+          env: [{name: HOI_METRICS_PORT, value: "9100"}, {name: HOI_MODELS_DIR, value: /models}]
+          volumeMounts: [{name: models, mountPath: /models, readOnly: true}]
           ports: [{name: metrics, containerPort: 9100}]
           resources: {requests: {cpu: "1", memory: 4Gi}, limits: {memory: 4Gi}}
+      # the weights of the learned backends, the same for every replica (jobs name them as KIND:/models/NAME)
+      volumes: [{name: models, persistentVolumeClaim: {claimName: hoi-models, readOnly: true}}]
 ---
 # scale inpainting workers on the length of their Redis list (KEDA)
 apiVersion: keda.sh/v1alpha1
@@ -120,9 +129,12 @@ spec:
           image: hoi-amodal:latest
           command: ["celery", "-A", "services.reconstruction.tasks", "worker", "-Q", "reconstruction", "-c", "1", "--without-gossip", "--without-mingle", "-l", "info"]
           envFrom: [{configMapRef: {name: hoi-config}}, {secretRef: {name: hoi-s3}}]
-          env: [{name: HOI_METRICS_PORT, value: "9100"}]
+          env: [{name: HOI_METRICS_PORT, value: "9100"}, {name: HOI_MODELS_DIR, value: /models}]
+          volumeMounts: [{name: models, mountPath: /models, readOnly: true}]
           ports: [{name: metrics, containerPort: 9100}]
           resources: {requests: {cpu: "1", memory: 4Gi}, limits: {memory: 4Gi}}
+      # the weights of the learned backends, the same for every replica (jobs name them as KIND:/models/NAME)
+      volumes: [{name: models, persistentVolumeClaim: {claimName: hoi-models, readOnly: true}}]
 ---
 # scale reconstruction workers on the length of their Redis list (KEDA)
 apiVersion: keda.sh/v1alpha1

@@ -300,7 +300,8 @@ def readyz(response: Response) -> dict:
             checks[name] = f"{type(e).__name__}: {e}"
     ready = all(v == "ok" for v in checks.values())
     response.status_code = 200 if ready else 503
-    return {"ready": ready, "checks": checks, "workers": sorted(jobs.db().smembers("hoi:workers")) if ready else []}
+    return {"ready": ready, "checks": checks, "workers": sorted(jobs.db().smembers("hoi:workers")) if ready else [],
+            "models": jobs.worker_models() if ready else {}}
 
 
 @app.get("/metrics")

@@ -14,6 +14,7 @@ import zipfile
 from dataclasses import asdict
 from pathlib import Path, PurePosixPath
 
+from hoi import model_hub
 from hoi.contract import InputError, describe_sequence, frames_from_video, load_sequence
 from hoi.pipeline import PipelineConfig
 
@@ -65,9 +66,13 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     """Validate the sequence at root (a directory under tmp) and create its job; returns the job record.
     `reconstruction`: fields of the 3D reconstruction, or False for none (default: on when camera.json is there)."""
     try:
-        cfg = PipelineConfig.from_dict(config or {}, load=False)  # model directories checked, loaded by workers
+        cfg = PipelineConfig.from_dict(config or {})
     except (TypeError, ValueError) as e:
         raise InputError(f"field 'config': {e}") from None
+    missing = jobs.missing_models(model_hub.required(cfg))
+    if missing:
+        raise InputError(f"field 'config': no worker has {', '.join(missing)}; give the workers of that stage the "
+                         "weights in their HOI_MODELS_DIR (`hoi models pull`) before submitting such a job")
     recon = None
     if reconstruction is not False:
         from hoi.reconstruction import recon_config

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from .contract import InputError
+from .model_hub import MODELS
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -211,6 +212,23 @@ def cmd_models_pull(args) -> int:
     return 0
 
 
+def cmd_segment(args) -> int:
+    from .segmentation import Prompt, SAM2Segmenter, check_request, parse_numbers, segment_sequence
+
+    prompts = {}
+    for role in ("target", "occluder"):
+        box = getattr(args, f"{role}_box")
+        prompts[role] = Prompt(
+            box=parse_numbers(box, 4, f"--{role}-box") if box else None,
+            points=[parse_numbers(v, 2, f"--{role}-point") for v in getattr(args, f"{role}_point")],
+            negative=[parse_numbers(v, 2, f"--{role}-negative") for v in getattr(args, f"{role}_negative")])
+    check_request(args.input, args.frame, prompts, args.force)  # before loading the model
+    out = segment_sequence(args.input, SAM2Segmenter(args.sam2, args.sam2_config), args.frame, prompts,
+                           force=args.force, progress=not args.quiet)
+    print(f"masks -> {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hoi", description="Occlusion-aware, temporally consistent amodal completion of "
                                 "human-object interaction video (see README for the data contract).")
@@ -222,7 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("input", help="input directory: frames/ or video.mp4, masks/target, masks/occluder, meta.json")
     r.add_argument("--out", required=True, help="output directory (replaced only when the run succeeds)")
     r.add_argument("--window", type=int, help="n, frames on each side of t in the support set (default 7)")
-    r.add_argument("--flow", help="flow backend: dis-medium (default), dis-fast, dis-ultrafast")
+    r.add_argument("--flow", help="flow backend: dis-medium (default), dis-fast, dis-ultrafast, raft-small:FILE, "
+                   "raft-large:FILE")
     r.add_argument("--attention", choices=("per_position", "paper", "mean"), help="fusion attention form")
     r.add_argument("--motion", choices=("target", "flow"), help="target-layer motion (default) or raw flow")
     r.add_argument("--completer", choices=("temporal", "spatial"), help="completion backend")
@@ -299,11 +318,30 @@ def build_parser() -> argparse.ArgumentParser:
     mo = sub.add_parser("models", help="model weights for the learned backends").add_subparsers(dest="models",
                                                                                                   required=True)
     mp = mo.add_parser("pull", help="download a model from its official hub (the only command that downloads)",
-                       description="Known: sd-inpainting (Stable Diffusion inpainting, for completer diffusion:DIR "
-                       "and encoder vae:DIR), clip-vit-b32 (CLIP, for HOI_CLIP_MODEL=DIR).")
+                       description="Known: " + "; ".join(f"{k} ({v[1]})" for k, v in MODELS.items()) + ".")
     mp.add_argument("name")
     mp.add_argument("dir", help="where the model directory goes")
     mp.set_defaults(func=cmd_models_pull)
+
+    sg = sub.add_parser("segment", help="make masks/ of a sequence that has none, with SAM 2 from prompts on one "
+                        "frame", description="Prompt SAM 2's video predictor on frame --frame with a box and/or "
+                        "points for the target and for the occluder, propagate through the video, and write "
+                        "INPUT/masks/target (the visible target: the occluder wins where they overlap) and "
+                        "INPUT/masks/occluder. Coordinates are pixels of the frame, x then y.")
+    sg.add_argument("input", help="input directory: frames/ or video.mp4, and meta.json")
+    sg.add_argument("--sam2", required=True, metavar="CHECKPOINT",
+                    help="SAM 2 checkpoint file (`hoi models pull sam2.1-hiera-tiny DIR`)")
+    sg.add_argument("--sam2-config", help="its model config (default: from the file name)")
+    sg.add_argument("--frame", type=int, default=0, help="the frame the prompts are on (default 0)")
+    for role in ("target", "occluder"):
+        sg.add_argument(f"--{role}-box", metavar="X0,Y0,X1,Y1", help=f"a box around the {role}")
+        sg.add_argument(f"--{role}-point", action="append", default=[], metavar="X,Y",
+                        help=f"a click on the {role} (repeatable)")
+        sg.add_argument(f"--{role}-negative", action="append", default=[], metavar="X,Y",
+                        help=f"a click that is not on the {role} (repeatable)")
+    sg.add_argument("--force", action="store_true", help="replace existing masks")
+    sg.add_argument("--quiet", action="store_true", help="no progress bar")
+    sg.set_defaults(func=cmd_segment)
 
     st = sub.add_parser("stack", help="the service as local processes (Redis, S3, gateway, workers)")
     stsub = st.add_subparsers(dest="stack", required=True)

@@ -198,8 +198,9 @@ def probe_video(path: Path) -> tuple[int, int, int, float]:
     return n, shape[0], shape[1], float(fps)
 
 
-def load_sequence(root: str | os.PathLike, check_masks: bool = True) -> Sequence:
-    """Open and validate an input directory; every problem is an InputError naming the file."""
+def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool = True) -> Sequence:
+    """Open and validate an input directory; every problem is an InputError naming the file. masks=False: the
+    frames and meta.json only (what `hoi segment` reads to make the masks)."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: input directory does not exist")
@@ -232,8 +233,8 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True) -> Sequence
     else:
         raise InputError(f"{root}: neither frames/ nor video.mp4 found")
 
-    mask_lists = []
-    for kind in ("target", "occluder"):
+    mask_lists = [[], []]
+    for kind in ("target", "occluder") if masks else ():
         d = root / "masks" / kind
         if not d.is_dir():
             raise InputError(f"{d}: missing mask directory")
@@ -244,7 +245,7 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True) -> Sequence
             for f, m in zip(frame_files, files):
                 if f.stem != m.stem:
                     raise InputError(f"{m}: does not pair with frame {f.name} (names must match)")
-        mask_lists.append(files)
+        mask_lists[kind == "occluder"] = files
     if check_masks:
         for files in mask_lists:
             for f in files:

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from .completion import CompletionRequest
+from .model_hub import check
 
 
 def _torch():
@@ -35,35 +36,13 @@ def _device_dtype():
     return torch.device("cpu"), torch.float32
 
 
-NEEDS = {"vae": ("vae",), "diffusion": ("unet", "vae", "text_encoder", "tokenizer", "scheduler")}
-
-
-def check_dir(path: str | Path, needs: tuple[str, ...]) -> Path:
-    """The layout of a local diffusers model directory, checked without loading anything."""
-    root = Path(path)
-    missing = [n for n in needs if not (root / n).is_dir()]
-    if missing:
-        raise ValueError(f"{root}: not a diffusers model directory (missing {', '.join(m + '/' for m in missing)}); "
-                         "weights are not downloaded at run time (see `hoi models pull`)")
-    return root
-
-
-def check_backend_name(name: str, role: str) -> None:
-    """A config's encoder or completer name, with its model directory's layout when it names one."""
-    kind, sep, path = name.partition(":")
-    if sep and kind in NEEDS:
-        check_dir(path, NEEDS[kind])
-    elif name not in {"encoder": ("identity", "identity-rgb"), "completer": ("temporal", "spatial")}[role]:
-        raise ValueError(f"unknown {role} {name!r}")
-
-
-def _model_dir(path: str | Path, needs: tuple[str, ...]) -> Path:
+def _model_dir(path: str | Path, kind: str) -> Path:
     try:
         import diffusers  # noqa: F401
     except ImportError:
         raise ValueError("the diffusion backends need diffusers and transformers: "
                          "pip install 'hoi-amodal[diffusion]'") from None
-    return check_dir(path, needs)
+    return check(kind, path)
 
 
 def pad8(img: np.ndarray, fill_edges: bool) -> np.ndarray:
@@ -90,7 +69,7 @@ class VAEEncoder:
     def __init__(self, path: str | Path):
         from diffusers import AutoencoderKL
 
-        root = _model_dir(path, NEEDS["vae"])
+        root = _model_dir(path, "vae")
         self.device, self.dtype = _device_dtype()
         self.vae = AutoencoderKL.from_pretrained(root, subfolder="vae").to(self.device, self.dtype).eval()
         self.sf = float(self.vae.config.scaling_factor)
@@ -127,7 +106,7 @@ class DiffusionCompleter:
         from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
         from transformers import CLIPTextModel, CLIPTokenizer
 
-        root = _model_dir(path, NEEDS["diffusion"])
+        root = _model_dir(path, "diffusion")
         self.device, self.dtype = _device_dtype()
         self.unet = UNet2DConditionModel.from_pretrained(root, subfolder="unet").to(self.device, self.dtype).eval()
         if self.unet.config.in_channels != 9:

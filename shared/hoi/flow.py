@@ -38,29 +38,45 @@ class DISFlow:
         self._dis = cv2.DISOpticalFlow_create(self.PRESETS[preset])
 
     def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-        a, b = _gray(src), _gray(dst)
-        h, w = a.shape
-        s = 1.0 if self.max_side is None else min(1.0, self.max_side / max(h, w))
-        if s == 1.0:
-            return self._dis.calc(a, b, None)
-        size = (round(w * s), round(h * s))
-        small = self._dis.calc(cv2.resize(a, size, interpolation=cv2.INTER_AREA),
-                               cv2.resize(b, size, interpolation=cv2.INTER_AREA), None)
-        flow = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
-        flow[..., 0] *= w / size[0]
-        flow[..., 1] *= h / size[1]
-        return flow
+        return at_most(self.max_side, lambda a, b: self._dis.calc(a, b, None), _gray(src), _gray(dst))
+
+
+def at_most(max_side: int | None, calc, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """calc(a, b) on the pair shrunk so that its longer side is at most max_side, the flow scaled back up in size
+    and magnitude to a's resolution."""
+    h, w = a.shape[:2]
+    s = 1.0 if max_side is None else min(1.0, max_side / max(h, w))
+    if s == 1.0:
+        return calc(a, b)
+    size = (round(w * s), round(h * s))
+    small = calc(cv2.resize(a, size, interpolation=cv2.INTER_AREA), cv2.resize(b, size, interpolation=cv2.INTER_AREA))
+    flow = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    flow[..., 0] *= w / size[0]
+    flow[..., 1] *= h / size[1]
+    return flow
 
 
 def _gray(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
 
 
+_LOADED: dict[str, FlowBackend] = {}
+
+
 def make_flow(name: str) -> FlowBackend:
-    """'dis-fast', 'dis-medium', 'dis-ultrafast' (default backends)."""
+    """'dis-fast', 'dis-medium', 'dis-ultrafast' (default backends), or 'raft-small:FILE' / 'raft-large:FILE' for
+    torchvision's RAFT from a local checkpoint (loaded once per process)."""
     if name.startswith("dis-"):
         return DISFlow(name[4:])
-    raise ValueError(f"unknown flow backend {name!r}; available: dis-ultrafast, dis-fast, dis-medium")
+    kind, sep, path = name.partition(":")
+    if sep and kind in ("raft-small", "raft-large"):
+        if name not in _LOADED:
+            from .learned_flow import RAFTFlow
+
+            _LOADED[name] = RAFTFlow(kind[5:], path)
+        return _LOADED[name]
+    raise ValueError(f"unknown flow backend {name!r}; available: dis-ultrafast, dis-fast, dis-medium, "
+                     "raft-small:FILE, raft-large:FILE")
 
 
 def warp_backward(img: np.ndarray, flow: np.ndarray, border_value: float = 0.0) -> np.ndarray:

@@ -11,13 +11,14 @@ import platform
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Callable, Iterable
 
 import cv2
 import numpy as np
 
-from . import __version__
+from . import __version__, model_hub
 from .btf_warping import (PairMotion, WarpedSupport, dilate, erode, fit_target_motion, sample_at, support_set,
                           warp_support)
 from .completion import CompletionRequest, frame_seed, make_completer
@@ -45,9 +46,9 @@ class PipelineConfig:
     fb_check: bool = True
     roi_margin: int = 16
 
-    def validate(self, load: bool = True) -> "PipelineConfig":
-        """Check every field; with load=False, model directories are checked for their layout but not loaded
-        (the gateway validates a job this way; the workers load)."""
+    def validate(self) -> "PipelineConfig":
+        """Check every field, backend names included, without touching model files: workers load the models when
+        they first run them, and the job service checks them against what its workers have (model_hub)."""
         def bad(field_name, allowed):
             raise ValueError(f"config field {field_name!r} = {getattr(self, field_name)!r}; expected one of {allowed}")
 
@@ -63,21 +64,16 @@ class PipelineConfig:
             bad("projection", ("auto", "temporal"))
         if self.completion_region not in ("occlusion", "occluder"):
             bad("completion_region", ("occlusion", "occluder"))
-        make_flow(self.flow)
-        if not load:
-            from .diffusion import check_backend_name
-
-            check_backend_name(self.encoder, "encoder"), check_backend_name(self.completer, "completer")
-            return self
-        make_completer(self.completer, make_encoder(self.encoder))
+        for role in ("flow", "encoder", "completer"):
+            model_hub.parse(role, getattr(self, role))
         return self
 
     @classmethod
-    def from_dict(cls, d: dict, load: bool = True) -> "PipelineConfig":
+    def from_dict(cls, d: dict) -> "PipelineConfig":
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown config field(s): {sorted(unknown)}")
-        return cls(**d).validate(load)
+        return cls(**d).validate()
 
 
 @dataclass
@@ -133,14 +129,21 @@ class _Window:
 
     def __init__(self, seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None = None):
         self.seq, self.cfg, self.timer, self.motions = seq, config, timer, motions
-        self.flow = make_flow(config.flow) if motions is None else None
-        self.encoder = make_encoder(config.encoder)
         self.frames, self.visible, self.occluder, self.features, self.boxes = {}, {}, {}, {}, {}
         # what a neighbour contributes to warping: its visible mask shrunk and its occluder grown by a pixel, so
         # samples on either edge count as unseen; made once per frame, not once per frame that uses it
         self.visible_core, self.occluder_wide = {}, {}
         self.forward: dict[int, PairMotion] = {}
         self.backward: dict[int, PairMotion] = {}
+
+    # loaded on first use, so a stage loads only the models it runs (the masking stage neither flow nor encoder)
+    @cached_property
+    def flow(self):
+        return make_flow(self.cfg.flow)
+
+    @cached_property
+    def encoder(self):
+        return make_encoder(self.cfg.encoder)
 
     def load(self, k: int, image: bool = True) -> None:
         """Masks of frame k, and with image=True its frame and features (occlusion identification from points
@@ -195,7 +198,7 @@ class _Window:
         support = warp_support(
             t, support_set(t, cfg.window, seq.n_frames), roi, (seq.height, seq.width), self.forward, self.backward,
             self.features if features else None, self.visible_core, self.occluder_wide,
-            feature_scale=self.encoder.scale, use_flow=cfg.warping, fb_check=cfg.fb_check,
+            feature_scale=self.encoder.scale if features else 1.0, use_flow=cfg.warping, fb_check=cfg.fb_check,
         )
         self.timer.add("btf_warping", t0)
         return support
@@ -367,7 +370,7 @@ def versions() -> dict:
 
 
 def backends(config: PipelineConfig) -> dict:
-    return {"flow": config.flow, "encoder": make_encoder(config.encoder).name, "completer": config.completer,
+    return {"flow": config.flow, "encoder": config.encoder, "completer": config.completer,
             "attention": config.attention, "motion": config.motion}
 
 
