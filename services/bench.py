@@ -9,6 +9,7 @@ run without 3D reconstruction (`hoi bench recon` measures that), so both sides d
 from __future__ import annotations
 
 import io
+import os
 import re
 import subprocess
 import sys
@@ -37,6 +38,24 @@ def _s3_bytes(urls: list[str]) -> float:
         text = httpx.get(url, timeout=10).text
         total += sum(float(v) for v in re.findall(r'^hoi_s3_bytes_total\{direction="\w+"\} (\S+)$', text, re.M))
     return total
+
+
+def _cpu_seconds(st) -> dict[str, float]:
+    """CPU seconds (user + system) so far of each process group the stack started (a Celery worker's group holds
+    its pool process too), and of the machine's redis-server."""
+    tick = os.sysconf("SC_CLK_TCK")
+    groups = {p["pid"]: p["name"] for p in st.processes}
+    out: dict[str, float] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue  # gone meanwhile
+        comm, fields = text[text.index("(") + 1:text.rindex(")")], text[text.rindex(")") + 2:].split()
+        name = groups.get(int(fields[2])) or ("redis" if comm == "redis-server" else None)
+        if name:
+            out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
 
 
 def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.2) -> dict:
@@ -90,7 +109,9 @@ def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300,
             if w == 1:
                 one = _run_jobs(st, archives[:1], chunk_size)
                 overhead = one["wall_s"] / local_s - 1
+            cpu0 = _cpu_seconds(st)
             r = _run_jobs(st, archives, chunk_size)
+            cpu = {k: round(v - cpu0.get(k, 0.0), 1) for k, v in _cpu_seconds(st).items()}
             urls = [f"{st.gateway_url}/metrics"] + [f"http://127.0.0.1:{p}/metrics"
                                                     for p in st.worker_metrics_ports().values()]
             moved = _s3_bytes(urls)
@@ -99,7 +120,8 @@ def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300,
         n_frames = frames * (len(archives) + (1 if w == 1 else 0))  # W=1 also ran the overhead job
         rows.append({"workers": w, "jobs": jobs, "frames_per_job": frames, "fps": frames * jobs / r["wall_s"],
                      "wall_s": r["wall_s"], "latency_mean_s": sum(r["latency_s"]) / jobs,
-                     "latency_max_s": max(r["latency_s"]), "s3_bytes_per_frame": moved / n_frames})
+                     "latency_max_s": max(r["latency_s"]), "s3_bytes_per_frame": moved / n_frames,
+                     "cpu_s": cpu})
     result = {"size": list(size), "chunk_size": chunk_size, "hoi_run_s": local_s, "overhead": overhead,
               "rows": rows}
     base = next((r for r in rows if r["workers"] == 1), None)

@@ -49,9 +49,24 @@ class PairMotion:
         return self._flow
 
     def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Displacement at positions (x, y) [h, w] float32 (pixel coordinates of the source frame)."""
+        """Displacement at positions (x, y) [h, w] float32 (pixel coordinates of the source frame). A parametric
+        motion is evaluated exactly where it is asked, with no dense field and no lookup (and beyond the frame's
+        edge, where a lookup would repeat the edge: such points are out of bounds for warping anyway)."""
+        if self.H is not None:
+            nx, ny = apply_matrix(self.H, x, y)
+            return nx - x, ny - y
         d = cv2.remap(self.flow, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return d[..., 0], d[..., 1]
+
+
+def apply_matrix(H: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """H (3x3) applied to points (x, y), in the points' float32 (the matrix entries as Python floats keep it so)."""
+    (a, b, c), (d, e, f), (g, h, i) = H.tolist()
+    nx, ny = a * x + b * y + c, d * x + e * y + f
+    if g == 0 and h == 0 and i == 1:  # affine: similarities and the fits' fallback translation
+        return nx, ny
+    w = g * x + h * y + i
+    return nx / w, ny / w
 
 
 _KERNELS = {r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) for r in range(1, 16)}
@@ -172,13 +187,14 @@ def compose_positions(steps: list[PairMotion], checks: list[PairMotion], x: np.n
 
 
 def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray, scale: float = 1.0,
-              interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+              interpolation: int = cv2.INTER_LINEAR, out: np.ndarray | None = None) -> np.ndarray:
     """Sample a (feature) image at image-pixel positions; features at scale s (e.g. 1/8 for a VAE latent)
-    are looked up at the rescaled positions, which rescales the flow in size and magnitude."""
+    are looked up at the rescaled positions, which rescales the flow in size and magnitude. `out`: where to write
+    (a slice of the caller's stack, saving a copy)."""
     if scale != 1.0:
         x = (x + 0.5) * scale - 0.5
         y = (y + 0.5) * scale - 0.5
-    return cv2.remap(img, x.astype(np.float32), y.astype(np.float32), interpolation,
+    return cv2.remap(img, np.asarray(x, np.float32), np.asarray(y, np.float32), interpolation, dst=out,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
@@ -212,18 +228,19 @@ def warp_support(t: int, taus: list[int], roi: tuple[int, int, int, int], size: 
         ones = np.ones(gx.shape, bool)
         positions = {tau: (gx, gy, ones) for tau in taus}
 
-    feats, vis, obs = [], [], []
-    for tau in taus:
+    h, w, K = y1 - y0, x1 - x0, len(taus)
+    feats = None
+    if features is not None:
+        z = features[t]
+        feats = np.empty((K, h, w) + z.shape[2:], np.float32)
+    vis, obs = np.empty((K, h, w), np.float32), np.empty((K, h, w), np.float32)
+    sample = np.empty((h, w), np.float32)
+    for i, tau in enumerate(taus):  # each sample written straight into its stack
         x, y, ok = positions[tau]
-        if features is not None:
-            feats.append(sample_at(features[tau], x, y, feature_scale))
-        v = sample_at(visible[tau].astype(np.float32), x, y) > 0.5
-        o = sample_at(occluder[tau].astype(np.float32), x, y, interpolation=cv2.INTER_LINEAR) < 0.5
-        vis.append((v & ok).astype(np.float32))
-        obs.append((o & ok).astype(np.float32))
-    if not taus:
-        h, w = y1 - y0, x1 - x0
-        c = features[t].shape[2] if features is not None and features[t].ndim == 3 else 1
-        return WarpedSupport([], None if features is None else np.zeros((0, h, w, c), np.float32),
-                             np.zeros((0, h, w), np.float32), np.zeros((0, h, w), np.float32))
-    return WarpedSupport(list(taus), np.stack(feats) if features is not None else None, np.stack(vis), np.stack(obs))
+        if feats is not None:
+            sample_at(features[tau].astype(np.float32, copy=False), x, y, feature_scale, out=feats[i])
+        sample_at(np.asarray(visible[tau], np.float32), x, y, out=sample)  # no copy when the caller keeps float32
+        np.logical_and(sample > 0.5, ok, out=vis[i], casting="unsafe")
+        sample_at(np.asarray(occluder[tau], np.float32), x, y, out=sample)
+        np.logical_and(sample < 0.5, ok, out=obs[i], casting="unsafe")
+    return WarpedSupport(list(taus), feats, vis, obs)

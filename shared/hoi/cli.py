@@ -197,7 +197,8 @@ def cmd_bench_service(args) -> int:
                       chunk_size=args.chunk_size)
     for row in r["rows"]:
         print(f"W={row['workers']}: {row['fps']:.2f} frames/s end to end, job latency {row['latency_mean_s']:.1f}s "
-              f"mean, {row['s3_bytes_per_frame'] / 1024:.1f} KiB/frame through S3")
+              f"mean, {row['s3_bytes_per_frame'] / 1024:.1f} KiB/frame through S3; CPU s: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in sorted(row["cpu_s"].items())))
     print(f"speedup W={max(args.workers)} vs W=1: {r.get('speedup', float('nan')):.2f}x; "
           f"service overhead vs `hoi run` (W=1, one job): {r['overhead']:+.1%}")
     if args.json:

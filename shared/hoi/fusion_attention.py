@@ -41,8 +41,29 @@ def fuse(mode: str, z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarr
 def _weighted(support: WarpedSupport, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     total = weights.sum(0)
     valid = total > 1e-6
-    fused = np.einsum("khw,khwc->hwc", weights, support.features) / np.maximum(total, 1e-6)[..., None]
+    fused = weighted_sum(weights, support.features) / np.maximum(total, 1e-6)[..., None]
     return fused.astype(np.float32), valid
+
+
+def squared_distance(features: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """|features[k] - z|^2 at every point, [K, h, w]. The channel sum is OpenCV's per-pixel transform: the same
+    values as numpy's sum over the short last axis, which does not vectorise and took 3x longer."""
+    K, h, w, C = features.shape
+    d = features - z[None]
+    np.multiply(d, d, out=d)
+    if C > 4:  # cv2.transform takes up to 4 channels
+        return d.sum(-1)
+    return cv2.transform(d.reshape(K * h, w, C), np.ones((1, C), np.float32)).reshape(K, h, w)
+
+
+def weighted_sum(weights: np.ndarray, features: np.ndarray) -> np.ndarray:
+    """sum_k weights[k] * features[k] over [K, h, w] (or [K]) weights and [K, h, w, C] features, channel by channel:
+    the same values as one einsum over the channel axis, 3x faster (einsum does not vectorise a short last axis)."""
+    w = weights if weights.ndim == 3 else weights[:, None, None]
+    out = np.empty(features.shape[1:], np.result_type(w, features))
+    for c in range(features.shape[-1]):
+        out[..., c] = np.einsum("khw,khw->hw", np.broadcast_to(w, features.shape[:3]), features[..., c])
+    return out
 
 
 def paper_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -53,7 +74,7 @@ def paper_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarr
     logits = (q @ k.T)[0] / np.sqrt(d)
     w = np.exp(logits - logits.max())
     w /= w.sum()
-    fused = np.einsum("k,khwc->hwc", w, support.features).astype(np.float32)
+    fused = weighted_sum(w, support.features).astype(np.float32)
     # the weighted share of neighbours that really saw each point
     valid = np.einsum("k,khw->hw", w, support.visible) >= 0.5
     return fused, valid
@@ -63,7 +84,7 @@ def per_position_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: n
                            window: int = 21, distance_penalty: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     vis_t = visible_t.astype(np.float32)
     K = len(support.taus)
-    residual = ((support.features - z_t[None]) ** 2).sum(-1)  # [K, h, w]
+    residual = squared_distance(support.features, z_t)  # [K, h, w]
     logits = np.empty_like(residual)
     global_err = np.empty(K, np.float32)
     for i in range(K):
@@ -78,10 +99,10 @@ def per_position_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: n
         g = global_err[i] if np.isfinite(global_err[i]) else 10 * scale
         local = np.where(den > 0.05, num / np.maximum(den, 1e-6), g)
         logits[i] = -local / scale - distance_penalty * abs(tau - t)
-    logits = np.where(support.visible > 0.5, logits, -np.inf)
+    logits[support.visible <= 0.5] = -np.inf
     top = logits.max(0)
     valid = np.isfinite(top)
-    w = np.exp(logits - np.where(valid, top, 0)[None])
-    w = np.where(valid[None], w, 0.0).astype(np.float32)
+    logits -= np.where(valid, top, 0)[None]
+    w = np.exp(logits, out=logits)  # 0 wherever the neighbour did not see the point, so 0 where nothing is valid
     fused, _ = _weighted(support, w)
     return fused, valid

@@ -46,10 +46,9 @@ def alpha_shape_mask(uv: np.ndarray, height: int, width: int, alpha_factor: floa
     area = 0.5 * np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
     radius = la * lb * lc / np.maximum(4 * area, 1e-9)
     keep = radius < alpha_factor * np.median(radius)
-    polys = [p.reshape(-1, 1, 2).astype(np.int32) for p in np.stack([a, b, c], 1)[keep]]
+    polys = list(np.stack([a, b, c], 1)[keep].astype(np.int32).reshape(-1, 3, 1, 2))
     cv2.fillPoly(mask, polys, 1)
-    for p in polys:  # fillPoly leaves slivers of thin triangles unfilled
-        cv2.polylines(mask, [p], True, 1)
+    cv2.polylines(mask, polys, True, 1)  # fillPoly leaves slivers of thin triangles unfilled
     return mask > 0
 
 

@@ -154,8 +154,8 @@ class _Window:
             self.visible[k] = seq.target_mask(k)
             self.occluder[k] = seq.occluder_mask(k)
             self.boxes[k] = _bbox(self.visible[k])
-            self.visible_core[k] = erode(self.visible[k], 1)
-            self.occluder_wide[k] = dilate(self.occluder[k], 1)
+            self.visible_core[k] = erode(self.visible[k], 1).astype(np.float32)  # as warping samples them
+            self.occluder_wide[k] = dilate(self.occluder[k], 1).astype(np.float32)
         if image and k not in self.frames:
             self.frames[k] = seq.frame(k)
             t0 = self.timer.add("read", t0)
