@@ -3,7 +3,7 @@
 For each worker count W a fresh stack starts with W workers that each consume every stage queue (one pool process,
 one compute thread each), so the figure measures horizontal scaling, not stage pipelining. J synthetic jobs are
 submitted at once over HTTP; throughput is all their frames over the time from the first submission to the last
-job's success. The overhead row is one job alone on W = 1 against `hoi run` (one thread) on the same input. Jobs
+job's success. The overhead row is one job alone on W = 1 against `hoi run` (one thread) on the same input, run just before and just after it. Jobs
 run without 3D reconstruction (`hoi bench recon` measures that), so both sides do the same work.
 """
 from __future__ import annotations
@@ -58,14 +58,17 @@ def _cpu_seconds(st) -> dict[str, float]:
     return out
 
 
-def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.2) -> dict:
+def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.5) -> dict:
+    """Submit, then poll every `poll` s over one kept-alive connection: the client shares the machine with the
+    stack, and a connection (and an httpx client) per poll costs the gateway and the client CPU the workers need."""
     gw = st.gateway_url
+    http = httpx.Client(timeout=300)
     started = time.perf_counter()
     submitted, ids = {}, []
     for a in archives:
         t0 = time.perf_counter()
-        r = httpx.post(gw + "/v1/jobs", files={"archive": ("seq.tar", a)}, data={"chunk_size": str(chunk_size), "reconstruction": "false"},
-                       timeout=300)
+        r = http.post(gw + "/v1/jobs", files={"archive": ("seq.tar", a)},
+                      data={"chunk_size": str(chunk_size), "reconstruction": "false"})
         r.raise_for_status()
         ids.append(r.json()["id"])
         submitted[ids[-1]] = t0
@@ -73,12 +76,13 @@ def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.2) -> 
     while len(done) < len(ids):
         for i in ids:
             if i not in done:
-                job = httpx.get(f"{gw}/v1/jobs/{i}", timeout=30).json()
+                job = http.get(f"{gw}/v1/jobs/{i}").json()
                 if job["state"] in ("failed", "cancelled"):
                     raise RuntimeError(f"benchmark job {i} {job['state']}: {job.get('error')}")
                 if job["state"] == "succeeded":
                     done[i] = time.perf_counter()
         time.sleep(poll)
+    http.close()
     lat = [done[i] - submitted[i] for i in ids]
     return {"wall_s": max(done.values()) - started, "latency_s": lat}
 
@@ -93,12 +97,15 @@ def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300,
     seqs = [synth_sequence(tmp / f"seq{j}", frames=frames, seed=j, size=size) for j in range(jobs)]
     archives = [_archive(s) for s in seqs]
 
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "hoi.cli", "run", str(seqs[0]), "--out", str(tmp / "local"), "--threads",
-                    "--quiet"], check=True, capture_output=True)
-    local_s = time.perf_counter() - t0
+    def local_run() -> float:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "hoi.cli", "run", str(seqs[0]), "--out", str(tmp / "local"),
+                        "--threads", "--quiet"], check=True, capture_output=True)
+        return time.perf_counter() - t0
 
-    rows, overhead = [], None
+    local = [local_run()]
+
+    rows, overhead, one = [], None, {"wall_s": None}
     for w in workers:
         try:
             redis.Redis(db=BENCH_REDIS_DB).flushdb()
@@ -106,9 +113,10 @@ def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300,
             pass
         st = stack_mod.up(tmp / f"stack-w{w}", workers={}, generalists=w, redis_db=BENCH_REDIS_DB)
         try:
-            if w == 1:
+            if w == 1:  # `hoi run` just before and just after the one job: the machine's speed drifts
                 one = _run_jobs(st, archives[:1], chunk_size)
-                overhead = one["wall_s"] / local_s - 1
+                local.append(local_run())
+                overhead = one["wall_s"] / (sum(local) / len(local)) - 1
             cpu0 = _cpu_seconds(st)
             r = _run_jobs(st, archives, chunk_size)
             cpu = {k: round(v - cpu0.get(k, 0.0), 1) for k, v in _cpu_seconds(st).items()}
@@ -122,7 +130,8 @@ def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300,
                      "wall_s": r["wall_s"], "latency_mean_s": sum(r["latency_s"]) / jobs,
                      "latency_max_s": max(r["latency_s"]), "s3_bytes_per_frame": moved / n_frames,
                      "cpu_s": cpu})
-    result = {"size": list(size), "chunk_size": chunk_size, "hoi_run_s": local_s, "overhead": overhead,
+    result = {"size": list(size), "chunk_size": chunk_size, "hoi_run_s": local, "overhead": overhead,
+              "one_job_s": one["wall_s"],
               "rows": rows}
     base = next((r for r in rows if r["workers"] == 1), None)
     if base is not None and len(rows) > 1:

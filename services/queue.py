@@ -31,7 +31,11 @@ app.conf.update(
 
 def enqueue(job_id: str, stage: str, n_chunks: int) -> None:
     for i in range(n_chunks):
-        app.send_task(f"hoi.{stage}", args=[job_id, i], queue=stage)
+        send(job_id, stage, i)
+
+
+def send(job_id: str, stage: str, chunk: int) -> None:
+    app.send_task(f"hoi.{stage}", args=[job_id, chunk], queue=stage)
 
 
 @signals.worker_process_init.connect

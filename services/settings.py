@@ -35,6 +35,8 @@ class Settings(BaseSettings):
     cache_dir: str | None = Field(None, description="where a worker keeps the input files it fetched; default: "
                                   "a folder of its own under the system's temporary directory")
     cache_jobs: int = Field(4, ge=1, description="a worker keeps the inputs of this many recent jobs")
+    decoded_cache_mb: float = Field(512, ge=0, description="memory a worker process keeps decoded input frames "
+                                    "and masks in, for its next chunks (0: decode every time)")
     transfer_threads: int = Field(8, ge=1, description="parallel S3 transfers per process")
     models_dir: str | None = Field(None, description="the weights this worker has, one file or directory each "
                                    "(`hoi models pull NAME DIR`); a job naming others is refused at submission")

@@ -62,8 +62,9 @@ def untar_files(data: bytes, root: Path) -> None:
 
 
 def encode_npz(arrays: dict) -> bytes:
+    """Not compressed: hand-offs are PNG bytes and 3x3 matrices, which zlib only makes slower to write and read."""
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez(buf, **arrays)
     return buf.getvalue()
 
 

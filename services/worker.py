@@ -12,8 +12,10 @@ import shutil
 import socket
 import tempfile
 import time
+from collections import OrderedDict
+from collections.abc import MutableMapping
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Callable
 
@@ -52,6 +54,7 @@ class Chunk:
     store: Store
     workdir: Path
     stopped: bool = False
+    reported: float = 0.0  # when progress was last written
 
     @cached_property
     def config(self) -> PipelineConfig:  # the gateway validated it; each stage loads only the backends it runs
@@ -77,7 +80,7 @@ class Chunk:
         for g, data in zip(missing, self.store.get_many([pack_key(self.job_id, g) for g in missing]).values()):
             untar_files(data, root)
             (root / f".pack-{g}").touch()  # after the files: a pack is there whole or not at all
-        return open_described(root, d)
+        return open_described(root, d, decoded=DECODED.of_job(self.job_id))
 
     def job_chunk(self, i: int) -> range:
         """Core frames of chunk i of this job."""
@@ -88,13 +91,14 @@ class Chunk:
         return [i for i, r in enumerate(jobs.chunk_ranges(self.desc["n_frames"], self.job["chunk_size"]))
                 if r.start < frames.stop and frames.start < r.stop]
 
-    def handed(self, kind: str, frames: range) -> dict[str, np.ndarray]:
-        """What the previous stage's chunks meeting `frames` handed on, merged."""
+    def handed_each(self, kind: str, frames: range) -> list[dict[str, np.ndarray]]:
+        """What each of the previous stage's chunks meeting `frames` handed on."""
         keys = [handoff_key(self.job_id, kind, i) for i in self.chunks_of(frames)]
-        out = {}
-        for data in self.store.get_many(keys).values():
-            out.update(decode_npz(data))
-        return out
+        return [decode_npz(data) for data in self.store.get_many(keys).values()]
+
+    def handed(self, kind: str, frames: range) -> dict[str, np.ndarray]:
+        """The same, merged (for hand-offs keyed by frame)."""
+        return {k: v for arrays in self.handed_each(kind, frames) for k, v in arrays.items()}
 
     def hand_on(self, kind: str, arrays: dict[str, np.ndarray]) -> None:
         self.store.put(handoff_key(self.job_id, kind, self.index), encode_npz(arrays))
@@ -102,12 +106,13 @@ class Chunk:
     def motions(self, pairs: range) -> Callable:
         """A MotionSource reading the flow stage's pair motions; fetched on first use (with points, the masking
         stage never asks)."""
-        cache: dict[str, np.ndarray] = {}
+        cache: dict[int, tuple] = {}
 
         def source(k: int):
             if not cache:
-                cache.update(self.handed("motion", pairs))
-            return unpack_motions(cache[f"{k:05d}"].tobytes())
+                for arrays in self.handed_each("motion", pairs):
+                    cache.update(unpack_motions(arrays))
+            return cache[k]
 
         return source
 
@@ -117,12 +122,66 @@ class Chunk:
         return self.stopped
 
     def progress(self, frames_done: int) -> None:
-        jobs.chunk_update(self.job_id, self.stage, self.index, frames_done=frames_done)
+        """At most twice a second: a status poll needs no more, and each update is two Redis round trips."""
+        now = time.monotonic()
+        if now - self.reported >= 0.5:
+            self.reported = now
+            jobs.chunk_update(self.job_id, self.stage, self.index, frames_done=frames_done)
 
 
 def png_array(img: np.ndarray) -> np.ndarray:
     """An image as its PNG bytes, in an array (hand-off objects are npz)."""
     return np.frombuffer(encode_png(img), np.uint8)
+
+
+@lru_cache(maxsize=16)
+def described(st: Store, job_id: str) -> dict:
+    """A job's input/sequence.json, read once per process: it never changes after submission."""
+    return json.loads(st.get(job_prefix(job_id) + "input/sequence.json"))
+
+
+class DecodedCache:
+    """The decoded input arrays (frames, masks, point clouds) of recent jobs in this process, within a byte budget,
+    least recently used out first. One worker runs a job's chunks of every stage it consumes, and each chunk reads
+    its halo too: without it a frame is decoded up to 5 times (flow, masking, inpainting, halos of two chunks)."""
+
+    def __init__(self, budget_bytes: int):
+        self.items: OrderedDict = OrderedDict()
+        self.budget, self.size = budget_bytes, 0
+
+    def of_job(self, job_id: str) -> "MutableMapping":
+        cache = self
+
+        class View(MutableMapping):
+            def __getitem__(self, key):
+                value = cache.items[(job_id, key)]
+                cache.items.move_to_end((job_id, key))
+                return value
+
+            def __setitem__(self, key, value):
+                cache.put((job_id, key), value)
+
+            def __delitem__(self, key):
+                cache.size -= cache.items.pop((job_id, key)).nbytes
+
+            def __iter__(self):
+                return (k[1] for k in list(cache.items) if k[0] == job_id)
+
+            def __len__(self):
+                return sum(1 for k in cache.items if k[0] == job_id)
+
+        return View()
+
+    def put(self, key, value: np.ndarray) -> None:
+        if key in self.items:
+            self.size -= self.items.pop(key).nbytes
+        self.items[key] = value
+        self.size += value.nbytes
+        while self.size > self.budget and self.items:
+            self.size -= self.items.popitem(last=False)[1].nbytes
+
+
+DECODED = DecodedCache(int(settings().decoded_cache_mb * 2**20))
 
 
 def input_cache(job_id: str) -> Path:
@@ -151,13 +210,12 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
     jobs.set_state(job_id, "running", stage=stage)
     attempt = task.request.retries + 1
     jobs.chunk_update(job_id, stage, index, state="running", worker=task.request.hostname or socket.gethostname(),
-                      attempt=attempt)
+                      attempt=attempt, started=round(time.time(), 3))
     st = store()
     started = time.perf_counter()
     try:
         with tempfile.TemporaryDirectory(prefix=f"hoi-{stage}-") as tmp:
-            chunk = Chunk(job_id, stage, index, jobs.get(job_id), json.loads(
-                st.get(job_prefix(job_id) + "input/sequence.json")), st, Path(tmp))
+            chunk = Chunk(job_id, stage, index, jobs.get(job_id), described(st, job_id), st, Path(tmp))
             frames, steps = work(chunk)
     except Exception as e:  # any failure of a chunk: retried a bounded number of times, then the job fails
         if jobs.state(job_id) in jobs.TERMINAL:
@@ -182,6 +240,7 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
     for step, v in steps.items():
         metrics.STAGE_SECONDS.labels(stage, step).inc(v)
     jobs.chunk_update(job_id, stage, index, state="done", frames_done=frames, seconds=round(seconds, 3),
+                      finished=round(time.time(), 3),
                       steps={k: round(v, 4) for k, v in steps.items()})
     if jobs.chunk_done(job_id, stage, index):
         following = jobs.STAGES.index(stage) + 1

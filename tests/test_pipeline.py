@@ -86,14 +86,17 @@ def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq):
 
     seq = load_sequence(tiny_seq)
     cfg = PipelineConfig()
-    stored, masks = {}, {}
-    for a in range(0, seq.n_frames - 1, 6):  # flow chunks of 6 pairs
-        pair_motions(seq, cfg, range(a, min(a + 6, seq.n_frames - 1)),
-                     lambda k, f, b: stored.__setitem__(k, pack_motions(f, b)))
+    stored, masks, handed = {}, {}, []
+    for a in range(0, seq.n_frames - 1, 6):  # flow chunks of 6 pairs, each handing on one set of arrays
+        chunk = {}
+        pair_motions(seq, cfg, range(a, min(a + 6, seq.n_frames - 1)), lambda k, f, b: chunk.__setitem__(k, (f, b)))
+        handed.append(pack_motions(chunk))
+    for arrays in handed:
+        stored.update(unpack_motions(arrays))
     assert sorted(stored) == list(range(seq.n_frames - 1))
 
     def motions(k):
-        return unpack_motions(stored[k])
+        return stored[k]
 
     def keep(m):  # masks travel as PNG
         dec = lambda a: cv2.imdecode(np.frombuffer(encode_png(a), np.uint8), cv2.IMREAD_UNCHANGED) > 0
@@ -104,5 +107,5 @@ def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq):
         core = range(a, min(a + 5, seq.n_frames))
         identify_frames(seq, cfg, core, keep, motions=motions)
         complete_frames(seq, cfg, core=core, on_frame=staged.append, motions=motions, masks=masks.__getitem__)
-    assert len(stored[3]) < 2000  # a parametric pair travels as two 3x3 matrices, not two dense flows
+    assert all(set(a) == {"pairs", "H", "size"} for a in handed)  # parametric pairs travel as 3x3 matrices alone
     assert _digest(staged) == _digest(_run(seq))

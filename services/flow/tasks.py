@@ -4,8 +4,6 @@ Each pair is computed by exactly one chunk; the chunk hands on its pairs' packed
 target-layer motion is two 3x3 matrices) in one object, which the masking and inpainting workers compose over their
 windows.
 """
-import numpy as np
-
 from hoi.btf_warping import pack_motions
 from hoi.pipeline import pair_motions
 
@@ -17,14 +15,14 @@ def work(chunk: Chunk) -> tuple[int, dict]:
     T = chunk.desc["n_frames"]
     pairs = range(chunk.core.start, min(chunk.core.stop, T - 1))
     seq = chunk.sequence(range(pairs.start, pairs.stop + 1) if len(pairs) else range(0))
-    packed = {}
+    motions = {}
 
     def on_pair(k, forward, backward):
-        packed[f"{k:05d}"] = np.frombuffer(pack_motions(forward, backward), np.uint8)
-        chunk.progress(len(packed))
+        motions[k] = forward, backward
+        chunk.progress(len(motions))
 
     steps = pair_motions(seq, chunk.config, pairs, on_pair, should_stop=chunk.should_stop)
-    chunk.hand_on("motion", packed)
+    chunk.hand_on("motion", pack_motions(motions))
     return len(pairs), steps
 
 

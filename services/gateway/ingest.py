@@ -11,6 +11,7 @@ import shutil
 import tarfile
 import uuid
 import zipfile
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path, PurePosixPath
 
@@ -19,7 +20,7 @@ from hoi.contract import InputError, describe_sequence, frames_from_video, load_
 from hoi.pipeline import PipelineConfig
 
 from .. import jobs
-from ..queue import enqueue
+from ..queue import send
 from ..storage import PACK_FRAMES, Store, job_prefix, pack_groups, pack_key, tar_files
 
 
@@ -103,22 +104,18 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     job_id = uuid.uuid4().hex
     prefix = job_prefix(job_id) + "input/"
     objects = {prefix + n: (root / n).read_bytes() for n in ["meta.json"] + (["camera.json"] if desc["camera"] else [])}
-    for g in pack_groups(range(desc["n_frames"])):
-        frames = range(g * PACK_FRAMES, min((g + 1) * PACK_FRAMES, desc["n_frames"]))
-        objects[pack_key(job_id, g)] = tar_files(root, [desc[kind][t] for kind in ("frames", "target", "occluder",
-                                                                                 "points") if desc[kind] for t in frames])
-    n_chunks = len(jobs.chunk_ranges(desc["n_frames"], chunk_size))
+    objects[prefix + "sequence.json"] = json.dumps(desc).encode()
+    chunks = jobs.chunk_ranges(desc["n_frames"], chunk_size)
     record = {"name": desc["name"], "frames": desc["n_frames"], "height": desc["height"], "width": desc["width"],
-              "prompt": desc["prompt"], "chunk_size": chunk_size, "n_chunks": n_chunks, "config": asdict(cfg),
+              "prompt": desc["prompt"], "chunk_size": chunk_size, "n_chunks": len(chunks), "config": asdict(cfg),
               "recon": recon}
     try:
         store.put_many(objects)
-        store.put(prefix + "sequence.json", json.dumps(desc).encode(), "application/json")
         jobs.create(job_id, record)
         from ..worker import write_manifest
 
         write_manifest(job_id)
-        enqueue(job_id, jobs.STAGES[0], n_chunks)
+        store_packs_and_enqueue(store, job_id, root, desc, chunks)
     except Exception:
         store.delete_prefix(job_prefix(job_id))
         jobs.db().delete(f"hoi:job:{job_id}")
@@ -126,6 +123,29 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
         jobs.db().srem("hoi:state:queued", job_id)
         raise
     return {"id": job_id, **record}
+
+
+def store_packs_and_enqueue(store: Store, job_id: str, root: Path, desc: dict, chunks: list[range]) -> None:
+    """Store the input packs in frame order and queue each flow chunk as soon as the packs it reads are stored: the
+    first chunks run while the rest of the input is still going up. (A flow chunk reads its core frames and the
+    one after: it makes the pairs that start in its core.)"""
+    T = desc["n_frames"]
+    groups = pack_groups(range(T))
+    last_pack = [pack_groups(range(c.start, min(c.stop + 1, T)))[-1] for c in chunks]
+    stored, queued = set(), 0
+
+    def put(g: int) -> int:
+        frames = range(g * PACK_FRAMES, min((g + 1) * PACK_FRAMES, T))
+        store.put(pack_key(job_id, g), tar_files(root, [desc[kind][t] for kind in ("frames", "target", "occluder",
+                                                                                "points") if desc[kind] for t in frames]))
+        return g
+
+    with ThreadPoolExecutor(store.s.transfer_threads) as pool:
+        for done in as_completed([pool.submit(put, g) for g in groups]):
+            stored.add(done.result())
+            while queued < len(chunks) and all(g in stored for g in range(last_pack[queued] + 1)):
+                send(job_id, jobs.STAGES[0], queued)
+                queued += 1
 
 
 def assemble_video_job(video: Path, masks: Path, prompt: str, dest: Path, name: str) -> Path:

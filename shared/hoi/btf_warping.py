@@ -10,7 +10,6 @@ pixels away from the occluder, so that a hidden target point is carried along wi
 """
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 
 import cv2
@@ -126,33 +125,33 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     return PairMotion.parametric(H, flow.shape[:2])
 
 
-def pack_motions(forward: PairMotion, backward: PairMotion) -> bytes:
-    """The two motions of a frame pair as compressed npz bytes, for a worker downstream.
+def pack_motions(motions: dict[int, tuple[PairMotion, PairMotion]]) -> dict[str, np.ndarray]:
+    """Pair motions k -> (forward, backward) as a few arrays, for a worker downstream (one npz, read in one go).
 
-    A parametric motion travels as its 3x3 matrix (a few hundred bytes); a dense one (raw-flow ablation, or a pair
-    with no trusted target pixels) as float32, lossless, so a chunked job gives the same bytes as an in-process run.
+    Parametric motions travel as their 3x3 matrices, all pairs in one [P, 2, 3, 3] array (a few hundred bytes per
+    pair); a dense one (raw-flow ablation, or a pair with no trusted target pixels) as its float32 flow, lossless,
+    so a chunked job gives the same bytes as an in-process run.
     """
-    arrays = {}
-    for key, m in (("forward", forward), ("backward", backward)):
-        if m.H is not None:
-            arrays[f"{key}_H"] = m.H
-            arrays[f"{key}_size"] = np.array(m.size)
-        else:
-            arrays[f"{key}_flow"] = m.flow
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    return buf.getvalue()
+    pairs = sorted(motions)
+    H = np.full((len(pairs), 2, 3, 3), np.nan)
+    out = {"pairs": np.array(pairs, np.int64), "H": H,
+           "size": np.array(motions[pairs[0]][0].size if pairs else (0, 0), np.int64)}
+    for i, k in enumerate(pairs):
+        for j, m in enumerate(motions[k]):
+            if m.H is not None:
+                H[i, j] = m.H
+            else:
+                out[f"flow/{k:05d}/{j}"] = m.flow
+    return out
 
 
-def unpack_motions(data: bytes) -> tuple[PairMotion, PairMotion]:
-    z = np.load(io.BytesIO(data))
-    out = []
-    for key in ("forward", "backward"):
-        if f"{key}_H" in z:
-            out.append(PairMotion.parametric(z[f"{key}_H"], tuple(int(v) for v in z[f"{key}_size"])))
-        else:
-            out.append(PairMotion(z[f"{key}_flow"]))
-    return out[0], out[1]
+def unpack_motions(arrays: dict[str, np.ndarray]) -> dict[int, tuple[PairMotion, PairMotion]]:
+    size = tuple(int(v) for v in arrays["size"])
+    out = {}
+    for k, Hs in zip(arrays["pairs"].tolist(), arrays["H"]):
+        out[k] = tuple(PairMotion.parametric(Hs[j], size) if np.isfinite(Hs[j]).all()
+                       else PairMotion(arrays[f"flow/{k:05d}/{j}"]) for j in range(2))
+    return out
 
 
 @dataclass

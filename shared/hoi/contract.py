@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import MutableMapping
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -66,29 +67,35 @@ class Sequence:
     occluder_files: list[Path]
     points_files: list[Path] | None = None
     _video: "_VideoReader | None" = field(default=None, repr=False)
+    # where decoded frames, masks and point clouds are kept, by (kind, t): a service worker reads the same frame in
+    # several stages and chunks (halos overlap). Its arrays are read-only, so that no caller changes a shared one
+    decoded: MutableMapping | None = field(default=None, repr=False)
 
     # -- frames and masks -------------------------------------------------------------------------
     def frame(self, t: int) -> np.ndarray:
         """RGB uint8 [H, W, 3]."""
         if self.frame_files is None:
             return self._video.read(t)
-        img = _read_image(self.frame_files[t], self.height, self.width)
-        return img
+        return self._keep("frames", t, lambda: _read_image(self.frame_files[t], self.height, self.width))
 
     def target_mask(self, t: int) -> np.ndarray:
-        return read_mask(self.target_files[t], self.height, self.width)
+        return self._keep("target", t, lambda: read_mask(self.target_files[t], self.height, self.width))
 
     def occluder_mask(self, t: int) -> np.ndarray:
-        return read_mask(self.occluder_files[t], self.height, self.width)
+        return self._keep("occluder", t, lambda: read_mask(self.occluder_files[t], self.height, self.width))
+
+    def _keep(self, kind: str, t: int, read) -> np.ndarray:
+        if self.decoded is None:
+            return read()
+        a = self.decoded.get((kind, t))
+        if a is None:
+            a = read()
+            a.flags.writeable = False
+            self.decoded[(kind, t)] = a
+        return a
 
     def _point_file(self, t: int) -> np.ndarray:
-        import trimesh
-
-        path = self.points_files[t]
-        try:
-            return np.asarray(trimesh.load(path, file_type="ply").vertices, dtype=np.float64)
-        except Exception as e:  # trimesh raises many kinds
-            raise InputError(f"{path}: cannot read point cloud ({e})") from None
+        return self._keep("points", t, lambda: _read_points(self.points_files[t]))
 
     def object_points(self, t: int) -> np.ndarray | None:
         """Point cloud of frame t in object coordinates [N, 3], where points/ is stored in the object frame
@@ -116,6 +123,15 @@ class Sequence:
 
     def gt_target_rgb(self, t: int) -> np.ndarray:
         return _read_image(self.root / "gt" / "target_rgb" / frame_name(t), self.height, self.width)
+
+
+def _read_points(path: Path) -> np.ndarray:
+    import trimesh
+
+    try:
+        return np.asarray(trimesh.load(path, file_type="ply").vertices, dtype=np.float64)
+    except Exception as e:  # trimesh raises many kinds
+        raise InputError(f"{path}: cannot read point cloud ({e})") from None
 
 
 def _read_image(path: Path, height: int | None = None, width: int | None = None) -> np.ndarray:
@@ -283,14 +299,14 @@ def describe_sequence(seq: Sequence) -> dict:
             "points": rel(seq.points_files)}
 
 
-def open_described(root: str | os.PathLike, desc: dict) -> Sequence:
+def open_described(root: str | os.PathLike, desc: dict, decoded: MutableMapping | None = None) -> Sequence:
     root = Path(root)
     paths = lambda names: None if names is None else [root / n for n in names]
     camera = read_camera(root / "camera.json", desc["n_frames"]) if desc["camera"] else None
     return Sequence(root=root, name=desc["name"], n_frames=desc["n_frames"], height=desc["height"],
                     width=desc["width"], prompt=desc["prompt"], fps=desc["fps"], camera=camera,
                     frame_files=paths(desc["frames"]), target_files=paths(desc["target"]),
-                    occluder_files=paths(desc["occluder"]), points_files=paths(desc["points"]))
+                    occluder_files=paths(desc["occluder"]), points_files=paths(desc["points"]), decoded=decoded)
 
 
 def frames_from_video(seq: Sequence) -> None:

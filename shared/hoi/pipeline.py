@@ -183,6 +183,7 @@ class _Window:
             self.timer.add("motion_read", t0)
             return
         self.load(k), self.load(k + 1)
+        t0 = time.perf_counter()  # reading the frames is the loads' own time
         self.forward[k], self.backward[k] = pair_motion(
             self.flow, self.cfg, (self.frames[k], self.visible[k], self.occluder[k]),
             (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]))
