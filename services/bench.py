@@ -82,9 +82,16 @@ def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.5) -> 
                 if job["state"] == "succeeded":
                     done[i] = time.perf_counter()
         time.sleep(poll)
+    busy: dict[str, float] = {}  # seconds each worker spent inside chunk tasks, from the chunks' own records
+    for i in ids:
+        for p in http.get(f"{gw}/v1/jobs/{i}").json()["progress"].values():
+            for c in p["per_chunk"]:
+                w = c["worker"].split("@")[0]
+                busy[w] = busy.get(w, 0.0) + c["finished"] - c["started"]
     http.close()
     lat = [done[i] - submitted[i] for i in ids]
-    return {"wall_s": max(done.values()) - started, "latency_s": lat}
+    wall = max(done.values()) - started
+    return {"wall_s": wall, "latency_s": lat, "busy": {w: round(b / wall, 3) for w, b in sorted(busy.items())}}
 
 
 def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300, size=(240, 320),
@@ -129,7 +136,7 @@ def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300,
         rows.append({"workers": w, "jobs": jobs, "frames_per_job": frames, "fps": frames * jobs / r["wall_s"],
                      "wall_s": r["wall_s"], "latency_mean_s": sum(r["latency_s"]) / jobs,
                      "latency_max_s": max(r["latency_s"]), "s3_bytes_per_frame": moved / n_frames,
-                     "cpu_s": cpu})
+                     "cpu_s": cpu, "worker_busy": r["busy"]})
     result = {"size": list(size), "chunk_size": chunk_size, "hoi_run_s": local, "overhead": overhead,
               "one_job_s": one["wall_s"],
               "rows": rows}

@@ -326,3 +326,16 @@ def test_a_job_naming_weights_no_worker_has_is_refused(stack, tiny_seq):
     r = _submit(stack, _tar(tiny_seq, "s"), config=json.dumps({"completer": have}))
     assert r.status_code == 202, r.text
     assert httpx.delete(f"{stack.gateway_url}/v1/jobs/{r.json()['id']}").status_code == 202
+
+
+def test_bench_service_runs_and_reports_what_it_measured(tmp_path):
+    """The benchmark command itself (tiny: one 12-frame job on W = 1); figures are checked for presence, not speed."""
+    out = tmp_path / "service.json"
+    r = _hoi("bench", "service", "--jobs", "1", "--workers", "1", "--frames", "12", "--chunk-size", "4", "--json",
+             str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    result = json.loads(out.read_text())
+    row = result["rows"][0]
+    assert row["fps"] > 0 and row["s3_bytes_per_frame"] > 0 and len(result["hoi_run_s"]) == 2
+    assert 0 < row["worker_busy"]["worker1"] <= 1 and row["cpu_s"]["worker1"] > 0
+    assert "overhead vs `hoi run`" in r.stdout

@@ -198,7 +198,8 @@ def cmd_bench_service(args) -> int:
     for row in r["rows"]:
         print(f"W={row['workers']}: {row['fps']:.2f} frames/s end to end, job latency {row['latency_mean_s']:.1f}s "
               f"mean, {row['s3_bytes_per_frame'] / 1024:.1f} KiB/frame through S3; CPU s: "
-              + ", ".join(f"{k} {v:.1f}" for k, v in sorted(row["cpu_s"].items())))
+              + ", ".join(f"{k} {v:.1f}" for k, v in sorted(row["cpu_s"].items())) + "; workers busy "
+              + ", ".join(f"{k} {v:.0%}" for k, v in row["worker_busy"].items()))
     print(f"speedup W={max(args.workers)} vs W=1: {r.get('speedup', float('nan')):.2f}x; "
           f"service overhead vs `hoi run` (W=1, one job): {r['overhead']:+.1%}")
     if args.json:
