@@ -170,13 +170,20 @@ def compose_positions(steps: list[PairMotion], checks: list[PairMotion], x: np.n
 
     `checks[i]` is the reverse of `steps[i]`; a point whose forward and backward displacements disagree
     (|f + b|^2 > 0.01 (|f|^2 + |b|^2) + 0.5, the usual test) is marked inconsistent from then on.
+
+    The test is for dense flow, where disagreement marks a point that is occluded in one of the two frames. A step
+    whose two motions are both parametric (the target layer's) is not tested: its fits are made independently each
+    way, so they differ by a small rotation or scale that grows with the distance from the fit's centre, and the
+    test would reject the far side of the target at every step (on the synthetic suite it left 48% of the hidden
+    pixels without a neighbour, against 98% untested). Whether the point is seen in tau is what the warped visible
+    mask says.
     """
     h, w = size
     ok = np.ones(x.shape, bool)
     for F, B in zip(steps, checks):
         dx, dy = F.sample(x, y)
         nx, ny = x + dx, y + dy
-        if fb_check:
+        if fb_check and (F.H is None or B.H is None):
             bx, by = B.sample(nx, ny)
             err = (dx + bx) ** 2 + (dy + by) ** 2
             ok &= err <= 0.01 * (dx * dx + dy * dy + bx * bx + by * by) + 0.5
