@@ -31,6 +31,24 @@ def test_composed_flow_adds_up_and_checks_consistency():
     assert not ok_bad.any()
 
 
+def test_parametric_steps_are_evaluated_exactly_and_not_fb_tested():
+    h, w = 40, 50
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    a = np.deg2rad(1.0)  # forward: 1 degree about the origin; the independent backward fit is off by 3 degrees
+    rot = lambda t: np.array([[np.cos(t), -np.sin(t), 0.5], [np.sin(t), np.cos(t), 0.2], [0, 0, 1]])
+    F, B = PairMotion.parametric(rot(a), (h, w)), PairMotion.parametric(np.linalg.inv(rot(a * 4)), (h, w))
+    dx, dy = F.sample(gx, gy)
+    ref = rot(a) @ np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
+    np.testing.assert_allclose(gx + dx, ref[0].reshape(h, w), atol=1e-3)
+    assert dx.dtype == np.float32 and F._flow is None  # no dense field was made
+    x, y, ok = list(compose_positions([F] * 2, [B] * 2, gx, gy, (h, w)))[-1]
+    inside = (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+    assert np.array_equal(ok, inside)  # only the frame's bounds decide
+    dense_f, dense_b = PairMotion(F.flow), PairMotion(B.flow)  # the same motions as dense flow are tested
+    _, _, ok_dense = list(compose_positions([dense_f] * 2, [dense_b] * 2, gx, gy, (h, w)))[-1]
+    assert ok_dense.sum() < ok.sum()
+
+
 def test_target_layer_follows_the_target_under_the_occluder():
     """Flow of a target moving right, with an occluder moving left over its middle: the target-layer motion in the
     occluded region moves right with the target, the raw flow does not."""
