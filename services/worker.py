@@ -55,6 +55,7 @@ class Chunk:
     workdir: Path
     stopped: bool = False
     reported: float = 0.0  # when progress was last written
+    checked: float = 0.0  # when the job's state was last read
 
     @cached_property
     def config(self) -> PipelineConfig:  # the gateway validated it; each stage loads only the backends it runs
@@ -117,8 +118,12 @@ class Chunk:
         return source
 
     def should_stop(self) -> bool:
-        """Checked at every frame boundary: a cancelled or failed job stops its running chunks."""
-        self.stopped = self.stopped or jobs.state(self.job_id) in jobs.TERMINAL
+        """Asked at every frame boundary: a cancelled or failed job stops its running chunks. Redis is asked at most
+        every 0.25 s (a round trip per frame cost ~3% of a job), so a chunk stops within a quarter second."""
+        now = time.monotonic()
+        if not self.stopped and now - self.checked >= 0.25:
+            self.checked = now
+            self.stopped = jobs.state(self.job_id) in jobs.TERMINAL
         return self.stopped
 
     def progress(self, frames_done: int) -> None:
@@ -232,7 +237,8 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
         fail_job(job_id, stage, index, message)
         return
     seconds = time.perf_counter() - started
-    if chunk.stopped:  # cancelled (or failed elsewhere) mid-chunk: remove what it may have written after cleanup
+    chunk.checked = 0.0  # asked afresh, not throttled: a job cancelled since the last frame's check counts
+    if chunk.should_stop():  # cancelled (or failed elsewhere) mid-chunk: remove what it may have written after cleanup
         discard_partial(job_id)
         return
     metrics.CHUNK_SECONDS.labels(stage).observe(seconds)

@@ -257,7 +257,7 @@ def list_jobs(offset: int = Query(0, ge=0), limit: int = Query(20, ge=1, le=200)
 @app.delete("/v1/jobs/{job_id}", status_code=202, response_model=JobStatus,
             responses={404: {"description": "unknown job"}, 409: {"description": "the job already ended"}})
 def cancel_job(job_id: str) -> JobStatus:
-    """Cancel: queued chunks are dropped when they come up, running ones stop at the next frame boundary."""
+    """Cancel: queued chunks are dropped when they come up, running ones stop at a frame boundary within 0.25 s."""
     job = _job_or_404(job_id)
     if not jobs.set_state(job_id, "cancelled"):
         raise HTTPException(409, f"job {job_id!r} already {job['state']}")
