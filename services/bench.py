@@ -3,8 +3,9 @@
 For each worker count W a fresh stack starts with W workers that each consume every stage queue (one pool process,
 one compute thread each), so the figure measures horizontal scaling, not stage pipelining. J synthetic jobs are
 submitted at once over HTTP; throughput is all their frames over the time from the first submission to the last
-job's success. The overhead row is one job alone on W = 1 against `hoi run` (one thread) on the same input, run just before and just after it. Jobs
-run without 3D reconstruction (`hoi bench recon` measures that), so both sides do the same work.
+job's success. The overhead row is one job alone on W = 1 against `hoi run` (one thread) on the same input, run
+just before and just after it. Jobs run without 3D reconstruction (`hoi bench recon` measures that), so both sides
+do the same work.
 """
 from __future__ import annotations
 

@@ -4,8 +4,8 @@ Redis holds what changes often (state, per-chunk progress); `jobs/{id}/manifest.
 written when the job is accepted and when it ends, and enough to rebuild the Redis entry.
 
 Keys: hoi:job:{id} (hash), hoi:job:{id}:chunks (hash "stage:i" -> JSON), hoi:job:{id}:done:{stage} (set of
-finished chunk indices), hoi:jobs (sorted set by submission time), hoi:state:{state} (set of ids, for metrics), hoi:models:{stage} (hash
-"KIND:PATH" -> worker: the learned backends that stage's workers reported at start).
+finished chunk indices), hoi:jobs (sorted set by submission time), hoi:state:{state} (set of ids, for metrics),
+hoi:models:{stage} (hash "KIND:PATH" -> worker: the learned backends that stage's workers reported at start).
 """
 from __future__ import annotations
 
@@ -156,10 +156,11 @@ def restore(job_id: str, manifest: dict) -> None:
 def report_models(stages, specs: list[str], worker: str) -> None:
     """A worker's learned backends (model_hub.scan), under each stage it consumes. Kept when the worker stops: a
     stage scaled to zero comes back with the same weights, and jobs for it may queue meanwhile."""
+    if not specs:
+        return
     p = db().pipeline()
     for stage in stages:
-        if specs:
-            p.hset(f"hoi:models:{stage}", mapping={s: worker for s in specs})
+        p.hset(f"hoi:models:{stage}", mapping={s: worker for s in specs})
     p.execute()
 
 

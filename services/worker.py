@@ -154,28 +154,8 @@ class DecodedCache:
         self.items: OrderedDict = OrderedDict()
         self.budget, self.size = budget_bytes, 0
 
-    def of_job(self, job_id: str) -> "MutableMapping":
-        cache = self
-
-        class View(MutableMapping):
-            def __getitem__(self, key):
-                value = cache.items[(job_id, key)]
-                cache.items.move_to_end((job_id, key))
-                return value
-
-            def __setitem__(self, key, value):
-                cache.put((job_id, key), value)
-
-            def __delitem__(self, key):
-                cache.size -= cache.items.pop((job_id, key)).nbytes
-
-            def __iter__(self):
-                return (k[1] for k in list(cache.items) if k[0] == job_id)
-
-            def __len__(self):
-                return sum(1 for k in cache.items if k[0] == job_id)
-
-        return View()
+    def of_job(self, job_id: str) -> "_JobView":
+        return _JobView(self, job_id)
 
     def put(self, key, value: np.ndarray) -> None:
         if key in self.items:
@@ -184,6 +164,30 @@ class DecodedCache:
         self.size += value.nbytes
         while self.size > self.budget and self.items:
             self.size -= self.items.popitem(last=False)[1].nbytes
+
+
+class _JobView(MutableMapping):
+    """One job's entries of a DecodedCache, keyed as a Sequence keys them: (kind, t)."""
+
+    def __init__(self, cache: DecodedCache, job_id: str):
+        self.cache, self.job_id = cache, job_id
+
+    def __getitem__(self, key):
+        value = self.cache.items[(self.job_id, key)]
+        self.cache.items.move_to_end((self.job_id, key))
+        return value
+
+    def __setitem__(self, key, value):
+        self.cache.put((self.job_id, key), value)
+
+    def __delitem__(self, key):
+        self.cache.size -= self.cache.items.pop((self.job_id, key)).nbytes
+
+    def __iter__(self):
+        return (k[1] for k in list(self.cache.items) if k[0] == self.job_id)
+
+    def __len__(self):
+        return sum(1 for k in self.cache.items if k[0] == self.job_id)
 
 
 DECODED = DecodedCache(int(settings().decoded_cache_mb * 2**20))

@@ -90,9 +90,6 @@ class SpatialCompleter:
         return out
 
 
-_LOADED: dict[str, Completer] = {}
-
-
 def make_completer(name: str, encoder: Encoder) -> Completer:
     """'temporal' (default), 'spatial' (baseline), or 'diffusion:DIR' for Stable Diffusion inpainting from a local
     diffusers directory (loaded once per process)."""
@@ -101,9 +98,8 @@ def make_completer(name: str, encoder: Encoder) -> Completer:
     if name == "spatial":
         return SpatialCompleter()
     if name.startswith("diffusion:"):
-        if name not in _LOADED:
-            from .diffusion import DiffusionCompleter
+        from .diffusion import DiffusionCompleter
+        from .model_hub import loaded
 
-            _LOADED[name] = DiffusionCompleter(name[len("diffusion:"):], encoder)
-        return _LOADED[name]
+        return loaded(name, lambda: DiffusionCompleter(name[len("diffusion:"):], encoder))
     raise ValueError(f"unknown completer {name!r}; available: temporal, spatial, diffusion:DIR")

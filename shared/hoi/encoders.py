@@ -27,18 +27,14 @@ class IdentityEncoder:
         return np.clip(np.rint(z * 255.0), 0, 255).astype(np.uint8)
 
 
-_LOADED: dict[str, Encoder] = {}
-
-
 def make_encoder(name: str) -> Encoder:
     """'identity' (default), or 'vae:DIR' for a Stable Diffusion VAE in a local diffusers directory (loaded once
     per process)."""
     if name in ("identity", "identity-rgb"):
         return IdentityEncoder()
     if name.startswith("vae:"):
-        if name not in _LOADED:
-            from .diffusion import VAEEncoder
+        from .diffusion import VAEEncoder
+        from .model_hub import loaded
 
-            _LOADED[name] = VAEEncoder(name[4:])
-        return _LOADED[name]
+        return loaded(name, lambda: VAEEncoder(name[4:]))
     raise ValueError(f"unknown encoder {name!r}; available: identity, vae:DIR")

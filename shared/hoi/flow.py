@@ -60,9 +60,6 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
 
 
-_LOADED: dict[str, FlowBackend] = {}
-
-
 def make_flow(name: str) -> FlowBackend:
     """'dis-fast', 'dis-medium', 'dis-ultrafast' (default backends), or 'raft-small:FILE' / 'raft-large:FILE' for
     torchvision's RAFT from a local checkpoint (loaded once per process)."""
@@ -70,11 +67,10 @@ def make_flow(name: str) -> FlowBackend:
         return DISFlow(name[4:])
     kind, sep, path = name.partition(":")
     if sep and kind in ("raft-small", "raft-large"):
-        if name not in _LOADED:
-            from .learned_flow import RAFTFlow
+        from .learned_flow import RAFTFlow
+        from .model_hub import loaded
 
-            _LOADED[name] = RAFTFlow(kind[5:], path)
-        return _LOADED[name]
+        return loaded(name, lambda: RAFTFlow(kind[5:], path))
     raise ValueError(f"unknown flow backend {name!r}; available: dis-ultrafast, dis-fast, dis-medium, "
                      "raft-small:FILE, raft-large:FILE")
 

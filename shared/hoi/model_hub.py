@@ -33,6 +33,17 @@ def parse(role: str, name: str) -> tuple[str, str] | None:
     return kind, os.path.normpath(path)
 
 
+_LOADED: dict[str, object] = {}
+
+
+def loaded(name: str, build):
+    """The learned backend named `name` (KIND:PATH), built by build() once per process: its weights are loaded
+    once, whatever number of chunks and frames use it."""
+    if name not in _LOADED:
+        _LOADED[name] = build()
+    return _LOADED[name]
+
+
 def required(config) -> dict[str, list[str]]:
     """The learned backends a pipeline config names, by the stage whose workers load them."""
     out: dict[str, list[str]] = {}
