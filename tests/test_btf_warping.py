@@ -1,6 +1,7 @@
 import numpy as np
 
-from hoi.btf_warping import PairMotion, compose_positions, fit_target_motion, sample_at, support_set, warp_support
+from hoi.btf_warping import (PairMotion, compose_positions, fit_target_motion, register_masks, sample_at, support_set,
+                             warp_support)
 
 
 def test_support_set_is_bidirectional_and_truncated():
@@ -86,3 +87,44 @@ def test_sample_at_rescales_positions_to_the_feature_grid():
     x = np.array([[1.5, 5.5]], np.float32)  # image pixel centres that fall on feature cells 0 and 2 at scale 1/2
     y = np.array([[1.5, 1.5]], np.float32)
     np.testing.assert_allclose(sample_at(feat, x, y, scale=0.5), [[2.5, 4.5]], atol=1e-5)
+
+
+def _bicycle(h, w, H):
+    """Two wheel rims and a frame bar (thin, like the parts that flow misses), moved by the 3x3 motion H."""
+    import cv2
+
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    inv = np.linalg.inv(H)  # a point of the moved shape came from inv @ p
+    sx = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
+    sy = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
+    mask = np.zeros((h, w), np.uint8)
+    for cx in (40, 90):
+        cv2.circle(mask, (cx, 70), 18, 1, 4)
+    cv2.line(mask, (40, 70), (90, 70), 1, 3)
+    cv2.line(mask, (65, 70), (65, 35), 1, 6)
+    return cv2.remap(mask, sx.astype(np.float32), sy.astype(np.float32), cv2.INTER_NEAREST) > 0
+
+
+def test_mask_registration_recovers_the_motion_that_flow_missed():
+    """The flow says the target stands still (as DIS says of thin parts over a background it smooths across); the
+    visible masks say it moved 4 px right, 2 px down and turned 3 degrees. Registering them finds that motion,
+    with an occluder hiding part of the target in each frame."""
+    h, w = 110, 140
+    a = np.deg2rad(3.0)
+    c, s = np.cos(a), np.sin(a)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    centre = np.array([[1, 0, 65], [0, 1, 60], [0, 0, 1.0]])
+    true = np.array([[1, 0, 4.0], [0, 1, 2.0], [0, 0, 1]]) @ centre @ R @ np.linalg.inv(centre)
+    src_occ, dst_occ = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    src_occ[:, 75:95], dst_occ[:, 70:88] = True, True
+    src_vis = _bicycle(h, w, np.eye(3)) & ~src_occ
+    dst_vis = _bicycle(h, w, true) & ~dst_occ
+    still = np.zeros((h, w, 2), np.float32)
+    from_flow = fit_target_motion(still, src_vis, src_occ)
+    layer = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ)
+    pts = np.array([[40.0, 70.0], [90.0, 70.0], [65.0, 35.0]])  # both wheel hubs and the top of the bar
+    moved = lambda H: (pts @ H[:2, :2].T) + H[:2, 2]
+    assert np.abs(moved(from_flow.H) - pts).max() < 1e-6  # flow alone: no motion
+    np.testing.assert_allclose(moved(layer.H), moved(true), atol=0.75)
+    # a motion that is already right stays right
+    np.testing.assert_allclose(moved(register_masks(true, src_vis, src_occ, dst_vis, dst_occ)), moved(true), atol=0.75)

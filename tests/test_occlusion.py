@@ -39,5 +39,25 @@ def test_temporal_estimate_is_a_vote_of_the_neighbours_that_saw_the_point():
     observed[:, 2:10, 2:10] = 1
     visible[:2, 2:10, 2:6] = 1  # two of three observers saw the target on the left
     visible[2, 2:10, 6:10] = 1  # one of three on the right
-    est = temporal_projected_mask(WarpedSupport([0, 1, 2], np.zeros((3, 12, 12, 3)), visible, observed))
+    hidden = np.ones((12, 12), bool)  # frame t's target wholly hidden: every neighbour counts the same
+    est = temporal_projected_mask(WarpedSupport([0, 1, 2], None, visible, observed), np.zeros((12, 12), bool), hidden)
     assert est[2:10, 2:6].all() and not est[:, 6:].any() and not est[0].any()
+
+
+def test_temporal_estimate_trusts_the_neighbours_that_line_up_with_frame_t():
+    """Frame t sees the top half of a bar; the occluder hides the bottom half. One neighbour lines up with t and
+    saw the whole bar; two went astray (their bar lies 4 px to the right) and saw background where t's is hidden.
+    Counted equally, the two outvote the one; weighted by agreement with t, the one that lines up wins."""
+    h, w = 24, 16
+    bar = np.zeros((h, w), bool)
+    bar[2:22, 4:9] = True
+    occluder = np.zeros((h, w), bool)
+    occluder[12:, :] = True
+    visible_t = bar & ~occluder
+    shifted = np.roll(bar, 4, axis=1)
+    visible = np.stack([bar, shifted, shifted]).astype(np.float32)
+    observed = np.ones((3, h, w), np.float32)
+    est = temporal_projected_mask(WarpedSupport([0, 1, 2], None, visible, observed), visible_t, occluder,
+                                  occluder_dilation=1)
+    assert est[14:20, 5:8].all()  # the hidden half of the bar
+    assert not est[14:20, 10:13].any()  # where the strays put it

@@ -6,7 +6,8 @@ consecutive-frame flows (2 flows per frame instead of 2n), which is also what le
 
 Raw flow inside the occluded region follows the occluder, not the target. `fit_target_motion` therefore builds a
 target-layer motion per frame pair: a robust parametric fit (similarity, RANSAC) of the flow on the target's visible
-pixels away from the occluder, so that a hidden target point is carried along with the target.
+pixels away from the occluder, so that a hidden target point is carried along with the target; then the fit is
+refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not.
 """
 from __future__ import annotations
 
@@ -108,21 +109,79 @@ def fit_parametric(src: np.ndarray, flow: np.ndarray, model: str = "similarity")
 
 
 def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np.ndarray,
+                      dst_visible: np.ndarray | None = None, dst_occluder: np.ndarray | None = None,
                       model: str = "similarity", stride: int = 4, edge: int = 6) -> PairMotion:
-    """Target-layer motion of one frame pair, from its dense flow and the source frame's masks.
+    """Target-layer motion of one frame pair, from its dense flow, the source frame's masks and, when given, the
+    destination frame's masks.
 
     Trusted: the target's visible pixels away from the occluder's edge, where the flow follows the target. The
     parametric motion fitted there with RANSAC is the layer's motion everywhere: a hidden point moves with the target,
     and the composed chain stays smooth. (Keeping the dense flow on the trusted pixels, or interpolating its residual
     into the hidden region, scored worse on the synthetic suite: DIS flow near an occluder is not clean enough.)
+    With the destination's masks the fit is then refined by registering the two visible masks (from the identity
+    when no pixel is trusted: the masks are all there is then).
     """
     trusted = erode(target_visible, 2) & ~dilate(occluder, edge)
     ys, xs = np.nonzero(trusted[::stride, ::stride])
     ys, xs = ys * stride, xs * stride
-    if len(xs) == 0:
+    if len(xs) == 0 and dst_visible is None:
         return PairMotion(flow)
     H = fit_parametric(np.stack([xs, ys], 1).astype(np.float32), flow[ys, xs], model)
+    if dst_visible is not None:
+        H = register_masks(H, target_visible, occluder, dst_visible, dst_occluder)
     return PairMotion.parametric(H, flow.shape[:2])
+
+
+def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, dst_visible: np.ndarray,
+                   dst_occluder: np.ndarray, max_side: int = 160, occluder_margin: int = 3) -> np.ndarray:
+    """Refine a rigid motion src -> dst (3x3, starting from H) so that src's visible target mask lands on dst's.
+
+    Flow is least reliable exactly where a target is hard: thin parts (a bicycle's wheels and frame) over a moving
+    background, where DIS smooths the background's motion across them, and motion blur. The visible masks are the
+    input's ground truth, so aligning them is exact. ECC (OpenCV's enhanced correlation coefficient) fits a
+    Euclidean motion between the blurred masks, counting only pixels that neither frame's occluder covers (each
+    occluder grown by a few pixels, since a mask's edge beside the occluder is where the occluder cut it). It runs
+    on the target's box shrunk to at most max_side pixels (a few ms). The refined motion is kept only where it
+    correlates better than H; ECC is deterministic.
+    """
+    box = bbox(src_visible | dst_visible)
+    if box is None:
+        return H
+    h, w = src_visible.shape
+    margin = 16
+    y0, y1 = max(0, box[0] - margin), min(h, box[1] + margin)
+    x0, x1 = max(0, box[2] - margin), min(w, box[3] + margin)
+    s = min(1.0, max_side / max(y1 - y0, x1 - x0))
+    size = (max(8, round((x1 - x0) * s)), max(8, round((y1 - y0) * s)))
+    sx, sy = size[0] / (x1 - x0), size[1] / (y1 - y0)
+    S = np.array([[sx, 0, -sx * x0], [0, sy, -sy * y0], [0, 0, 1.0]])  # full-frame pixels -> the small box
+
+    def small(mask):
+        return cv2.resize(mask[y0:y1, x0:x1].astype(np.float32), size, interpolation=cv2.INTER_AREA)
+
+    src, dst = (cv2.GaussianBlur(small(m), (0, 0), 1.5) for m in (src_visible, dst_visible))
+    src_ok, dst_ok = ((small(dilate(o, occluder_margin)) == 0).astype(np.uint8) for o in (src_occluder, dst_occluder))
+    W0 = (S @ H @ np.linalg.inv(S))[:2].astype(np.float32)
+    try:
+        rho0 = cv2.computeECC(src, cv2.warpAffine(dst, W0, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP),
+                              src_ok)
+        rho, W = cv2.findTransformECCWithMask(src, dst, src_ok, dst_ok, W0.copy(), cv2.MOTION_EUCLIDEAN,
+                                              (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-4), 1)
+    except cv2.error:  # nothing to correlate (a mask empty where it counts), or no convergence
+        return H
+    if not rho > rho0:
+        return H
+    refined = np.linalg.inv(S) @ np.vstack([W, [0, 0, 1]]) @ S
+    return refined if np.isfinite(refined).all() else H
+
+
+def bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(y0, y1, x0, x1) of a mask's True pixels, None when it has none."""
+    ys = np.flatnonzero(mask.any(1))
+    if ys.size == 0:
+        return None
+    xs = np.flatnonzero(mask.any(0))
+    return int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
 
 
 def pack_motions(motions: dict[int, tuple[PairMotion, PairMotion]]) -> dict[str, np.ndarray]:

@@ -2,7 +2,8 @@
 
 M_projected: the concave hull (alpha shape) of the projected full-shape point cloud when points/ and camera.json
 exist; otherwise a temporal estimate from the window: the target's visible masks of the neighbours warped into t,
-a point counting as target when most neighbours that saw it (target or background, not occluder) saw the target.
+a point counting as target when most neighbours that saw it (target or background, not occluder) saw the target,
+each neighbour weighted by how well it lines up with frame t's own visible mask.
 
 M_union = M_visible | (M_projected & dilate(M_occluder)); outside the occluder the target is observed directly, so
 the visible mask is the truth there. M_occlusion = M_union & dilate(M_occluder): the dilation keeps occluder pixels
@@ -52,13 +53,26 @@ def alpha_shape_mask(uv: np.ndarray, height: int, width: int, alpha_factor: floa
     return mask > 0
 
 
-def temporal_projected_mask(support: WarpedSupport, min_share: float = 0.5) -> np.ndarray:
-    """Amodal estimate from the window: the share of observing neighbours that saw the target at each point."""
+def temporal_projected_mask(support: WarpedSupport, visible: np.ndarray, occluder: np.ndarray,
+                            min_share: float = 0.5, occluder_dilation: int = 3) -> np.ndarray:
+    """Amodal estimate from the window: the weighted share of observing neighbours that saw the target at each point.
+
+    A neighbour's weight is its agreement with frame t itself, IoU squared between its warped visible mask and t's
+    visible mask over the points both frames see: one whose chain of pair motions went astray (the target deformed,
+    or hid for a few frames) hardly counts, instead of outvoting the neighbours that line up. With nothing to compare
+    (t's target wholly hidden) every neighbour counts the same.
+    """
     if len(support.taus) == 0:
         return np.zeros(support.visible.shape[1:], bool)
-    votes = support.visible.sum(0)
-    observed = support.observed.sum(0)
-    est = (observed >= 1) & (votes >= min_share * np.maximum(observed, 1))
+    seen = (~dilate(occluder, occluder_dilation)).astype(np.float32)
+    vis_t = visible.astype(np.float32) * seen
+    V, O = support.visible, support.observed  # V implies O
+    inter = np.einsum("khw,hw->k", V, vis_t)
+    union = np.einsum("khw,hw->k", O, vis_t) + np.einsum("khw,hw->k", V, seen) - inter
+    weight = np.where(union > 0, (inter / np.maximum(union, 1e-9)) ** 2, 1.0).astype(np.float32)
+    votes = np.tensordot(weight, V, 1)
+    observed = np.tensordot(weight, O, 1)
+    est = (observed > 1e-6) & (votes >= min_share * observed)
     est = cv2.morphologyEx(est.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     return est > 0
 

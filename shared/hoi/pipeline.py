@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from . import __version__, model_hub
-from .btf_warping import (PairMotion, WarpedSupport, dilate, erode, fit_target_motion, sample_at, support_set,
+from .btf_warping import (PairMotion, WarpedSupport, bbox, dilate, fit_target_motion, sample_at, support_set,
                           warp_support)
 from .completion import CompletionRequest, frame_seed, make_completer
 from .contract import InputError, OutputWriter, Sequence, load_sequence
@@ -94,14 +94,6 @@ class StageTimer:
         return now
 
 
-def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
-    ys = np.flatnonzero(mask.any(1))
-    if ys.size == 0:
-        return None
-    xs = np.flatnonzero(mask.any(0))
-    return int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
-
-
 MotionSource = Callable[[int], "tuple[PairMotion, PairMotion]"]
 
 
@@ -119,7 +111,7 @@ def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple) -> tuple[PairM
     """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1."""
     f, b_ = flow(a[0], b[0]), flow(b[0], a[0])
     if config.motion == "target":
-        return fit_target_motion(f, a[1], a[2]), fit_target_motion(b_, b[1], b[2])
+        return fit_target_motion(f, a[1], a[2], b[1], b[2]), fit_target_motion(b_, b[1], b[2], a[1], a[2])
     return PairMotion(f), PairMotion(b_)
 
 
@@ -130,9 +122,11 @@ class _Window:
     def __init__(self, seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None = None):
         self.seq, self.cfg, self.timer, self.motions = seq, config, timer, motions
         self.frames, self.visible, self.occluder, self.features, self.boxes = {}, {}, {}, {}, {}
-        # what a neighbour contributes to warping: its visible mask shrunk and its occluder grown by a pixel, so
-        # samples on either edge count as unseen; made once per frame, not once per frame that uses it
-        self.visible_core, self.occluder_wide = {}, {}
+        # what a neighbour contributes to warping: its visible mask as float32 and its occluder grown by a pixel (so
+        # samples on the occluder's edge count as unseen), made once per frame, not once per frame that uses it. The
+        # visible mask is not shrunk: thin parts (a bicycle's rims, a few pixels wide) would vanish, and on the DAVIS
+        # sequence shrinking it by a pixel cost 3 points of IoU and 1.7 dB
+        self.visible_f, self.occluder_wide = {}, {}
         self.forward: dict[int, PairMotion] = {}
         self.backward: dict[int, PairMotion] = {}
 
@@ -153,8 +147,8 @@ class _Window:
         if k not in self.visible:
             self.visible[k] = seq.target_mask(k)
             self.occluder[k] = seq.occluder_mask(k)
-            self.boxes[k] = _bbox(self.visible[k])
-            self.visible_core[k] = erode(self.visible[k], 1).astype(np.float32)  # as warping samples them
+            self.boxes[k] = bbox(self.visible[k])
+            self.visible_f[k] = self.visible[k].astype(np.float32)
             self.occluder_wide[k] = dilate(self.occluder[k], 1).astype(np.float32)
         if image and k not in self.frames:
             self.frames[k] = seq.frame(k)
@@ -198,14 +192,14 @@ class _Window:
         seq, cfg = self.seq, self.cfg
         support = warp_support(
             t, support_set(t, cfg.window, seq.n_frames), roi, (seq.height, seq.width), self.forward, self.backward,
-            self.features if features else None, self.visible_core, self.occluder_wide,
+            self.features if features else None, self.visible_f, self.occluder_wide,
             feature_scale=self.encoder.scale if features else 1.0, use_flow=cfg.warping, fb_check=cfg.fb_check,
         )
         self.timer.add("btf_warping", t0)
         return support
 
     def evict_before(self, k: int) -> None:
-        for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.visible_core,
+        for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.visible_f,
                       self.occluder_wide, self.forward, self.backward):
             for old in [i for i in store if i < k]:
                 del store[old]
@@ -240,7 +234,7 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         gt_amodal = seq.gt_amodal(t)
     timer.add("occlusion", t0)
     roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
-               [_bbox(m) for m in (projected_full, gt_amodal) if m is not None], H, W, config.roi_margin)
+               [bbox(m) for m in (projected_full, gt_amodal) if m is not None], H, W, config.roi_margin)
     amodal, occlusion = np.zeros((H, W), bool), np.zeros((H, W), bool)
     if roi is None:
         return FrameMasks(t, None, amodal, occlusion), None
@@ -258,7 +252,8 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         union = gt_amodal[sl] | vis_r
         occl = union & occ_dilated
     else:
-        projected = projected_full[sl] if projected_full is not None else temporal_projected_mask(support)
+        projected = (projected_full[sl] if projected_full is not None else
+                     temporal_projected_mask(support, vis_r, occ_r, occluder_dilation=config.occluder_dilation))
         union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
     amodal[sl], occlusion[sl] = union, occl
     timer.add("occlusion", t0)
