@@ -109,3 +109,21 @@ def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq):
         complete_frames(seq, cfg, core=core, on_frame=staged.append, motions=motions, masks=masks.__getitem__)
     assert all(set(a) == {"pairs", "H", "size"} for a in handed)  # parametric pairs travel as 3x3 matrices alone
     assert _digest(staged) == _digest(_run(seq))
+
+
+def test_the_flow_and_masking_stages_never_encode(tiny_seq, monkeypatch):
+    """Only completion needs z = E(I): a flow or masking worker with a VAE encoder configured must not run it."""
+    from hoi import encoders
+    from hoi.pipeline import identify_frames, pair_motions
+
+    seq = load_sequence(tiny_seq)
+    cfg = PipelineConfig(projection="temporal")
+    calls = []
+    real = encoders.IdentityEncoder.encode
+    monkeypatch.setattr(encoders.IdentityEncoder, "encode", lambda self, rgb: calls.append(1) or real(self, rgb))
+    stored = {}
+    pair_motions(seq, cfg, range(seq.n_frames - 1), lambda k, f, b: stored.__setitem__(k, (f, b)))
+    identify_frames(seq, cfg, range(seq.n_frames), lambda m: None, motions=stored.__getitem__)
+    assert calls == []
+    complete_frames(seq, cfg, core=range(2), motions=stored.__getitem__)
+    assert calls  # completion does encode

@@ -140,8 +140,8 @@ class _Window:
         return make_encoder(self.cfg.encoder)
 
     def load(self, k: int, image: bool = True) -> None:
-        """Masks of frame k, and with image=True its frame and features (occlusion identification from points
-        or from warped masks needs no pixels, so the masking stage never reads them)."""
+        """Masks of frame k, and with image=True its frame (occlusion identification from points or from warped
+        masks needs no pixels, so the masking stage never reads them)."""
         t0 = time.perf_counter()
         seq = self.seq
         if k not in self.visible:
@@ -152,11 +152,17 @@ class _Window:
             self.occluder_wide[k] = dilate(self.occluder[k], 1).astype(np.float32)
         if image and k not in self.frames:
             self.frames[k] = seq.frame(k)
-            t0 = self.timer.add("read", t0)
+        self.timer.add("read", t0)
+
+    def feature(self, k: int) -> np.ndarray:
+        """z^k = E(I^k), encoded when first asked for: the flow stage reads frames but never encodes them (with a
+        VAE encoder it would otherwise load and run the VAE for nothing)."""
+        if k not in self.features:
+            self.load(k)
+            t0 = time.perf_counter()
             self.features[k] = self.encoder.encode(self.frames[k])
             self.timer.add("encode", t0)
-        else:
-            self.timer.add("read", t0)
+        return self.features[k]
 
     def around(self, t: int, images: bool = True) -> tuple[int, int]:
         """Load frames t - n .. t + n (clamped), forget older ones; returns (lo, hi) inclusive."""
@@ -188,11 +194,12 @@ class _Window:
         lo, hi = max(0, t - self.cfg.window), min(self.seq.n_frames - 1, t + self.cfg.window)
         for k in range(lo, hi):
             self.pair(k)
-        t0 = time.perf_counter()
         seq, cfg = self.seq, self.cfg
+        taus = support_set(t, cfg.window, seq.n_frames)
+        z = {k: self.feature(k) for k in [t] + taus} if features else None
+        t0 = time.perf_counter()
         support = warp_support(
-            t, support_set(t, cfg.window, seq.n_frames), roi, (seq.height, seq.width), self.forward, self.backward,
-            self.features if features else None, self.visible_f, self.occluder_wide,
+            t, taus, roi, (seq.height, seq.width), self.forward, self.backward, z, self.visible_f, self.occluder_wide,
             feature_scale=self.encoder.scale if features else 1.0, use_flow=cfg.warping, fb_check=cfg.fb_check,
         )
         self.timer.add("btf_warping", t0)
@@ -275,10 +282,10 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
     union, occl = masks.amodal[sl], masks.occlusion[sl]
     t0 = time.perf_counter()
     if win.encoder.scale == 1.0:
-        z_t = win.features[t][sl]
+        z_t = win.feature(t)[sl]
     else:  # features at another resolution (a VAE latent): read at the ROI's pixels, as the neighbours were
         gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
-        z_t = sample_at(win.features[t], gx, gy, win.encoder.scale)
+        z_t = sample_at(win.feature(t), gx, gy, win.encoder.scale)
     fused, fused_valid = fuse(config.attention, z_t, support, visible[sl], t)
     t0 = timer.add("fusion_attention", t0)
     req = CompletionRequest(
