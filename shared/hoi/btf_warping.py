@@ -162,9 +162,9 @@ def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndar
     src, dst = (cv2.GaussianBlur(small(m), (0, 0), 1.5) for m in (src_visible, dst_visible))
     src_ok, dst_ok = ((small(dilate(o, occluder_margin)) == 0).astype(np.uint8) for o in (src_occluder, dst_occluder))
     W0 = (S @ H @ np.linalg.inv(S))[:2].astype(np.float32)
-    try:
-        rho0 = cv2.computeECC(src, cv2.warpAffine(dst, W0, size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP),
-                              src_ok)
+    back = lambda img, interp: cv2.warpAffine(img, W0, size, flags=interp | cv2.WARP_INVERSE_MAP)  # dst onto src
+    try:  # H's score over the pixels ECC counts: neither occluder, dst's brought over by H
+        rho0 = cv2.computeECC(src, back(dst, cv2.INTER_LINEAR), src_ok & back(dst_ok, cv2.INTER_NEAREST))
         rho, W = cv2.findTransformECCWithMask(src, dst, src_ok, dst_ok, W0.copy(), cv2.MOTION_EUCLIDEAN,
                                               (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-4), 1)
     except cv2.error:  # nothing to correlate (a mask empty where it counts), or no convergence
