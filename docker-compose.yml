@@ -1,5 +1,5 @@
 # The service stack: `docker compose up --build`, then `docker compose up --scale inpainting=4` to scale a stage.
-# Docker does not run on the development machines: tests/test_deploy.py parses this file, and `hoi stack up` starts
+# Docker does not run on the development machines: tests/service/test_deploy.py parses this file, and `hoi stack up` starts
 # the same topology as local processes.
 x-hoi-env: &hoi-env
   HOI_REDIS_URL: redis://redis:6379/0

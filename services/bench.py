@@ -98,8 +98,7 @@ def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.5) -> 
 def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300, size=(240, 320),
                   chunk_size: int = 32) -> dict:
     import redis
-
-    from hoi.synth import synth_sequence
+    from hoi.synth.scene import synth_sequence
 
     tmp = Path(tempfile.mkdtemp(prefix="hoi-bench-service-"))
     seqs = [synth_sequence(tmp / f"seq{j}", frames=frames, seed=j, size=size) for j in range(jobs)]

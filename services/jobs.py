@@ -154,7 +154,7 @@ def restore(job_id: str, manifest: dict) -> None:
 
 
 def report_models(stages, specs: list[str], worker: str) -> None:
-    """A worker's learned backends (model_hub.scan), under each stage it consumes. Kept when the worker stops: a
+    """A worker's learned backends (hoi.models.hub.scan), under each stage it consumes. Kept when the worker stops: a
     stage scaled to zero comes back with the same weights, and jobs for it may queue meanwhile."""
     if not specs:
         return

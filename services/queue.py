@@ -43,7 +43,7 @@ def _child_start(**_):
     """In the pool process that runs the tasks (prefork, one per worker: time limits need it): one thread for
     OpenCV and BLAS, and this process's metrics on the worker's port."""
     if _s.one_thread:
-        from hoi.bench import limit_threads
+        from hoi.threads import limit_threads
 
         limit_threads()
     if _s.metrics_port:
@@ -55,9 +55,9 @@ def _child_start(**_):
 @signals.worker_ready.connect
 def _ready(sender=None, **_):
     """Tell `hoi stack up` (and /readyz) that this worker is consuming, and the gateway which models it has."""
-    from . import jobs
+    from hoi.models.hub import scan
 
-    from hoi.model_hub import scan
+    from . import jobs
 
     host = sender.hostname if sender is not None else "?"
     jobs.db().sadd("hoi:workers", host)

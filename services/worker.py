@@ -20,15 +20,23 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-
-from hoi.btf_warping import unpack_motions
+from hoi.amodal.btf_warping import unpack_motions
+from hoi.amodal.pipeline import PipelineConfig, backends, versions
 from hoi.contract import Sequence, encode_png, open_described
-from hoi.pipeline import PipelineConfig, backends, versions
 
 from . import jobs, metrics
 from .queue import enqueue
 from .settings import settings
-from .storage import Store, decode_npz, shared_store, encode_npz, job_prefix, pack_groups, pack_key, untar_files
+from .storage import (
+    Store,
+    decode_npz,
+    encode_npz,
+    job_prefix,
+    pack_groups,
+    pack_key,
+    shared_store,
+    untar_files,
+)
 
 log = logging.getLogger("hoi.worker")
 

@@ -1,8 +1,7 @@
 from pathlib import Path
 
 import pytest
-
-from hoi.synth import synth_sequence
+from hoi.synth.scene import synth_sequence
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

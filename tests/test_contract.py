@@ -4,9 +4,8 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-
+from hoi.amodal.pipeline import run_sequence
 from hoi.contract import InputError, load_sequence
-from hoi.pipeline import run_sequence
 
 
 @pytest.fixture

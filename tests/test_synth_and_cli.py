@@ -4,11 +4,9 @@ import sys
 
 import numpy as np
 import pytest
-
-from hoi.contract import load_sequence
-from hoi.synth import synth_from_video
-
 from conftest import SHARED_DATA
+from hoi.contract import load_sequence
+from hoi.synth.from_video import synth_from_video
 
 
 def test_synthetic_ground_truth_is_consistent(tiny_seq):

@@ -4,8 +4,8 @@ Each pair is computed by exactly one chunk; the chunk hands on its pairs' packed
 target-layer motion is two 3x3 matrices) in one object, which the masking and inpainting workers compose over their
 windows.
 """
-from hoi.btf_warping import pack_motions
-from hoi.pipeline import pair_motions
+from hoi.amodal.btf_warping import pack_motions
+from hoi.amodal.pipeline import pair_motions
 
 from ..queue import app
 from ..worker import Chunk, run_chunk, task_options

@@ -15,9 +15,9 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path, PurePosixPath
 
-from hoi import model_hub
+from hoi.models import hub as model_hub
+from hoi.amodal.pipeline import PipelineConfig
 from hoi.contract import InputError, describe_sequence, frames_from_video, load_sequence
-from hoi.pipeline import PipelineConfig
 
 from .. import jobs
 from ..queue import send
@@ -76,7 +76,7 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
                          "weights in their HOI_MODELS_DIR (`hoi models pull`) before submitting such a job")
     recon = None
     if reconstruction is not False:
-        from hoi.reconstruction import recon_config
+        from hoi.splat.reconstruction import recon_config
 
         try:
             recon = asdict(recon_config({} if reconstruction in (None, True) else reconstruction))

@@ -2,9 +2,8 @@
 core frames, from the masking stage's masks and the flow stage's motions. Hands the completed frames (PNG) on."""
 import cv2
 import numpy as np
-
+from hoi.amodal.pipeline import FrameMasks, complete_frames
 from hoi.contract import frame_name
-from hoi.pipeline import FrameMasks, complete_frames
 
 from ..queue import app
 from ..worker import Chunk, png_array, run_chunk, task_options

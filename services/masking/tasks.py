@@ -4,9 +4,8 @@ Hands on M_union and M_occlusion of each core frame (as the PNGs of the job's ou
 interest, which the inpainting worker of the same chunk needs to crop exactly as an in-process run does.
 """
 import numpy as np
-
+from hoi.amodal.pipeline import identify_frames
 from hoi.contract import frame_name
-from hoi.pipeline import identify_frames
 
 from ..queue import app
 from ..worker import Chunk, png_array, run_chunk, task_options

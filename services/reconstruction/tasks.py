@@ -57,8 +57,7 @@ def work(chunk: Chunk) -> tuple[int, dict]:
 def splat(chunk: Chunk, wd) -> float:
     """Train the splat on the completed frames in wd/completed; its files land in wd."""
     import cv2
-
-    from hoi.reconstruction import recon_config, reconstruct, write_outputs
+    from hoi.splat.reconstruction import recon_config, reconstruct, write_outputs
 
     t0 = time.perf_counter()
     d = chunk.desc

@@ -7,7 +7,11 @@ import sys
 from pathlib import Path
 
 from .contract import InputError
-from .model_hub import MODELS
+from .models.hub import MODELS
+
+
+def write_json(path: str | Path, obj: dict) -> None:
+    Path(path).write_text(json.dumps(obj, indent=2, default=float))
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -20,7 +24,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _config(args):
-    from .pipeline import PipelineConfig
+    from .amodal.pipeline import PipelineConfig
 
     fields = json.loads(Path(args.config).read_text()) if args.config else {}
     for name in ("window", "flow", "attention", "motion", "completer"):
@@ -31,21 +35,21 @@ def _config(args):
 
 
 def cmd_run(args) -> int:
-    from .bench import limit_threads
-    from .pipeline import run_sequence
+    from .amodal.pipeline import run_sequence
+    from .threads import limit_threads
 
     if args.threads:
         limit_threads()
     recon = None
     if args.reconstruct:
-        from .reconstruction import recon_config
+        from .splat.reconstruction import recon_config
 
         recon = recon_config(json.loads(Path(args.recon_config).read_text()) if args.recon_config else {})
     manifest = run_sequence(args.input, args.out, _config(args), progress=not args.quiet)
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
     if recon is not None:
-        from .reconstruction import reconstruct_output
+        from .splat.reconstruction import reconstruct_output
 
         st = reconstruct_output(args.input, args.out, recon, progress=not args.quiet)
         h = st["held_out"]
@@ -57,8 +61,8 @@ def cmd_run(args) -> int:
 
 def cmd_render(args) -> int:
     from .contract import read_camera
-    from .reconstruction import render_trajectory
-    from .splat_io import read_ply, read_splat
+    from .splat.files import read_ply, read_splat
+    from .splat.reconstruction import render_trajectory
 
     path = Path(args.splat)
     if not path.is_file():
@@ -79,8 +83,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_bench_recon(args) -> int:
-    from .bench import write_json
-    from .bench_recon import bench_recon, format_recon
+    from .eval.recon import bench_recon, format_recon
 
     r = bench_recon(frames=args.frames, views=args.views, iterations=args.iterations, seeds=args.seeds)
     print(format_recon(r))
@@ -90,7 +93,8 @@ def cmd_bench_recon(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from .synth import synth_from_video, synth_sequence
+    from .synth.from_video import synth_from_video
+    from .synth.scene import synth_sequence
 
     if args.from_video:
         frames, masks = args.from_video
@@ -109,7 +113,7 @@ def cmd_eval(args) -> int:
     import cv2
 
     from .contract import frame_name, load_sequence
-    from .metrics import SequenceScorer
+    from .eval.metrics import SequenceScorer
 
     seq = load_sequence(args.input)
     if not seq.has_ground_truth():
@@ -130,7 +134,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_bench_amodal(args) -> int:
-    from .bench import bench_amodal, format_table, write_json
+    from .eval.amodal import bench_amodal, format_table
 
     result = bench_amodal([Path(d) for d in args.data] if args.data else None)
     print(format_table(result))
@@ -140,7 +144,7 @@ def cmd_bench_amodal(args) -> int:
 
 
 def cmd_bench_speed(args) -> int:
-    from .bench import bench_speed, write_json
+    from .eval.speed import bench_speed
 
     r = bench_speed(size=args.size, frames=args.frames, data=Path(args.data) if args.data else None)
     shares = ", ".join(f"{k} {v:.0%}" for k, v in r["stage_share"].items())
@@ -191,7 +195,6 @@ def cmd_stack_down(args) -> int:
 def cmd_bench_service(args) -> int:
     from services.bench import bench_service
 
-    from .bench import write_json
 
     r = bench_service(jobs=args.jobs, workers=args.workers, frames=args.frames, size=args.size,
                       chunk_size=args.chunk_size)
@@ -208,14 +211,20 @@ def cmd_bench_service(args) -> int:
 
 
 def cmd_models_pull(args) -> int:
-    from .model_hub import pull
+    from .models.hub import pull
 
     print(f"{args.name} -> {pull(args.name, args.dir)}")
     return 0
 
 
 def cmd_segment(args) -> int:
-    from .segmentation import Prompt, SAM2Segmenter, check_request, parse_numbers, segment_sequence
+    from .models.segmentation import (
+        Prompt,
+        SAM2Segmenter,
+        check_request,
+        parse_numbers,
+        segment_sequence,
+    )
 
     prompts = {}
     for role in ("target", "occluder"):

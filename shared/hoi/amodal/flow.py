@@ -1,0 +1,68 @@
+"""Step 1 of the method: optical flow between frame pairs.
+
+Convention used everywhere: flow(src, dst) is [H, W, 2] float32 (dx, dy) such that src(p) ~ dst(p + flow(p)),
+so warping dst into src is a backward lookup at p + flow(p).
+A backend is any callable object with that signature and a `name`; learned backends (RAFT, SEA-RAFT) plug in
+through `hoi.models.backends.make_flow`.
+"""
+from __future__ import annotations
+
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+
+class FlowBackend(Protocol):
+    name: str
+
+    def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray: ...
+
+
+class DISFlow:
+    """OpenCV's Dense Inverse Search: no weights, fast on one CPU core, deterministic."""
+
+    PRESETS = {
+        "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+        "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+        "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+    }
+
+    def __init__(self, preset: str = "medium", max_side: int | None = 480):
+        """Frames whose longer side exceeds max_side are flowed at that size and the flow scaled back up: the
+        target-layer fit needs motion, not full-resolution detail, and it keeps 854x480 input fast."""
+        if preset not in self.PRESETS:
+            raise ValueError(f"flow preset must be one of {sorted(self.PRESETS)}, not {preset!r}")
+        self.preset, self.max_side = preset, max_side
+        self.name = f"dis-{preset}"
+        self._dis = cv2.DISOpticalFlow_create(self.PRESETS[preset])
+
+    def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        return at_most(self.max_side, lambda a, b: self._dis.calc(a, b, None), _gray(src), _gray(dst))
+
+
+def at_most(max_side: int | None, calc, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """calc(a, b) on the pair shrunk so that its longer side is at most max_side, the flow scaled back up in size
+    and magnitude to a's resolution."""
+    h, w = a.shape[:2]
+    s = 1.0 if max_side is None else min(1.0, max_side / max(h, w))
+    if s == 1.0:
+        return calc(a, b)
+    size = (round(w * s), round(h * s))
+    small = calc(cv2.resize(a, size, interpolation=cv2.INTER_AREA), cv2.resize(b, size, interpolation=cv2.INTER_AREA))
+    flow = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    flow[..., 0] *= w / size[0]
+    flow[..., 1] *= h / size[1]
+    return flow
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+
+
+def warp_backward(img: np.ndarray, flow: np.ndarray, border_value: float = 0.0) -> np.ndarray:
+    """Sample img at p + flow(p): brings dst into src's frame for flow = flow(src, dst)."""
+    h, w = flow.shape[:2]
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(img, gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=border_value)

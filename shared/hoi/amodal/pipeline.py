@@ -1,0 +1,435 @@
+"""The whole method over a sequence, or over one chunk of it, streaming a window of frames.
+
+For core frames [a, b) the pipeline reads frames [a - n, b + n) (clamped), computes 2 flows per adjacent pair,
+and for each core frame t: BTF warping of S(t) -> temporal fusion attention -> occlusion identification ->
+completion. Every quantity of frame t depends only on frames t - n .. t + n, so a job's output does not depend on
+how it was chunked. Memory holds one window, whatever the video's length.
+"""
+from __future__ import annotations
+
+import platform
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+
+from .. import __version__
+from ..contract import InputError, OutputWriter, Sequence, load_sequence
+from .btf_warping import (
+    PairMotion,
+    WarpedSupport,
+    bbox,
+    dilate,
+    fit_target_motion,
+    sample_at,
+    support_set,
+    warp_support,
+)
+from .completion import CompletionRequest, frame_seed
+from .fusion_attention import MODES as ATTENTION_MODES
+from .fusion_attention import fuse
+from .occlusion import (
+    alpha_shape_mask,
+    identify_occlusion,
+    project_points,
+    temporal_projected_mask,
+)
+
+
+@dataclass
+class PipelineConfig:
+    window: int = 7  # n: S(t) holds up to n frames on each side
+    flow: str = "dis-medium"
+    motion: str = "target"  # "target": target-layer motion; "flow": raw flow everywhere (ablation)
+    warping: bool = True  # False: neighbours read at the same pixel (ablation)
+    attention: str = "per_position"  # "per_position" | "paper" | "mean" (no attention)
+    encoder: str = "identity"
+    completer: str = "temporal"  # "temporal" | "spatial" (per-frame baseline)
+    masks: str = "estimated"  # "estimated" | "gt" (upper bound, needs gt/amodal)
+    projection: str = "auto"  # "auto": points/ when present, else temporal estimate | "temporal"
+    completion_region: str = "occlusion"  # "occlusion": M_occlusion | "occluder": the whole occluder (ablation)
+    occluder_dilation: int = 3
+    fb_check: bool = True
+    roi_margin: int = 16
+
+    def validate(self) -> "PipelineConfig":
+        """Check every field, backend names included, without touching model files: workers load the models when
+        they first run them, and the job service checks them against what its workers have (models.hub)."""
+        def bad(field_name, allowed):
+            raise ValueError(f"config field {field_name!r} = {getattr(self, field_name)!r}; expected one of {allowed}")
+
+        if not isinstance(self.window, int) or self.window < 1:
+            raise ValueError(f"config field 'window' = {self.window!r}; expected an integer >= 1")
+        if self.motion not in ("target", "flow"):
+            bad("motion", ("target", "flow"))
+        if self.attention not in ATTENTION_MODES:
+            bad("attention", ATTENTION_MODES)
+        if self.masks not in ("estimated", "gt"):
+            bad("masks", ("estimated", "gt"))
+        if self.projection not in ("auto", "temporal"):
+            bad("projection", ("auto", "temporal"))
+        if self.completion_region not in ("occlusion", "occluder"):
+            bad("completion_region", ("occlusion", "occluder"))
+        from ..models.hub import (
+            parse,  # the registry of backend names; amodal/ imports models/ only when it runs
+        )
+
+        for role in ("flow", "encoder", "completer"):
+            parse(role, getattr(self, role))
+        return self
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PipelineConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown config field(s): {sorted(unknown)}")
+        return cls(**d).validate()
+
+
+@dataclass
+class FrameResult:
+    t: int
+    completed: np.ndarray  # uint8 RGBA [H, W, 4]; alpha = M_union
+    amodal: np.ndarray  # bool [H, W], M_union
+    occlusion: np.ndarray  # bool [H, W], M_occlusion
+
+
+@dataclass
+class StageTimer:
+    seconds: dict = field(default_factory=lambda: defaultdict(float))
+
+    def add(self, stage: str, since: float) -> float:
+        now = time.perf_counter()
+        self.seconds[stage] += now - since
+        return now
+
+
+MotionSource = Callable[[int], "tuple[PairMotion, PairMotion]"]
+
+
+@dataclass
+class FrameMasks:
+    """What occlusion identification decides for frame t; roi is None when no target is in the window."""
+
+    t: int
+    roi: tuple[int, int, int, int] | None
+    amodal: np.ndarray  # bool [H, W], M_union
+    occlusion: np.ndarray  # bool [H, W], M_occlusion
+
+
+def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
+    """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1."""
+    f, b_ = flow(a[0], b[0]), flow(b[0], a[0])
+    if config.motion == "target":
+        return fit_target_motion(f, a[1], a[2], b[1], b[2]), fit_target_motion(b_, b[1], b[2], a[1], a[2])
+    return PairMotion(f), PairMotion(b_)
+
+
+class _Window:
+    """Frames, masks, features and pair motions of the frames around t; drops what falls out of the window.
+    Pair motions are computed here, or read from `motions` (a chunked job's flow stage wrote them)."""
+
+    def __init__(self, seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None = None):
+        self.seq, self.cfg, self.timer, self.motions = seq, config, timer, motions
+        self.frames, self.visible, self.occluder, self.features, self.boxes = {}, {}, {}, {}, {}
+        # what a neighbour contributes to warping: its visible mask as float32 and its occluder grown by a pixel (so
+        # samples on the occluder's edge count as unseen), made once per frame, not once per frame that uses it. The
+        # visible mask is not shrunk: thin parts (a bicycle's rims, a few pixels wide) would vanish, and on the DAVIS
+        # sequence shrinking it by a pixel cost 3 points of IoU and 1.7 dB
+        self.visible_f, self.occluder_wide = {}, {}
+        self.forward: dict[int, PairMotion] = {}
+        self.backward: dict[int, PairMotion] = {}
+
+    # loaded on first use, so a stage loads only the models it runs (the masking stage neither flow nor encoder)
+    @cached_property
+    def flow(self):
+        from ..models.backends import make_flow
+
+        return make_flow(self.cfg.flow)
+
+    @cached_property
+    def encoder(self):
+        from ..models.backends import make_encoder
+
+        return make_encoder(self.cfg.encoder)
+
+    def load(self, k: int, image: bool = True) -> None:
+        """Masks of frame k, and with image=True its frame (occlusion identification from points or from warped
+        masks needs no pixels, so the masking stage never reads them)."""
+        t0 = time.perf_counter()
+        seq = self.seq
+        if k not in self.visible:
+            self.visible[k] = seq.target_mask(k)
+            self.occluder[k] = seq.occluder_mask(k)
+            self.boxes[k] = bbox(self.visible[k])
+            self.visible_f[k] = self.visible[k].astype(np.float32)
+            self.occluder_wide[k] = dilate(self.occluder[k], 1).astype(np.float32)
+        if image and k not in self.frames:
+            self.frames[k] = seq.frame(k)
+        self.timer.add("read", t0)
+
+    def feature(self, k: int) -> np.ndarray:
+        """z^k = E(I^k), encoded when first asked for: the flow stage reads frames but never encodes them (with a
+        VAE encoder it would otherwise load and run the VAE for nothing)."""
+        if k not in self.features:
+            self.load(k)
+            t0 = time.perf_counter()
+            self.features[k] = self.encoder.encode(self.frames[k])
+            self.timer.add("encode", t0)
+        return self.features[k]
+
+    def around(self, t: int, images: bool = True) -> tuple[int, int]:
+        """Load frames t - n .. t + n (clamped), forget older ones; returns (lo, hi) inclusive."""
+        n, T = self.cfg.window, self.seq.n_frames
+        lo, hi = max(0, t - n), min(T - 1, t + n)
+        self.evict_before(lo)
+        for k in range(lo, hi + 1):
+            self.load(k, images)
+        return lo, hi
+
+    def pair(self, k: int) -> None:
+        """Motions k -> k+1 and k+1 -> k."""
+        if k in self.forward:
+            return
+        t0 = time.perf_counter()
+        if self.motions is not None:
+            self.forward[k], self.backward[k] = self.motions(k)
+            self.timer.add("motion_read", t0)
+            return
+        self.load(k), self.load(k + 1)
+        t0 = time.perf_counter()  # reading the frames is the loads' own time
+        self.forward[k], self.backward[k] = pair_motion(
+            self.flow, self.cfg, (self.frames[k], self.visible[k], self.occluder[k]),
+            (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]))
+        self.timer.add("flow", t0)
+
+    def support(self, t: int, roi: tuple[int, int, int, int], features: bool = True) -> WarpedSupport:
+        """BTF warping of S(t) into t over roi (of the masks only, with features=False)."""
+        lo, hi = max(0, t - self.cfg.window), min(self.seq.n_frames - 1, t + self.cfg.window)
+        for k in range(lo, hi):
+            self.pair(k)
+        seq, cfg = self.seq, self.cfg
+        taus = support_set(t, cfg.window, seq.n_frames)
+        z = {k: self.feature(k) for k in [t] + taus} if features else None
+        t0 = time.perf_counter()
+        support = warp_support(
+            t, taus, roi, (seq.height, seq.width), self.forward, self.backward, z, self.visible_f, self.occluder_wide,
+            feature_scale=self.encoder.scale if features else 1.0, use_flow=cfg.warping, fb_check=cfg.fb_check,
+        )
+        self.timer.add("btf_warping", t0)
+        return support
+
+    def evict_before(self, k: int) -> None:
+        for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.visible_f,
+                      self.occluder_wide, self.forward, self.backward):
+            for old in [i for i in store if i < k]:
+                del store[old]
+
+
+def _roi(boxes: Iterable, extra: Iterable, h: int, w: int, margin: int) -> tuple[int, int, int, int] | None:
+    bs = [b for b in list(boxes) + list(extra) if b is not None]
+    if not bs:
+        return None
+    y0, y1 = min(b[0] for b in bs), max(b[1] for b in bs)
+    x0, x1 = min(b[2] for b in bs), max(b[3] for b in bs)
+    return max(0, y0 - margin), min(h, y1 + margin), max(0, x0 - margin), min(w, x1 + margin)
+
+
+def _check(seq: Sequence, config: PipelineConfig) -> None:
+    config.validate()
+    if config.masks == "gt" and not seq.has_ground_truth():
+        raise InputError(f"{seq.root}: masks='gt' needs gt/amodal and gt/target_rgb")
+
+
+def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, WarpedSupport | None]:
+    """Occlusion identification of frame t; also returns the warped support when it had to warp for it (with the
+    features too when `features`, so that completion in the same process does not warp again)."""
+    seq, config, timer = win.seq, win.cfg, win.timer
+    H, W = seq.height, seq.width
+    lo, hi = win.around(t, images=features)
+    t0 = time.perf_counter()
+    projected_full = gt_amodal = None
+    if config.projection == "auto" and seq.points_files is not None:
+        projected_full = alpha_shape_mask(project_points(seq.points(t), seq.camera.K), H, W)
+    if config.masks == "gt":
+        gt_amodal = seq.gt_amodal(t)
+    timer.add("occlusion", t0)
+    roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
+               [bbox(m) for m in (projected_full, gt_amodal) if m is not None], H, W, config.roi_margin)
+    amodal, occlusion = np.zeros((H, W), bool), np.zeros((H, W), bool)
+    if roi is None:
+        return FrameMasks(t, None, amodal, occlusion), None
+    support = None
+    if gt_amodal is None and projected_full is None and config.completion_region == "occlusion":
+        support = win.support(t, roi, features)
+    t0 = time.perf_counter()
+    sl = np.s_[roi[0]:roi[1], roi[2]:roi[3]]
+    vis_r, occ_r = win.visible[t][sl], win.occluder[t][sl]
+    occ_dilated = dilate(occ_r, config.occluder_dilation)
+    if config.completion_region == "occluder":
+        occl = occ_dilated
+        union = vis_r | occl
+    elif gt_amodal is not None:
+        union = gt_amodal[sl] | vis_r
+        occl = union & occ_dilated
+    else:
+        projected = (projected_full[sl] if projected_full is not None else
+                     temporal_projected_mask(support, vis_r, occ_r, occluder_dilation=config.occluder_dilation))
+        union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
+    amodal[sl], occlusion[sl] = union, occl
+    timer.add("occlusion", t0)
+    return FrameMasks(t, roi, amodal, occlusion), support
+
+
+def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedSupport | None) -> FrameResult:
+    """Temporal fusion attention and completion of one frame whose occlusion is identified."""
+    seq, config, timer, t = win.seq, win.cfg, win.timer, masks.t
+    completed = np.zeros((seq.height, seq.width, 4), np.uint8)
+    if masks.roi is None:
+        return FrameResult(t, completed, masks.amodal, masks.occlusion)
+    win.around(t)
+    if support is None:
+        support = win.support(t, masks.roi)
+    y0, y1, x0, x1 = masks.roi
+    sl = np.s_[y0:y1, x0:x1]
+    frame, visible = win.frames[t], win.visible[t]
+    union, occl = masks.amodal[sl], masks.occlusion[sl]
+    t0 = time.perf_counter()
+    if win.encoder.scale == 1.0:
+        z_t = win.feature(t)[sl]
+    else:  # features at another resolution (a VAE latent): read at the ROI's pixels, as the neighbours were
+        gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
+        z_t = sample_at(win.feature(t), gx, gy, win.encoder.scale)
+    fused, fused_valid = fuse(config.attention, z_t, support, visible[sl], t)
+    t0 = timer.add("fusion_attention", t0)
+    req = CompletionRequest(
+        frame=frame[sl], occludee=frame[sl] * union[..., None], occlusion_mask=occl,
+        occluder_mask=dilate(win.occluder[t][sl], config.occluder_dilation), union_mask=union,
+        fused=fused * union[..., None], fused_valid=fused_valid, prompt=seq.prompt, seed=frame_seed(seq.name, t),
+    )
+    rgb = completer(req)
+    completed[sl] = np.dstack([rgb * union[..., None], union.astype(np.uint8) * 255])
+    timer.add("completion", t0)
+    return FrameResult(t, completed, masks.amodal, masks.occlusion)
+
+
+def _each(frames: Iterable[int], should_stop: Callable[[], bool] | None):
+    for t in frames:
+        if should_stop is not None and should_stop():
+            return
+        yield t
+
+
+def pair_motions(seq: Sequence, config: PipelineConfig, pairs: range,
+                 on_pair: Callable[[int, PairMotion, PairMotion], None],
+                 should_stop: Callable[[], bool] | None = None) -> dict:
+    """The flow stage: motions k -> k+1 and back for each k in `pairs`, handed to on_pair. Per-stage seconds."""
+    _check(seq, config)
+    timer = StageTimer()
+    win = _Window(seq, config, timer)
+    for k in _each(pairs, should_stop):
+        win.evict_before(k)
+        win.pair(k)
+        t0 = time.perf_counter()
+        on_pair(k, win.forward[k], win.backward[k])
+        timer.add("write", t0)
+    return dict(timer.seconds)
+
+
+def identify_frames(seq: Sequence, config: PipelineConfig, core: range, on_frame: Callable[[FrameMasks], None],
+                    motions: MotionSource | None = None, should_stop: Callable[[], bool] | None = None) -> dict:
+    """The masking stage: occlusion identification of core frames, handed to on_frame. Per-stage seconds."""
+    _check(seq, config)
+    timer = StageTimer()
+    win = _Window(seq, config, timer, motions)
+    for t in _each(core, should_stop):
+        masks, _ = _frame_masks(win, t, features=False)
+        t0 = time.perf_counter()
+        on_frame(masks)
+        timer.add("write", t0)
+    return dict(timer.seconds)
+
+
+def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = None,
+                    on_frame: Callable[[FrameResult], None] | None = None,
+                    should_stop: Callable[[], bool] | None = None, motions: MotionSource | None = None,
+                    masks: Callable[[int], FrameMasks] | None = None) -> dict:
+    """Run the method on core frames `core` (default: all) and hand each FrameResult to on_frame, in order.
+    Returns per-stage seconds. `should_stop` is checked at every frame boundary (cancellation).
+
+    In-process, every step runs here. A chunked job passes what its earlier stages stored: `motions` (flow stage)
+    and `masks` (masking stage); the result is the same bytes either way.
+    """
+    _check(seq, config)
+    timer = StageTimer()
+    win = _Window(seq, config, timer, motions)
+    from ..models.backends import make_completer
+
+    completer = make_completer(config.completer, win.encoder)
+    for t in _each(core if core is not None else range(seq.n_frames), should_stop):
+        if masks is not None:
+            t0 = time.perf_counter()
+            fm, support = masks(t), None
+            timer.add("mask_read", t0)
+        else:
+            fm, support = _frame_masks(win, t, features=True)
+        result = _complete_frame(win, completer, fm, support)
+        if on_frame is not None:
+            t0 = time.perf_counter()
+            on_frame(result)
+            timer.add("write", t0)
+    return dict(timer.seconds)
+
+
+def versions() -> dict:
+    import scipy
+
+    return {"hoi": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "opencv": cv2.__version__, "scipy": scipy.__version__}
+
+
+def backends(config: PipelineConfig) -> dict:
+    return {"flow": config.flow, "encoder": config.encoder, "completer": config.completer,
+            "attention": config.attention, "motion": config.motion}
+
+
+def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig | None = None,
+                 progress: bool = False) -> dict:
+    """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not."""
+    config = config or PipelineConfig()
+    out = Path(out)
+    writer = OutputWriter(out)
+    started = time.time()
+    manifest = {"status": "running", "input": str(input_dir), "config": asdict(config), "versions": versions(),
+                "backends": backends(config)}
+    try:
+        seq = load_sequence(input_dir)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=seq.n_frames, unit="frame", desc="completing")
+
+        def on_frame(r: FrameResult):
+            writer.write_frame(r.t, r.completed, r.amodal, r.occlusion)
+            if bar is not None:
+                bar.update(1)
+
+        timings = complete_frames(seq, config, on_frame=on_frame)
+        if bar is not None:
+            bar.close()
+        manifest.update(status="succeeded", sequence=seq.name, frames=seq.n_frames, size=[seq.height, seq.width],
+                        prompt=seq.prompt, stage_seconds={k: round(v, 4) for k, v in timings.items()},
+                        wall_seconds=round(time.time() - started, 3))
+        writer.finish(manifest, seq.fps)
+    except Exception as e:
+        manifest.update(status="failed", error=f"{type(e).__name__}: {e}", wall_seconds=round(time.time() - started, 3))
+        writer.fail(manifest)
+        raise
+    return manifest
+

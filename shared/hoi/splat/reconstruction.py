@@ -1,0 +1,374 @@
+"""3D Gaussian splatting of the completed target: views from the completed frames, training, evaluation, videos.
+
+Views: frames sampled at `sample_fps` (1 by default), each cropped to a square around its amodal mask (x1.2) and
+resampled to `crop` pixels, with the intrinsics moved and scaled to match; the pose is camera-from-object from
+camera.json. Training: Gaussians initialised from points/ (else inside the visual hull of the amodal masks),
+optimised with Adam on L1 + 0.2 (1 - SSIM) of the RGBA (alpha supervises coverage), with adaptive density control.
+Seeds come from the sequence name, so a rerun gives the same splat.
+"""
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .gaussians import DensityControl, Gaussians
+from .rasterizer import Camera, make_rasterizer
+
+
+@dataclass
+class ReconConfig:
+    sample_fps: float = 1.0  # training views per second of video
+    min_views: int = 15  # a short clip is sampled more densely than sample_fps, to this many views (or half its frames)
+    max_views: int = 47
+    crop: int = 128  # side of the square training crops
+    iterations: int = 1000
+    sh_degree: int = 1
+    lambda_ssim: float = 0.2
+    densify_from: int = 100
+    densify_every: int = 100
+    densify_until: float = 0.6  # share of the iterations
+    grad_threshold: float = 0.0002
+    hull_points: int = 4000
+    max_gaussians: int = 8000  # CPU time grows with the count; a 128-pixel target needs no more
+    rasterizer: str = "auto"
+    lr: dict = field(default_factory=lambda: {"means": 1.6e-4, "log_scales": 5e-3, "quats": 1e-3,
+                                              "logit_opacity": 5e-2, "sh_dc": 2.5e-3, "sh_rest": 1.25e-4})
+
+
+@dataclass
+class View:
+    t: int
+    rgba: torch.Tensor  # [S, S, 4] float in 0..1, RGB premultiplied (zero outside the target)
+    cam: Camera
+
+
+def crop_box(mask: np.ndarray, enlarge: float = 1.2) -> tuple[float, float, float] | None:
+    """(x0, y0, side) of the square around the mask's bounding box, enlarged."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
+    side = max(xs.max() - xs.min() + 1, ys.max() - ys.min() + 1) * enlarge
+    return cx - side / 2, cy - side / 2, side
+
+
+def make_view(t: int, rgba: np.ndarray, K: np.ndarray, pose: np.ndarray, size: int,
+              box: tuple[float, float, float] | None = None) -> View | None:
+    """Crop an RGBA frame around its alpha and resample it to size x size; K follows the crop: u' = s (u - x0)."""
+    box = box or crop_box(rgba[..., 3] > 0)
+    if box is None:
+        return None
+    x0, y0, side = box
+    s = size / side
+    A = np.array([[s, 0, -s * x0], [0, s, -s * y0]])
+    img = rgba.astype(np.float32) / 255.0
+    img[..., :3] *= img[..., 3:4]  # premultiplied, so resampling doesn't bleed the outside in
+    out = cv2.warpAffine(img, A, (size, size), flags=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    Kc = np.array([[s * K[0, 0], 0, s * (K[0, 2] - x0)], [0, s * K[1, 1], s * (K[1, 2] - y0)], [0, 0, 1]])
+    cam = Camera(torch.tensor(Kc, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32), size, size)
+    return View(t, torch.from_numpy(out), cam)
+
+
+def sample_frames(n_frames: int, fps: float, sample_fps: float, max_views: int, min_views: int = 0) -> list[int]:
+    step = max(1, int(round(fps / sample_fps))) if sample_fps > 0 else 1
+    frames = list(range(0, n_frames, step))
+    floor = min(min_views, n_frames // 2)
+    if len(frames) < floor:  # every other frame at most, so that held-out frames remain
+        frames = sorted({int(v) for v in np.linspace(0, n_frames - 1, floor).round()})
+    if len(frames) > max_views:
+        frames = [frames[i] for i in np.linspace(0, len(frames) - 1, max_views).round().astype(int)]
+    return frames
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of images [H, W, C] (11x11 Gaussian window, sigma 1.5)."""
+    g = torch.exp(-((torch.arange(11, dtype=a.dtype) - 5) ** 2) / (2 * 1.5 ** 2))
+    g = g / g.sum()
+    w = (g[:, None] * g[None, :])[None, None].repeat(a.shape[2], 1, 1, 1)
+    x, y = a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None]
+    conv = lambda z: F.conv2d(z, w, padding=5, groups=a.shape[2])
+    mx, my = conv(x), conv(y)
+    sxx, syy, sxy = conv(x * x) - mx * mx, conv(y * y) - my * my, conv(x * y) - mx * my
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    return (((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))).mean()
+
+
+def visual_hull(views: list[View], n: int, generator: torch.Generator) -> np.ndarray:
+    """Points inside every view's silhouette, sampled in a box around the object origin sized from the crops."""
+    depth = np.median([float(v.cam.pose[2, 3]) for v in views])
+    half = max(0.5 * v.cam.height / float(v.cam.K[0, 0]) for v in views) * depth
+    found = []
+    for _ in range(50):
+        p = (torch.rand(20 * n, 3, generator=generator) * 2 - 1) * half
+        ok = torch.ones(len(p), dtype=torch.bool)
+        for v in views:
+            pc = p @ v.cam.pose[:3, :3].T + v.cam.pose[:3, 3]
+            uv = pc[:, :2] / pc[:, 2:3] * torch.stack([v.cam.K[0, 0], v.cam.K[1, 1]]) + v.cam.K[:2, 2]
+            u, w_ = uv[:, 0].round().long(), uv[:, 1].round().long()
+            inside = (pc[:, 2] > 0) & (u >= 0) & (u < v.cam.width) & (w_ >= 0) & (w_ < v.cam.height)
+            hit = torch.zeros_like(inside)
+            hit[inside] = v.rgba[w_[inside], u[inside], 3] > 0.5
+            ok &= hit
+        found.append(p[ok])
+        if sum(len(f) for f in found) >= n:
+            break
+    pts = torch.cat(found)[:n].numpy()
+    if len(pts) < 10:
+        raise ValueError("the amodal masks and camera poses share no volume: cannot initialise the splat")
+    return pts
+
+
+def _seed(name: str) -> int:
+    return zlib.crc32(f"recon:{name}".encode())
+
+
+def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray | None = None,
+          progress: Callable[[int, float], None] | None = None) -> tuple[Gaussians, dict]:
+    """Optimise a splat on the views; returns it and the training statistics."""
+    rast_name, rasterize = make_rasterizer(config.rasterizer)
+    gen = torch.Generator().manual_seed(_seed(name))
+    rng = np.random.default_rng(_seed(name))
+    if points is None or len(points) == 0:
+        points = visual_hull(views, config.hull_points, gen)
+    elif len(points) > config.hull_points:
+        points = points[rng.choice(len(points), config.hull_points, replace=False)]
+    g = Gaussians.from_points(points, None, config.sh_degree)
+    extent = float(np.linalg.norm(points - points.mean(0), axis=1).max())
+    density = DensityControl(extent, config.grad_threshold, max_count=config.max_gaussians)
+    params = {k: v.clone().requires_grad_(True) for k, v in g.tensors().items()}
+    lrs = {**config.lr, "means": config.lr["means"] * max(extent, 1e-3)}
+    opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in params], eps=1e-15)
+    until = int(config.densify_until * config.iterations)
+    started, losses = time.perf_counter(), []
+    for it in range(config.iterations):
+        view = views[int(rng.integers(len(views)))]
+        # SH degree grows with training, as in 3DGS: colour first, view dependence later
+        degree = min(config.sh_degree, it // 500)
+        cur = Gaussians(**params, degree=config.sh_degree)
+        rgb, alpha, proj = cur.render(view.cam, rasterize, degree)
+        pred = torch.cat([rgb, alpha[..., None]], -1)
+        loss = (pred - view.rgba).abs().mean() + config.lambda_ssim * (1 - ssim(pred, view.rgba))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        density.observe(len(cur), proj, view.cam.width)
+        opt.step()
+        losses.append(float(loss.detach()))
+        if config.densify_from <= it < until and (it + 1) % config.densify_every == 0:
+            with torch.no_grad():
+                new, origin, _ = density.step(Gaussians(**{k: v.detach() for k, v in params.items()},
+                                                        degree=config.sh_degree), gen)
+            params = _carry_optimizer(opt, params, new, origin)
+        if progress is not None:
+            progress(it, float(loss))
+    seconds = time.perf_counter() - started
+    stats = {"iterations": config.iterations, "gaussians": len(params["means"]), "train_seconds": round(seconds, 2),
+             "iterations_per_second": round(config.iterations / seconds, 2), "final_loss": float(np.mean(losses[-50:])),
+             "rasterizer": rast_name, "views": [v.t for v in views], "config": asdict(config)}
+    return Gaussians(**{k: v.detach() for k, v in params.items()}, degree=config.sh_degree), stats
+
+
+def _carry_optimizer(opt, params: dict, new: Gaussians, origin: torch.Tensor) -> dict:
+    """Swap the optimised tensors for the densified ones; Adam's moments follow each Gaussian (new ones inherit
+    their parent's), so densification doesn't restart the optimiser."""
+    out = {}
+    for group in opt.param_groups:
+        old = group["params"][0]
+        fresh = getattr(new, group["name"]).clone().requires_grad_(True)
+        state = opt.state.pop(old, None)
+        if state:
+            state = {k: (v[origin].clone() if torch.is_tensor(v) and v.dim() and v.shape[0] == old.shape[0] else v)
+                     for k, v in state.items()}
+            opt.state[fresh] = state
+        group["params"][0] = fresh
+        out[group["name"]] = fresh
+    return out
+
+
+def render_view(g: Gaussians, cam: Camera, rasterizer: str = "auto") -> np.ndarray:
+    """RGBA uint8 of the splat seen by cam (colour premultiplied, over transparent)."""
+    _, rasterize = make_rasterizer(rasterizer)
+    with torch.no_grad():
+        rgb, alpha, _ = g.render(cam, rasterize)
+    return (torch.cat([rgb, alpha[..., None]], -1).clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+
+
+def masked_scores(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> dict:
+    """PSNR-M and SSIM-M: inside the tight box around the mask, enlarged x1.2 (images RGB uint8)."""
+    box = crop_box(mask)
+    x0, y0, side = box
+    h, w = mask.shape
+    bx0, by0 = int(max(0, np.floor(x0))), int(max(0, np.floor(y0)))
+    bx1, by1 = int(min(w, np.ceil(x0 + side))), int(min(h, np.ceil(y0 + side)))
+    a = pred[by0:by1, bx0:bx1].astype(np.float64) / 255
+    b = ref[by0:by1, bx0:bx1].astype(np.float64) / 255
+    mse = float(((a - b) ** 2).mean())
+    return {"psnr_m": 10 * np.log10(1 / max(mse, 1e-10)),
+            "ssim_m": float(ssim(torch.from_numpy(a).float(), torch.from_numpy(b).float()))}
+
+
+def full_frame_camera(K: np.ndarray, pose: np.ndarray, height: int, width: int) -> Camera:
+    return Camera(torch.tensor(K, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32), height, width)
+
+
+def orbit_poses(pose: np.ndarray, n: int = 36) -> list[np.ndarray]:
+    """A turntable: the object turned about its own vertical axis in front of the camera of `pose`."""
+    out = []
+    for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
+        c, s = np.cos(a), np.sin(a)
+        spin = np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1]])
+        out.append(pose @ spin)
+    return out
+
+
+def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
+    """RGBA frames over a grey checkerboard into an mp4 (the same preview style as completed.mp4)."""
+    from ..contract import preview_frame
+
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for f in frames:
+        rgba = f.copy()
+        a = rgba[..., 3:4].astype(np.float32) / 255
+        rgba[..., :3] = np.where(a > 0, rgba[..., :3] / np.maximum(a, 1e-6), 0).clip(0, 255).astype(np.uint8)
+        vw.write(preview_frame(rgba))
+    vw.release()
+
+
+# -- one sequence, end to end ------------------------------------------------------------------------------------
+def recon_config(d: dict | None) -> ReconConfig:
+    d = dict(d or {})
+    unknown = set(d) - set(ReconConfig.__dataclass_fields__)
+    if unknown:
+        raise ValueError(f"unknown reconstruction field(s): {sorted(unknown)}")
+    cfg = ReconConfig(**d)
+    if cfg.iterations < 1 or cfg.crop < 16 or not 0 <= cfg.sh_degree <= 3 or cfg.max_views < 1:
+        raise ValueError("reconstruction: need iterations >= 1, crop >= 16, sh_degree in 0..3, max_views >= 1")
+    make_rasterizer(cfg.rasterizer)
+    return cfg
+
+
+def split_frames(n_frames: int, fps: float, cfg: ReconConfig) -> tuple[list[int], list[int]]:
+    """Training frames (sampled at sample_fps) and held-out frames (the ones half-way between them)."""
+    train_t = sample_frames(n_frames, fps, cfg.sample_fps, cfg.max_views, cfg.min_views)
+    held = sorted({(a + b) // 2 for a, b in zip(train_t, train_t[1:])} - set(train_t))
+    return train_t, held
+
+
+def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarray, poses: np.ndarray, fps: float,
+                name: str, cfg: ReconConfig, points: np.ndarray | None = None,
+                reference: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
+                progress: bool = False) -> tuple[Gaussians, dict]:
+    """Train a splat on the completed RGBA frames `frames(t)`; score it on held-out frames against
+    `reference(t) -> (rgb, mask)` (ground truth where there is some, else the completed frames themselves)."""
+    train_t, held = split_frames(n_frames, fps, cfg)
+    views = [v for v in (make_view(t, frames(t), K, poses[t], cfg.crop) for t in train_t) if v is not None]
+    if len(views) < 2:
+        raise ValueError(f"{name}: {len(views)} training view(s) with a visible target; need at least 2")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.iterations, unit="it", desc="splatting")
+    g, stats = train(views, cfg, name, points, (lambda it, loss: bar.update(1)) if bar else None)
+    if bar is not None:
+        bar.close()
+    stats["held_out"] = evaluate(g, held, K, poses, reference or (lambda t: _completed_reference(frames(t))),
+                                 cfg.rasterizer)
+    stats["reference"] = "ground truth" if reference is not None else "completed frames"
+    return g, stats
+
+
+def _completed_reference(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return rgba[..., :3], rgba[..., 3] > 0
+
+
+def evaluate(g: Gaussians, frames: list[int], K: np.ndarray, poses: np.ndarray,
+             reference: Callable[[int], tuple[np.ndarray, np.ndarray]], rasterizer: str = "auto") -> dict:
+    """PSNR-M / SSIM-M of the splat rendered at full frame against reference(t) = (rgb, mask), over `frames`;
+    both images are the target alone over black."""
+    rows = []
+    for t in frames:
+        rgb, mask = reference(t)
+        if not mask.any():
+            continue
+        h, w = mask.shape
+        pred = render_view(g, full_frame_camera(K, poses[t], h, w), rasterizer)[..., :3]
+        rows.append(masked_scores(pred, (rgb * mask[..., None]).astype(np.uint8), mask))
+    if not rows:
+        return {"frames": 0}
+    return {"frames": len(rows), "psnr_m": float(np.mean([r["psnr_m"] for r in rows])),
+            "ssim_m": float(np.mean([r["ssim_m"] for r in rows]))}
+
+
+def write_outputs(g: Gaussians, stats: dict, out: Path, K: np.ndarray, poses: np.ndarray, size: tuple[int, int],
+                  fps: float, rasterizer: str = "auto") -> list[Path]:
+    """object.ply, object.splat, turntable.mp4 and reconstruction.json in `out` (each written whole, then renamed)."""
+    import json
+    import os
+
+    from .files import write_ply, write_splat
+
+    h, w = size
+    t_mid = len(poses) // 2
+    turntable = [render_view(g, full_frame_camera(K, p, h, w), rasterizer) for p in orbit_poses(poses[t_mid])]
+    written = []
+    for name, write in (("object.ply", lambda p: write_ply(g, p)), ("object.splat", lambda p: write_splat(g, p)),
+                        ("turntable.mp4", lambda p: write_video(turntable, p, min(fps, 12.0))),
+                        ("reconstruction.json", lambda p: p.write_text(json.dumps(stats, indent=2)))):
+        part = out / f".{name}.part{Path(name).suffix}"
+        write(part)
+        os.replace(part, out / name)
+        written.append(out / name)
+    return written
+
+
+def render_trajectory(g: Gaussians, K: np.ndarray, poses: np.ndarray, size: tuple[int, int], out: Path,
+                      fps: float, rasterizer: str = "auto", progress: bool = False) -> None:
+    """Re-animation: the splat along another sequence's poses, to a video."""
+    h, w = size
+    it = range(len(poses))
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, unit="frame", desc="rendering")
+    write_video([render_view(g, full_frame_camera(K, poses[t], h, w), rasterizer) for t in it], out, fps)
+
+
+def reconstruct_output(input_dir: str | Path, out: str | Path, cfg: ReconConfig, progress: bool = False) -> dict:
+    """`hoi run --reconstruct`: the splat of a finished output directory; its manifest gains a reconstruction
+    section. Needs camera.json; uses points/ to initialise when present, and gt/ to score when present."""
+    import json
+
+    from ..contract import frame_name, load_sequence
+
+    seq = load_sequence(input_dir, check_masks=False)
+    out = Path(out)
+    if seq.camera is None:
+        raise ValueError(f"{seq.root}: 3D reconstruction needs camera.json (intrinsics and per-frame poses)")
+
+    def completed(t: int) -> np.ndarray:
+        img = cv2.imread(str(out / "completed" / frame_name(t)), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ValueError(f"{out / 'completed' / frame_name(t)}: missing or unreadable")
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+
+    reference = None
+    if seq.has_ground_truth():
+        reference = lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t))
+    g, stats = reconstruct(completed, seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, seq.name, cfg,
+                           seq.object_points(0), reference, progress)
+    write_outputs(g, stats, out, seq.camera.K, seq.camera.poses, (seq.height, seq.width), seq.fps, cfg.rasterizer)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["reconstruction"] = {k: stats[k] for k in ("gaussians", "iterations", "train_seconds", "rasterizer",
+                                                        "held_out", "reference")}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return stats

@@ -1,0 +1,136 @@
+import numpy as np
+from hoi.amodal.btf_warping import (
+    PairMotion,
+    compose_positions,
+    fit_target_motion,
+    register_masks,
+    sample_at,
+    support_set,
+    warp_support,
+)
+
+
+def test_support_set_is_bidirectional_and_truncated():
+    assert support_set(10, 3, 100) == [9, 8, 7, 11, 12, 13]
+    assert support_set(0, 3, 100) == [1, 2, 3]
+    assert support_set(99, 2, 100) == [98, 97]
+    assert support_set(0, 7, 1) == []
+
+
+def _const(h, w, dx, dy):
+    f = np.zeros((h, w, 2), np.float32)
+    f[..., 0], f[..., 1] = dx, dy
+    return PairMotion(f)
+
+
+def test_composed_flow_adds_up_and_checks_consistency():
+    h, w = 40, 50
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    steps = [_const(h, w, 1.0, 0.5)] * 3
+    back = [_const(h, w, -1.0, -0.5)] * 3
+    out = list(compose_positions(steps, back, gx, gy, (h, w)))
+    x, y, ok = out[-1]
+    np.testing.assert_allclose(x, gx + 3.0, atol=1e-5)
+    np.testing.assert_allclose(y, gy + 1.5, atol=1e-5)
+    assert ok[: h - 2, : w - 4].all() and not ok[:, -1].any() and not ok[-1].any()  # points that leave the frame are invalid
+    # a backward flow that disagrees fails the forward-backward check
+    _, _, ok_bad = list(compose_positions(steps, [_const(h, w, 2.0, 0.0)] * 3, gx, gy, (h, w)))[-1]
+    assert not ok_bad.any()
+
+
+def test_parametric_steps_are_evaluated_exactly_and_not_fb_tested():
+    h, w = 40, 50
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    a = np.deg2rad(1.0)  # forward: 1 degree about the origin; the independent backward fit is off by 3 degrees
+    rot = lambda t: np.array([[np.cos(t), -np.sin(t), 0.5], [np.sin(t), np.cos(t), 0.2], [0, 0, 1]])
+    F, B = PairMotion.parametric(rot(a), (h, w)), PairMotion.parametric(np.linalg.inv(rot(a * 4)), (h, w))
+    dx, dy = F.sample(gx, gy)
+    ref = rot(a) @ np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)])
+    np.testing.assert_allclose(gx + dx, ref[0].reshape(h, w), atol=1e-3)
+    assert dx.dtype == np.float32 and F._flow is None  # no dense field was made
+    x, y, ok = list(compose_positions([F] * 2, [B] * 2, gx, gy, (h, w)))[-1]
+    inside = (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+    assert np.array_equal(ok, inside)  # only the frame's bounds decide
+    dense_f, dense_b = PairMotion(F.flow), PairMotion(B.flow)  # the same motions as dense flow are tested
+    _, _, ok_dense = list(compose_positions([dense_f] * 2, [dense_b] * 2, gx, gy, (h, w)))[-1]
+    assert ok_dense.sum() < ok.sum()
+
+
+def test_target_layer_follows_the_target_under_the_occluder():
+    """Flow of a target moving right, with an occluder moving left over its middle: the target-layer motion in the
+    occluded region moves right with the target, the raw flow does not."""
+    h, w = 60, 80
+    flow = np.zeros((h, w, 2), np.float32)
+    target = np.zeros((h, w), bool)
+    target[10:50, 10:70] = True
+    occluder = np.zeros((h, w), bool)
+    occluder[:, 30:50] = True
+    flow[target] = (2.0, 0.0)
+    flow[occluder] = (-5.0, 0.0)
+    layer = fit_target_motion(flow, target & ~occluder, occluder)
+    np.testing.assert_allclose(layer.flow[30, 40], (2.0, 0.0), atol=1e-3)
+    np.testing.assert_allclose(flow[30, 40], (-5.0, 0.0))
+
+
+def test_warp_support_brings_neighbours_into_frame_t():
+    h, w = 30, 40
+    rng = np.random.default_rng(0)
+    base = rng.random((h, w + 10, 3)).astype(np.float32)
+    frames = {k: np.ascontiguousarray(base[:, k:k + w]) for k in range(3)}  # content shifts left by 1 px per frame
+    fwd = {k: _const(h, w, -1.0, 0.0) for k in range(2)}
+    bwd = {k: _const(h, w, 1.0, 0.0) for k in range(2)}
+    ones = {k: np.ones((h, w), bool) for k in range(3)}
+    zeros = {k: np.zeros((h, w), bool) for k in range(3)}
+    sup = warp_support(1, [0, 2], (0, h, 0, w), (h, w), fwd, bwd, frames, ones, zeros)
+    inner = np.s_[:, 2:-2]
+    for i in range(2):
+        np.testing.assert_allclose(sup.features[i][inner], frames[1][inner], atol=1e-5)
+    assert sup.visible[:, :, 2:-2].all()
+
+
+def test_sample_at_rescales_positions_to_the_feature_grid():
+    feat = np.arange(16, dtype=np.float32).reshape(4, 4)
+    x = np.array([[1.5, 5.5]], np.float32)  # image pixel centres that fall on feature cells 0 and 2 at scale 1/2
+    y = np.array([[1.5, 1.5]], np.float32)
+    np.testing.assert_allclose(sample_at(feat, x, y, scale=0.5), [[2.5, 4.5]], atol=1e-5)
+
+
+def _bicycle(h, w, H):
+    """Two wheel rims and a frame bar (thin, like the parts that flow misses), moved by the 3x3 motion H."""
+    import cv2
+
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    inv = np.linalg.inv(H)  # a point of the moved shape came from inv @ p
+    sx = inv[0, 0] * gx + inv[0, 1] * gy + inv[0, 2]
+    sy = inv[1, 0] * gx + inv[1, 1] * gy + inv[1, 2]
+    mask = np.zeros((h, w), np.uint8)
+    for cx in (40, 90):
+        cv2.circle(mask, (cx, 70), 18, 1, 4)
+    cv2.line(mask, (40, 70), (90, 70), 1, 3)
+    cv2.line(mask, (65, 70), (65, 35), 1, 6)
+    return cv2.remap(mask, sx.astype(np.float32), sy.astype(np.float32), cv2.INTER_NEAREST) > 0
+
+
+def test_mask_registration_recovers_the_motion_that_flow_missed():
+    """The flow says the target stands still (as DIS says of thin parts over a background it smooths across); the
+    visible masks say it moved 4 px right, 2 px down and turned 3 degrees. Registering them finds that motion,
+    with an occluder hiding part of the target in each frame."""
+    h, w = 110, 140
+    a = np.deg2rad(3.0)
+    c, s = np.cos(a), np.sin(a)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    centre = np.array([[1, 0, 65], [0, 1, 60], [0, 0, 1.0]])
+    true = np.array([[1, 0, 4.0], [0, 1, 2.0], [0, 0, 1]]) @ centre @ R @ np.linalg.inv(centre)
+    src_occ, dst_occ = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    src_occ[:, 75:95], dst_occ[:, 70:88] = True, True
+    src_vis = _bicycle(h, w, np.eye(3)) & ~src_occ
+    dst_vis = _bicycle(h, w, true) & ~dst_occ
+    still = np.zeros((h, w, 2), np.float32)
+    from_flow = fit_target_motion(still, src_vis, src_occ)
+    layer = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ)
+    pts = np.array([[40.0, 70.0], [90.0, 70.0], [65.0, 35.0]])  # both wheel hubs and the top of the bar
+    moved = lambda H: (pts @ H[:2, :2].T) + H[:2, 2]
+    assert np.abs(moved(from_flow.H) - pts).max() < 1e-6  # flow alone: no motion
+    np.testing.assert_allclose(moved(layer.H), moved(true), atol=0.75)
+    # a motion that is already right stays right
+    np.testing.assert_allclose(moved(register_masks(true, src_vis, src_occ, dst_vis, dst_occ)), moved(true), atol=0.75)

@@ -1,0 +1,67 @@
+import numpy as np
+from hoi.amodal.btf_warping import WarpedSupport
+from hoi.amodal.occlusion import (
+    alpha_shape_mask,
+    identify_occlusion,
+    project_points,
+    temporal_projected_mask,
+)
+
+
+def test_alpha_shape_keeps_concavities():
+    """An L-shaped point set: its convex hull would fill the missing quadrant, the alpha shape must not."""
+    g = np.stack(np.meshgrid(np.arange(10, 90, 2.0), np.arange(10, 90, 2.0)), -1).reshape(-1, 2)
+    pts = g[~((g[:, 0] > 50) & (g[:, 1] < 50))]
+    m = alpha_shape_mask(pts, 100, 100)
+    assert m[70, 30] and m[30, 30] and m[70, 70]  # inside the L
+    assert not m[25, 75]  # the missing quadrant
+    assert not m[5, 5] and not m[95, 95]
+
+
+def test_project_points_pinhole():
+    K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+    uv = project_points(np.array([[0.0, 0, 2], [0.2, -0.2, 2], [0, 0, -1]]), K)
+    np.testing.assert_allclose(uv, [[50, 40], [60, 30]])  # the point behind the camera is dropped
+
+
+def test_union_and_occlusion_masks():
+    visible = np.zeros((20, 20), bool)
+    visible[5:15, 2:8] = True
+    occluder = np.zeros((20, 20), bool)
+    occluder[:, 8:12] = True
+    projected = np.zeros((20, 20), bool)
+    projected[5:15, 2:16] = True  # the full shape; its part right of the occluder would be visible if it were there
+    union, occl = identify_occlusion(visible, occluder, projected, occluder_dilation=1)
+    assert union[10, 9] and union[10, 11] and occl[10, 9]
+    assert not union[10, 15]  # outside the (dilated) occluder the visible mask is the truth
+    assert not occl[10, 3] and not occl[2, 10]  # visible pixels far from the occluder, and occluder off the target
+
+
+def test_temporal_estimate_is_a_vote_of_the_neighbours_that_saw_the_point():
+    visible = np.zeros((3, 12, 12), np.float32)
+    observed = np.zeros((3, 12, 12), np.float32)
+    observed[:, 2:10, 2:10] = 1
+    visible[:2, 2:10, 2:6] = 1  # two of three observers saw the target on the left
+    visible[2, 2:10, 6:10] = 1  # one of three on the right
+    hidden = np.ones((12, 12), bool)  # frame t's target wholly hidden: every neighbour counts the same
+    est = temporal_projected_mask(WarpedSupport([0, 1, 2], None, visible, observed), np.zeros((12, 12), bool), hidden)
+    assert est[2:10, 2:6].all() and not est[:, 6:].any() and not est[0].any()
+
+
+def test_temporal_estimate_trusts_the_neighbours_that_line_up_with_frame_t():
+    """Frame t sees the top half of a bar; the occluder hides the bottom half. One neighbour lines up with t and
+    saw the whole bar; two went astray (their bar lies 4 px to the right) and saw background where t's is hidden.
+    Counted equally, the two outvote the one; weighted by agreement with t, the one that lines up wins."""
+    h, w = 24, 16
+    bar = np.zeros((h, w), bool)
+    bar[2:22, 4:9] = True
+    occluder = np.zeros((h, w), bool)
+    occluder[12:, :] = True
+    visible_t = bar & ~occluder
+    shifted = np.roll(bar, 4, axis=1)
+    visible = np.stack([bar, shifted, shifted]).astype(np.float32)
+    observed = np.ones((3, h, w), np.float32)
+    est = temporal_projected_mask(WarpedSupport([0, 1, 2], None, visible, observed), visible_t, occluder,
+                                  occluder_dilation=1)
+    assert est[14:20, 5:8].all()  # the hidden half of the bar
+    assert not est[14:20, 10:13].any()  # where the strays put it

@@ -1,0 +1,128 @@
+import hashlib
+import json
+
+import numpy as np
+import pytest
+from hoi.amodal.pipeline import PipelineConfig, complete_frames, run_sequence
+from hoi.contract import frame_name, load_sequence
+from hoi.eval.metrics import SequenceScorer
+
+
+def _digest(results):
+    h = hashlib.sha256()
+    for r in results:
+        for a in (r.completed, r.amodal, r.occlusion):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _run(seq, core=None, **cfg):
+    out = []
+    complete_frames(seq, PipelineConfig(**cfg), core=core, on_frame=out.append)
+    return out
+
+
+def test_output_does_not_depend_on_chunking(tiny_seq):
+    seq = load_sequence(tiny_seq)
+    whole = _run(seq)
+    for chunk in (4, 5):
+        parts = []
+        for a in range(0, seq.n_frames, chunk):
+            parts += _run(seq, core=range(a, min(a + chunk, seq.n_frames)))
+        assert [r.t for r in parts] == list(range(seq.n_frames))
+        assert _digest(parts) == _digest(whole)
+
+
+def test_rerun_is_byte_identical(tiny_seq, tmp_path):
+    run_sequence(tiny_seq, tmp_path / "a")
+    run_sequence(tiny_seq, tmp_path / "b")
+    for t in range(16):
+        for sub in ("completed", "masks/amodal", "masks/occlusion"):
+            assert (tmp_path / "a" / sub / frame_name(t)).read_bytes() == (tmp_path / "b" / sub / frame_name(t)).read_bytes()
+    m = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert m["status"] == "succeeded" and m["frames"] == 16 and "btf_warping" in m["stage_seconds"]
+    assert (tmp_path / "a" / "completed.mp4").stat().st_size > 0
+
+
+def test_alpha_is_the_amodal_mask_and_visible_pixels_are_kept(tiny_seq):
+    seq = load_sequence(tiny_seq)
+    for r in _run(seq, core=range(6, 9)):
+        np.testing.assert_array_equal(r.completed[..., 3] > 0, r.amodal)
+        keep = r.amodal & ~r.occlusion
+        np.testing.assert_array_equal(r.completed[..., :3][keep], seq.frame(r.t)[keep])
+        assert not (r.occlusion & ~r.amodal).any()
+
+
+def _score(seq, **cfg):
+    sc = SequenceScorer(seq)
+    complete_frames(seq, PipelineConfig(**cfg), on_frame=lambda r: sc.add(r.t, r.completed))
+    return sc.result()
+
+
+def test_temporal_completion_beats_per_frame_inpainting_on_ground_truth(tiny_seq):
+    seq = load_sequence(tiny_seq)
+    ours, spatial = _score(seq), _score(seq, completer="spatial")
+    assert ours["iou"] > 90
+    assert ours["psnr_hidden"] > spatial["psnr_hidden"] + 1.0
+    assert ours["warp_err"] < spatial["warp_err"]
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="'attention'"):
+        PipelineConfig(attention="softmax").validate()
+    with pytest.raises(ValueError, match="unknown config field"):
+        PipelineConfig.from_dict({"windw": 3})
+    with pytest.raises(ValueError, match="'window'"):
+        PipelineConfig(window=0).validate()
+
+
+def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq):
+    """What the chunked service does: flow stage -> packed motions, masking stage -> masks, then completion."""
+    import cv2
+    from hoi.amodal.btf_warping import pack_motions, unpack_motions
+    from hoi.amodal.pipeline import identify_frames, pair_motions
+    from hoi.contract import encode_png
+
+    seq = load_sequence(tiny_seq)
+    cfg = PipelineConfig()
+    stored, masks, handed = {}, {}, []
+    for a in range(0, seq.n_frames - 1, 6):  # flow chunks of 6 pairs, each handing on one set of arrays
+        chunk = {}
+        pair_motions(seq, cfg, range(a, min(a + 6, seq.n_frames - 1)), lambda k, f, b: chunk.__setitem__(k, (f, b)))
+        handed.append(pack_motions(chunk))
+    for arrays in handed:
+        stored.update(unpack_motions(arrays))
+    assert sorted(stored) == list(range(seq.n_frames - 1))
+
+    def motions(k):
+        return stored[k]
+
+    def keep(m):  # masks travel as PNG
+        dec = lambda a: cv2.imdecode(np.frombuffer(encode_png(a), np.uint8), cv2.IMREAD_UNCHANGED) > 0
+        masks[m.t] = type(m)(m.t, m.roi, dec(m.amodal), dec(m.occlusion))
+
+    staged = []
+    for a in range(0, seq.n_frames, 5):
+        core = range(a, min(a + 5, seq.n_frames))
+        identify_frames(seq, cfg, core, keep, motions=motions)
+        complete_frames(seq, cfg, core=core, on_frame=staged.append, motions=motions, masks=masks.__getitem__)
+    assert all(set(a) == {"pairs", "H", "size"} for a in handed)  # parametric pairs travel as 3x3 matrices alone
+    assert _digest(staged) == _digest(_run(seq))
+
+
+def test_the_flow_and_masking_stages_never_encode(tiny_seq, monkeypatch):
+    """Only completion needs z = E(I): a flow or masking worker with a VAE encoder configured must not run it."""
+    from hoi.amodal import encoders
+    from hoi.amodal.pipeline import identify_frames, pair_motions
+
+    seq = load_sequence(tiny_seq)
+    cfg = PipelineConfig(projection="temporal")
+    calls = []
+    real = encoders.IdentityEncoder.encode
+    monkeypatch.setattr(encoders.IdentityEncoder, "encode", lambda self, rgb: calls.append(1) or real(self, rgb))
+    stored = {}
+    pair_motions(seq, cfg, range(seq.n_frames - 1), lambda k, f, b: stored.__setitem__(k, (f, b)))
+    identify_frames(seq, cfg, range(seq.n_frames), lambda m: None, motions=stored.__getitem__)
+    assert calls == []
+    complete_frames(seq, cfg, core=range(2), motions=stored.__getitem__)
+    assert calls  # completion does encode

@@ -1,0 +1,100 @@
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import torch
+from hoi.contract import load_sequence
+from hoi.splat.files import read_ply, read_splat
+from hoi.splat.reconstruction import ReconConfig, make_view, reconstruct, split_frames
+
+
+def test_crop_moves_the_intrinsics_with_the_pixels():
+    K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
+    pose = np.eye(4)
+    pose[2, 3] = 3.0
+    rgba = np.zeros((240, 320, 4), np.uint8)
+    rgba[100:140, 150:200] = 255
+    v = make_view(0, rgba, K, pose, 64)
+    p = np.array([0.1, -0.05, 0.2])  # a point, projected by the full camera and by the crop's camera
+    pc = p + pose[:3, 3]
+    u_full = K[:2, :2] @ (pc[:2] / pc[2]) + K[:2, 2]
+    Kc = v.cam.K.numpy().astype(np.float64)
+    u_crop = Kc[:2, :2] @ (pc[:2] / pc[2]) + Kc[:2, 2]
+    side = 50 * 1.2
+    x0, y0 = 174.5 - side / 2, 119.5 - side / 2
+    np.testing.assert_allclose(u_crop, (u_full - [x0, y0]) * 64 / side, atol=1e-4)
+    assert v.rgba.shape == (64, 64, 4) and float(v.rgba[32, 32, 3]) == 1.0
+
+
+def test_held_out_frames_are_not_trained_on():
+    train, held = split_frames(90, 15.0, ReconConfig(sample_fps=5))
+    assert len(train) == 30 and train[:3] == [0, 3, 6] and held[:2] == [1, 4] and not set(train) & set(held)
+
+
+def _fit(seq, iterations, seed_name="s"):
+    gt = lambda t: np.dstack([seq.gt_target_rgb(t) * seq.gt_amodal(t)[..., None], seq.gt_amodal(t) * 255]).astype(np.uint8)
+    cfg = ReconConfig(sample_fps=seq.fps / 2, iterations=iterations, crop=32, densify_from=20, densify_every=20,
+                      hull_points=400, sh_degree=0, rasterizer="torch")
+    return reconstruct(gt, seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, seed_name, cfg, None,
+                       lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t)))
+
+
+def test_training_fits_held_out_views_and_is_repeatable(tiny_seq):
+    seq = load_sequence(tiny_seq)
+    torch.set_num_threads(1)
+    g0, before = _fit(seq, 1)
+    g, st = _fit(seq, 250)
+    assert st["held_out"]["frames"] == 7 and st["rasterizer"] == "torch"
+    assert st["held_out"]["psnr_m"] > before["held_out"]["psnr_m"] + 3  # it learned the target, not just noise
+    assert st["gaussians"] != 400  # density control ran
+    a, _ = _fit(seq, 40)  # densification included (from iteration 20)
+    b, _ = _fit(seq, 40)
+    for k, v in a.tensors().items():
+        assert torch.equal(v, getattr(b, k)), k
+
+
+def test_run_reconstruct_then_render_another_trajectory(tiny_seq, tmp_path):
+    cfg = tmp_path / "recon.json"
+    cfg.write_text(json.dumps({"iterations": 15, "crop": 32, "sample_fps": 7.5, "hull_points": 300}))
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "hoi.cli", "run", str(tiny_seq), "--out", str(out), "--quiet",
+                        "--reconstruct", "--recon-config", str(cfg)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    for name in ("object.ply", "object.splat", "turntable.mp4", "reconstruction.json"):
+        assert (out / name).stat().st_size > 0, name
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["reconstruction"]["reference"] == "ground truth" and manifest["reconstruction"]["gaussians"] > 0
+    assert len(read_ply(out / "object.ply")) == len(read_splat(out / "object.splat"))
+    video = tmp_path / "reanimated.mp4"
+    r = subprocess.run([sys.executable, "-m", "hoi.cli", "render", str(out / "object.splat"), "--poses",
+                        str(tiny_seq / "camera.json"), "--out", str(video), "--size", "128x96", "--quiet"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    cap = cv2.VideoCapture(str(video))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == 16
+    r = subprocess.run([sys.executable, "-m", "hoi.cli", "render", str(tmp_path / "nope.ply"), "--poses",
+                        str(tiny_seq / "camera.json"), "--out", str(video)], capture_output=True, text=True)
+    assert r.returncode == 2 and "nope.ply: no such splat file" in r.stderr
+
+
+def test_short_clips_get_enough_views():
+    from hoi.splat.reconstruction import sample_frames
+
+    assert sample_frames(48, 15.0, 1.0, 47) == [0, 15, 30, 45]
+    short = sample_frames(48, 15.0, 1.0, 47, min_views=15)
+    assert len(short) == 15 and short[0] == 0 and short[-1] == 47
+    assert len(sample_frames(10, 15.0, 1.0, 47, min_views=15)) == 5  # half the frames, the rest held out
+
+
+def test_gsplat_backend_where_cuda_is():
+    import pytest
+    from hoi.splat.rasterizer import gsplat_available, make_rasterizer
+
+    if not gsplat_available():
+        pytest.skip("gsplat needs CUDA and the gsplat package; neither is on this machine")
+    assert make_rasterizer("auto")[0] == "gsplat"
