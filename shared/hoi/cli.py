@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -240,6 +241,12 @@ def cmd_segment(args) -> int:
     return 0
 
 
+# Commands whose code lives in services/ (the core never imports it at module level): each module named here has
+# add_commands(sub, bench), which adds its subcommands to `hoi` (sub) and to `hoi bench` (bench), and keeps its own
+# imports light until one of them runs.
+SERVICE_COMMANDS: tuple[str, ...] = ()
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hoi", description="Occlusion-aware, temporally consistent amodal completion of "
                                 "human-object interaction video (see README for the data contract).")
@@ -369,6 +376,9 @@ def build_parser() -> argparse.ArgumentParser:
     sd = stsub.add_parser("down", help="stop exactly what `hoi stack up` started")
     sd.add_argument("--state-dir", default=".hoi-stack")
     sd.set_defaults(func=cmd_stack_down)
+
+    for name in SERVICE_COMMANDS:
+        importlib.import_module(name).add_commands(sub, b)
     return p
 
 
