@@ -4,6 +4,7 @@ import sys
 
 import cv2
 import numpy as np
+import pytest
 import torch
 from hoi.contract import load_sequence
 from hoi.splat.files import read_ply, read_splat
@@ -98,3 +99,23 @@ def test_gsplat_backend_where_cuda_is():
     if not gsplat_available():
         pytest.skip("gsplat needs CUDA and the gsplat package; neither is on this machine")
     assert make_rasterizer("auto")[0] == "gsplat"
+
+
+def test_masked_scores_use_the_tight_box_scaled_1_2_not_a_square():
+    """The paper's PSNR-M / SSIM-M box: the mask's axis-aligned tight box scaled x1.2 about its centre. On an elongated
+    target, a square of side 1.2 max(w, h) would add mostly background."""
+    from hoi.splat.reconstruction import masked_scores
+
+    mask = np.zeros((200, 200), bool)
+    mask[50:60, 50:150] = True  # 10 x 100: the box is rows 49..60, columns 40..159 (12 x 120 pixels)
+    ref = np.zeros((200, 200, 3), np.uint8)
+    ref[mask] = 200
+    pred = ref.copy()
+    pred[0:40, :] = pred[70:110, 60:140] = 255  # inside the old square (rows 0..114), outside the box: not scored
+    assert masked_scores(pred, ref, mask)["psnr_m"] == 100.0  # identical inside the box (the 1e-10 floor)
+    assert masked_scores(pred, ref, mask)["ssim_m"] == 1.0
+    pred[49, 40] = pred[60, 159] = 255  # the box's corners (background in ref): 2 pixels off by 1, of 12 x 120
+    mse = 2 / (12 * 120)
+    assert masked_scores(pred, ref, mask)["psnr_m"] == pytest.approx(10 * np.log10(1 / mse), abs=1e-9)
+    pred[48, 40] = pred[49, 39] = pred[61, 159] = pred[60, 160] = 255  # just outside the box: no change
+    assert masked_scores(pred, ref, mask)["psnr_m"] == pytest.approx(10 * np.log10(1 / mse), abs=1e-9)

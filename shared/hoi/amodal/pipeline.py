@@ -261,6 +261,8 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
     timer.add("occlusion", t0)
     roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
                [bbox(m) for m in (projected_full, gt_amodal) if m is not None], H, W, config.roi_margin)
+    if roi is not None and config.encoder.startswith("vae:"):  # on the VAE latent's 8-px cells (models/diffusion.py)
+        roi = (roi[0] // 8 * 8, min(H, -(-roi[1] // 8) * 8), roi[2] // 8 * 8, min(W, -(-roi[3] // 8) * 8))
     amodal, occlusion = np.zeros((H, W), bool), np.zeros((H, W), bool)
     if roi is None:
         return FrameMasks(t, None, amodal, occlusion), None

@@ -5,12 +5,22 @@ Weights are never fetched here: both take a local diffusers model directory (une
 tokenizer/, scheduler/), named in the config as `encoder: "vae:DIR"` and `completer: "diffusion:DIR"`.
 Install with `pip install 'hoi-amodal[diffusion]'`. GPU when there is one (fp16), CPU otherwise (fp32).
 
-Completion of one region (the paper's scheme): the occlusion mask M and the occludee-masked image go to the
-9-channel inpainting UNet as usual; the initial latent is the fused latent times the union mask (both brought to the
-1/8 latent grid), noised to the start step s and denoised to the end step e (s = 0 starts from pure noise, as plain
-inpainting does); classifier-free guidance 6.0 on the prompt. Only pixels inside M change. Sides that are not
-multiples of 8 are padded (edge pixels repeated, masks with zeros) and cropped back, so latents stay aligned with
-the masks.
+The latent grid: the VAE's latent has one cell per 8x8 pixels, anchored at the frame's origin. E hands the pipeline
+each frame's latent held constant over its cells' pixels, and with E = the VAE the pipeline snaps the ROI outwards to
+the grid (origin and size multiples of 8, `pipeline._frame_masks`), so a region's pixels split into whole latent cells.
+Warping samples that image bilinearly and a cell's value is the mean of its 64 pixels: for a translation this is
+exactly bilinear warping on the latent grid (the identity when nothing moves), with no resampling of the latent off
+its grid. (A latent sampled bilinearly at every pixel and averaged back over the cells blurs it: a white-noise
+latent kept a correlation of 0.945 aligned, 0.48 at a 4 px offset.)
+
+Completion of one region (the paper's scheme, fed as diffusers' inpainting pipeline feeds the UNet): the region is
+resized to the working size (default 512 px on the long side, aspect ratio kept, padded to multiples of 8; SD was
+trained at 512, and a ~150 px region would be ~19 latent cells), the 9-channel UNet gets the occlusion mask M on the
+latent grid and the latent of the masked image, the image normalised to [-1, 1] times the keep-mask (the hole at 0,
+as SD inpainting was trained); the initial latent is the fused latent times M^_union (the union mask downsampled to
+the latent grid and kept soft), noised to the start step s and denoised to the end step e (s = 0 starts from pure
+noise, as plain inpainting does); classifier-free guidance 6.0 on the prompt. The result is resized back to the
+region, and only pixels inside M change.
 """
 from __future__ import annotations
 
@@ -61,10 +71,22 @@ def _to_latent_grid(a: np.ndarray) -> np.ndarray:
     return a.reshape(h // 8, 8, w // 8, 8, -1).mean((1, 3))
 
 
-class VAEEncoder:
-    """E(I) = the Stable Diffusion VAE's latent (mean of the posterior, times the model's scaling factor)."""
+def _resize(a: np.ndarray, h: int, w: int) -> np.ndarray:
+    """To h x w: area averaging when shrinking (a thin hole still shows in the mask), cubic for images and linear for
+    masks when growing."""
+    if a.shape[:2] == (h, w):
+        return a
+    grow = h > a.shape[0]
+    interp = cv2.INTER_AREA if not grow else cv2.INTER_CUBIC if a.dtype == np.uint8 else cv2.INTER_LINEAR
+    return cv2.resize(a, (w, h), interpolation=interp)
 
-    scale = 1.0 / 8.0
+
+class VAEEncoder:
+    """E(I) = the Stable Diffusion VAE's latent (mean of the posterior, times the model's scaling factor), handed over
+    at image resolution: every pixel carries the latent of its 8x8 cell (see the module's note on the latent grid), so
+    warping and attention work on it as on RGB (scale 1) and a cell's mean over whole cells gives the latent back."""
+
+    scale = 1.0
 
     def __init__(self, path: str | Path):
         from diffusers import AutoencoderKL
@@ -75,16 +97,20 @@ class VAEEncoder:
         self.sf = float(self.vae.config.scaling_factor)
         self.name = f"sd-vae:{root.name}"
 
-    def encode(self, rgb: np.ndarray) -> np.ndarray:
+    def latent(self, rgb: np.ndarray) -> np.ndarray:
+        """[ceil(H/8), ceil(W/8), 4]: the latent cells of an image (sides padded to multiples of 8)."""
         torch = _torch()
-        h, w = rgb.shape[:2]
         x = torch.from_numpy(pad8(rgb, True)).permute(2, 0, 1)[None].to(self.device, self.dtype) / 127.5 - 1
         with torch.no_grad():
             z = self.vae.encode(x).latent_dist.mean * self.sf
-        return z[0].permute(1, 2, 0).float().cpu().numpy()[: -(-h // 8), : -(-w // 8)]
+        return z[0].permute(1, 2, 0).float().cpu().numpy()
+
+    def encode(self, rgb: np.ndarray) -> np.ndarray:
+        h, w = rgb.shape[:2]
+        return np.repeat(np.repeat(self.latent(rgb), 8, 0), 8, 1)[:h, :w]
 
     def decode(self, z: np.ndarray) -> np.ndarray:
-        """z sampled at image resolution [H, W, 4] -> RGB uint8 [H, W, 3]."""
+        """z sampled at image resolution [H, W, 4] (a region on the latent grid) -> RGB uint8 [H, W, 3]."""
         torch = _torch()
         h, w = z.shape[:2]
         lat = torch.from_numpy(_to_latent_grid(pad8(z.astype(np.float32), True))).permute(2, 0, 1)[None]
@@ -99,14 +125,22 @@ def _to_uint8(x) -> np.ndarray:
 
 class DiffusionCompleter:
     """Stable Diffusion inpainting, started from the fused latent at step `start` and denoised to step `end`
-    (of `steps` DDIM steps). The latent the last call started from is kept in `initial_latents` (inspection)."""
+    (of `steps` DDIM steps), at `working_size` pixels on the long side (None: at the region's own size). The latent
+    the last call started from is kept in `initial_latents` (inspection)."""
 
     def __init__(self, path: str | Path, encoder=None, steps: int = 50, start: int = 20, end: int | None = None,
-                 guidance: float = 6.0):
+                 guidance: float = 6.0, working_size: int | None = 512):
         from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
         from transformers import CLIPTextModel, CLIPTokenizer
 
         root = _model_dir(path, "diffusion")
+        end = steps if end is None else end
+        if not 0 <= start < end <= steps:
+            raise ValueError(f"diffusion steps: need 0 <= start < end <= steps, got start={start} end={end} "
+                             f"steps={steps}")
+        if working_size is not None and (not isinstance(working_size, int) or working_size < 8):
+            raise ValueError(f"diffusion working_size: need None or an integer >= 8 (pixels on the long side), "
+                             f"got {working_size!r}")
         self.device, self.dtype = _device_dtype()
         self.unet = UNet2DConditionModel.from_pretrained(root, subfolder="unet").to(self.device, self.dtype).eval()
         if self.unet.config.in_channels != 9:
@@ -117,17 +151,22 @@ class DiffusionCompleter:
         self.tokenizer = CLIPTokenizer.from_pretrained(root, subfolder="tokenizer")
         self.scheduler = DDIMScheduler.from_pretrained(root, subfolder="scheduler")
         self.sf = float(self.vae.config.scaling_factor)
-        end = steps if end is None else end
-        if not 0 <= start < end <= steps:
-            raise ValueError(f"diffusion steps: need 0 <= start < end <= steps, got start={start} end={end} "
-                             f"steps={steps}")
         self.steps, self.start, self.end, self.guidance = steps, start, end, guidance
+        self.working_size = working_size
         self.encoder = encoder
         self.name = f"diffusion:{root.name}"
         self.initial_latents = None
 
     def __call__(self, req: CompletionRequest) -> np.ndarray:
         return self.batch([req])[0]
+
+    def working_shape(self, h: int, w: int) -> tuple[int, int]:
+        """The size SD sees a region of h x w pixels at, before padding to multiples of 8: `working_size` on the long
+        side, the aspect ratio kept."""
+        if self.working_size is None:
+            return h, w
+        s = self.working_size / max(h, w)
+        return max(1, round(h * s)), max(1, round(w * s))
 
     def _prompt(self, prompts: list[str]):
         torch = _torch()
@@ -138,23 +177,34 @@ class DiffusionCompleter:
             uncond = self.text_encoder(tok([""] * len(prompts)))[0]
         return torch.cat([uncond, cond])
 
-    def _latents_of(self, rgb: np.ndarray):
+    def _tensor(self, a: np.ndarray):
+        """[H, W, C] -> [C, H, W] on the model's device and dtype."""
         torch = _torch()
-        x = torch.from_numpy(rgb).permute(2, 0, 1)[None].to(self.device, self.dtype) / 127.5 - 1
-        with torch.no_grad():
-            return self.vae.encode(x).latent_dist.mean[0] * self.sf
+        return torch.from_numpy(np.ascontiguousarray(a, np.float32)).permute(2, 0, 1).to(self.device, self.dtype)
 
-    def _fused_latent(self, req: CompletionRequest, union8):
-        """z_fused * M_union on the latent grid: the fused VAE latent when E is this VAE, else the VAE's latent of
-        the fused image."""
+    def _latents_of(self, x):
+        """The VAE latent of an image [3, H, W] in [-1, 1]."""
         torch = _torch()
-        if req.fused.ndim == 3 and req.fused.shape[2] == 4:  # sampled VAE latents at pixel resolution
-            z = torch.from_numpy(_to_latent_grid(pad8(req.fused.astype(np.float32), True))).permute(2, 0, 1)
-            z = z.to(self.device, self.dtype)
-        else:
+        with torch.no_grad():
+            return self.vae.encode(x[None]).latent_dist.mean[0] * self.sf
+
+    def _fused_latent(self, req: CompletionRequest, size: tuple[int, int]):
+        """z_fused on the latent grid of the working size: the fused VAE latent itself where E is the VAE and the
+        region is already at the working size; otherwise the fused image (the fused latent decoded by this model's
+        VAE, or E's RGB) resized to the working size and encoded (an image resampled, then encoded, gives a latent
+        the UNet knows; a resampled latent is not one)."""
+        if req.fused.ndim == 3 and req.fused.shape[2] == 4 and size == req.fused.shape[:2]:
+            return self._tensor(_to_latent_grid(pad8(req.fused.astype(np.float32), True)))
+        torch = _torch()
+        if req.fused.shape[2] == 4:  # VAE latents: decoded by this model's VAE, the one that encodes them again
+            with torch.no_grad():
+                cells = self._tensor(_to_latent_grid(pad8(req.fused.astype(np.float32), True)))
+                rgb = _to_uint8(self.vae.decode(cells[None] / self.sf).sample[0])[:req.fused.shape[0],
+                                                                                  :req.fused.shape[1]]
+        else:  # E's features (the identity's RGB in 0..1)
             rgb = self.encoder.decode(req.fused) if self.encoder is not None else np.clip(req.fused * 255, 0, 255)
-            z = self._latents_of(pad8(rgb.astype(np.uint8), True))
-        return z * union8
+        rgb = pad8(_resize(rgb.astype(np.uint8), *size), True)
+        return self._latents_of(self._tensor(rgb) / 127.5 - 1)
 
     def batch(self, reqs: list[CompletionRequest]) -> list[np.ndarray]:
         """Complete several regions of the same size in one pass (each with its own seed): the same images as one
@@ -163,16 +213,18 @@ class DiffusionCompleter:
             return [self.batch([r])[0] for r in reqs]
         torch = _torch()
         h, w = reqs[0].frame.shape[:2]
+        sh, sw = self.working_shape(h, w)
         masks, masked, inits, noises = [], [], [], []
         for r in reqs:
-            occl = pad8(r.occlusion_mask.astype(np.float32), False)
-            union = pad8(r.union_mask.astype(np.float32), False)
-            m8 = torch.from_numpy(_to_latent_grid(occl[..., None]) > 0).permute(2, 0, 1).to(self.device, self.dtype)
-            u8 = torch.from_numpy(_to_latent_grid(union[..., None]) > 0.5).permute(2, 0, 1).to(self.device, self.dtype)
-            keep = pad8(r.occludee, True) * (1 - occl[..., None]).astype(np.uint8)
+            # the hole at the working size: every pixel it touches (so it covers the region's hole when mapped back)
+            hole = pad8((_resize(r.occlusion_mask.astype(np.float32), sh, sw) > 0).astype(np.float32), False)
+            union = pad8(_resize(r.union_mask.astype(np.float32), sh, sw), False)
+            m8 = self._tensor(_to_latent_grid(hole[..., None]) > 0)
+            u8 = self._tensor(_to_latent_grid(union[..., None]))  # M^_union: downsampled, not binarised
+            image = self._tensor(pad8(_resize(r.occludee, sh, sw), True)) / 127.5 - 1
             masks.append(m8)
-            masked.append(self._latents_of(keep))
-            inits.append(self._fused_latent(r, u8))
+            masked.append(self._latents_of(image * self._tensor(1 - hole[..., None])))  # the hole at 0
+            inits.append(self._fused_latent(r, (sh, sw)) * u8)
             g = torch.Generator().manual_seed(int(r.seed))
             noises.append(torch.randn(inits[-1].shape, generator=g).to(self.device, self.dtype))
         mask, masked_lat, z0, noise = (torch.stack(v) for v in (masks, masked, inits, noises))
@@ -195,7 +247,7 @@ class DiffusionCompleter:
         out = []
         for r, img in zip(reqs, images):
             rgb = r.occludee.copy()
-            dec = _to_uint8(img)[:h, :w]
+            dec = _resize(_to_uint8(img)[:sh, :sw], h, w)  # back to the region's size
             rgb[r.occlusion_mask] = dec[r.occlusion_mask]  # only M_occlusion changes
             out.append(rgb)
         return out

@@ -201,15 +201,32 @@ def render_view(g: Gaussians, cam: Camera, rasterizer: str = "auto") -> np.ndarr
     return (torch.cat([rgb, alpha[..., None]], -1).clamp(0, 1).numpy() * 255).round().astype(np.uint8)
 
 
-def masked_scores(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> dict:
-    """PSNR-M and SSIM-M: inside the tight box around the mask, enlarged x1.2 (images RGB uint8)."""
-    box = crop_box(mask)
-    x0, y0, side = box
+def metric_box(mask: np.ndarray, enlarge: float = 1.2) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1) where PSNR-M and SSIM-M are taken, as the paper does: the mask's axis-aligned tight box
+    scaled x`enlarge` about its centre (pixel-edge coordinates, clipped to the image). Not a square: on an elongated
+    target a square would add mostly black background, which both images share, and inflate the scores."""
+    ys, xs = np.nonzero(mask)
     h, w = mask.shape
-    bx0, by0 = int(max(0, np.floor(x0))), int(max(0, np.floor(y0)))
-    bx1, by1 = int(min(w, np.ceil(x0 + side))), int(min(h, np.ceil(y0 + side)))
-    a = pred[by0:by1, bx0:bx1].astype(np.float64) / 255
-    b = ref[by0:by1, bx0:bx1].astype(np.float64) / 255
+    cy, cx = (ys.min() + ys.max() + 1) / 2, (xs.min() + xs.max() + 1) / 2
+    hy, hx = (ys.max() - ys.min() + 1) * enlarge / 2, (xs.max() - xs.min() + 1) * enlarge / 2
+    return (max(0, int(np.floor(cy - hy))), min(h, int(np.ceil(cy + hy))),
+            max(0, int(np.floor(cx - hx))), min(w, int(np.ceil(cx + hx))))
+
+
+def square_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """The square of side 1.2 max(w, h) that PSNR-M / SSIM-M used before they took the paper's box (`metric_box`),
+    kept only so that `hoi bench recon` can put the two side by side."""
+    x0, y0, side = crop_box(mask)
+    h, w = mask.shape
+    return (int(max(0, np.floor(y0))), int(min(h, np.ceil(y0 + side))),
+            int(max(0, np.floor(x0))), int(min(w, np.ceil(x0 + side))))
+
+
+def masked_scores(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray, box=metric_box) -> dict:
+    """PSNR-M and SSIM-M inside box(mask) (images RGB uint8); the paper's box by default."""
+    y0, y1, x0, x1 = box(mask)
+    a = pred[y0:y1, x0:x1].astype(np.float64) / 255
+    b = ref[y0:y1, x0:x1].astype(np.float64) / 255
     mse = float(((a - b) ** 2).mean())
     return {"psnr_m": 10 * np.log10(1 / max(mse, 1e-10)),
             "ssim_m": float(ssim(torch.from_numpy(a).float(), torch.from_numpy(b).float()))}
@@ -292,9 +309,10 @@ def _completed_reference(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluate(g: Gaussians, frames: list[int], K: np.ndarray, poses: np.ndarray,
-             reference: Callable[[int], tuple[np.ndarray, np.ndarray]], rasterizer: str = "auto") -> dict:
-    """PSNR-M / SSIM-M of the splat rendered at full frame against reference(t) = (rgb, mask), over `frames`;
-    both images are the target alone over black."""
+             reference: Callable[[int], tuple[np.ndarray, np.ndarray]], rasterizer: str = "auto",
+             box=metric_box) -> dict:
+    """PSNR-M / SSIM-M of the splat rendered at full frame against reference(t) = (rgb, mask), over `frames`,
+    inside box(mask) (`masked_scores`); both images are the target alone over black."""
     rows = []
     for t in frames:
         rgb, mask = reference(t)
@@ -302,7 +320,7 @@ def evaluate(g: Gaussians, frames: list[int], K: np.ndarray, poses: np.ndarray,
             continue
         h, w = mask.shape
         pred = render_view(g, full_frame_camera(K, poses[t], h, w), rasterizer)[..., :3]
-        rows.append(masked_scores(pred, (rgb * mask[..., None]).astype(np.uint8), mask))
+        rows.append(masked_scores(pred, (rgb * mask[..., None]).astype(np.uint8), mask, box))
     if not rows:
         return {"frames": 0}
     return {"frames": len(rows), "psnr_m": float(np.mean([r["psnr_m"] for r in rows])),
