@@ -110,7 +110,7 @@ def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300,
                         "--threads", "--quiet"], check=True, capture_output=True)
         return time.perf_counter() - t0
 
-    local = [local_run()]
+    local = [local_run()] if 1 in workers else []  # `hoi run` is the W = 1 stack's reference only
 
     rows, overhead, one = [], None, {"wall_s": None}
     for w in workers:

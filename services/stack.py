@@ -161,7 +161,7 @@ def _start_services(stack: Stack, workers: dict, generalists: int, redis_db: int
         try:
             import moto.server  # noqa: F401
         except ImportError:
-            raise RuntimeError("no minio binary and no moto to serve S3: pip install 'moto[server]'") from None
+            raise RuntimeError("no minio binary and no moto to serve S3: pip install -e '.[service]'") from None
         stack.start("s3", [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(s3_port)])
 
     def s3_up():

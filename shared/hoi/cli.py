@@ -196,7 +196,6 @@ def cmd_stack_down(args) -> int:
 def cmd_bench_service(args) -> int:
     from services.bench import bench_service
 
-
     r = bench_service(jobs=args.jobs, workers=args.workers, frames=args.frames, size=args.size,
                       chunk_size=args.chunk_size)
     for row in r["rows"]:
@@ -204,8 +203,10 @@ def cmd_bench_service(args) -> int:
               f"mean, {row['s3_bytes_per_frame'] / 1024:.1f} KiB/frame through S3; CPU s: "
               + ", ".join(f"{k} {v:.1f}" for k, v in sorted(row["cpu_s"].items())) + "; workers busy "
               + ", ".join(f"{k} {v:.0%}" for k, v in row["worker_busy"].items()))
-    print(f"speedup W={max(args.workers)} vs W=1: {r.get('speedup', float('nan')):.2f}x; "
-          f"service overhead vs `hoi run` (W=1, one job): {r['overhead']:+.1%}")
+    if "speedup" in r:  # only when W = 1 ran beside a larger W
+        print(f"speedup W={r['rows'][-1]['workers']} vs W=1: {r['speedup']:.2f}x")
+    if r["overhead"] is not None:  # measured on the W = 1 stack
+        print(f"service overhead vs `hoi run` (W=1, one job): {r['overhead']:+.1%}")
     if args.json:
         write_json(args.json, r)
     return 0
@@ -244,7 +245,7 @@ def cmd_segment(args) -> int:
 # Commands whose code lives in services/ (the core never imports it at module level): each module named here has
 # add_commands(sub, bench), which adds its subcommands to `hoi` (sub) and to `hoi bench` (bench), and keeps its own
 # imports light until one of them runs.
-SERVICE_COMMANDS: tuple[str, ...] = ()
+SERVICE_COMMANDS: tuple[str, ...] = ("services.client",)
 
 
 def build_parser() -> argparse.ArgumentParser:

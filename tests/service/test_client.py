@@ -1,0 +1,366 @@
+"""The service's client (`hoi submit`, `hoi jobs`, services/client.py) against a real `hoi stack up`; the README's
+service commands as written; `hoi bench service` with a single worker count. About 2 minutes in all."""
+import http.server
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from hoi.amodal.pipeline import run_sequence
+from hoi.contract import frame_name
+
+REDIS_DB = 12  # this module's own database on a shared Redis (test_web 10, test_service 13, the benchmark 14)
+README_REDIS_DB = 11  # the README's stack, where `hoi stack up` takes HOI_REDIS_URL
+ROOT = Path(__file__).resolve().parents[2]
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+def _env(**extra):
+    """The environment of a `hoi` subprocess: no client or Redis settings inherited from whoever runs the tests."""
+    env = {k: v for k, v in os.environ.items() if k not in ("HOI_URL", "HOI_API_KEY", "HOI_REDIS_URL", "REDIS_URL")}
+    return {**env, **extra}
+
+
+def _hoi(*args, env=None, timeout=240, cwd=None):
+    return subprocess.run([sys.executable, "-m", "hoi.cli", *map(str, args)], env=_env(**(env or {})),
+                          capture_output=True, text=True, timeout=timeout, cwd=cwd)
+
+
+def _redis_flush(db):
+    import redis
+
+    try:
+        redis.Redis(db=db, socket_connect_timeout=1).flushdb()
+        return True
+    except redis.ConnectionError:
+        return False  # no Redis on 6379: `hoi stack up` starts its own
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    from services.stack import Stack
+
+    _redis_flush(REDIS_DB)
+    state = tmp_path_factory.mktemp("client-stack")
+    r = _hoi("stack", "up", "--state-dir", state, "--redis-db", REDIS_DB, env={"HOI_RETRY_BACKOFF": "0.2"})
+    assert r.returncode == 0, r.stdout + r.stderr
+    st = Stack.load(state)
+    yield st
+    r = _hoi("stack", "down", "--state-dir", state)
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.fixture(scope="module")
+def local(tiny_seq, tmp_path_factory):
+    out = tmp_path_factory.mktemp("client-local") / "out"
+    run_sequence(tiny_seq, out)
+    return out
+
+
+def _files(d: Path) -> dict[str, bytes]:
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def _assert_same_output(out: Path, local: Path):
+    """Every file `hoi run` wrote is there with the same bytes, except the manifests, which record the run's own
+    times (and the service's chunking); nothing else is there."""
+    got, want = _files(out), _files(local)
+    assert set(got) == set(want), set(got) ^ set(want)
+    assert len([n for n in want if n.startswith("completed/")]) == 16
+    for name in want:
+        if name != "manifest.json":
+            assert got[name] == want[name], name
+    assert json.loads(got["manifest.json"])["status"] == "succeeded"
+
+
+def _job_id(stdout: str) -> str:
+    m = re.search(r"^job ([0-9a-f]{32}):", stdout, re.M)
+    assert m, stdout
+    return m.group(1)
+
+
+def _state(stack, job_id):
+    return httpx.get(f"{stack.gateway_url}/v1/jobs/{job_id}").json()["state"]
+
+
+def _wait_ended(stack, job_id, timeout=120):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        state = _state(stack, job_id)
+        if state in TERMINAL:
+            return state
+        time.sleep(0.3)
+    raise AssertionError(f"job {job_id} still {state} after {timeout}s")
+
+
+@pytest.fixture(scope="module")
+def finished(stack, tiny_seq, tmp_path_factory):
+    """`hoi submit --wait` on the tiny sequence: (job id, output directory, the command's result)."""
+    out = tmp_path_factory.mktemp("client-out") / "out"
+    r = _hoi("submit", tiny_seq, "--url", stack.gateway_url, "--chunk-size", 4, "--no-reconstruction", "--wait",
+             "--out", out)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return _job_id(r.stdout), out, r
+
+
+def test_submit_wait_gives_hoi_runs_output(finished, local):
+    job_id, out, r = finished
+    _assert_same_output(out, local)
+    assert f"job {job_id} succeeded: 4 artifacts -> {out}" in r.stdout
+    assert "upload" in r.stderr and "inpainting" in r.stderr  # the progress bars
+
+
+def test_jobs_list_show_fetch(stack, finished, local, tmp_path):
+    job_id, _, _ = finished
+    gw = ("--url", stack.gateway_url)
+    r = _hoi("jobs", "list", *gw)
+    assert r.returncode == 0 and re.search(rf"^{job_id}  succeeded ", r.stdout, re.M), r.stdout + r.stderr
+    r = _hoi("jobs", "show", job_id, *gw)
+    assert r.returncode == 0, r.stderr
+    shown = json.loads(r.stdout)
+    assert shown["id"] == job_id and shown["state"] == "succeeded" and shown["progress"]["inpainting"]["chunks"] == 4
+    r = _hoi("jobs", "fetch", job_id, "--out", tmp_path / "again", *gw)
+    assert r.returncode == 0, r.stderr
+    _assert_same_output(tmp_path / "again", local)
+    r = _hoi("jobs", "fetch", job_id, "--out", tmp_path / "again", *gw)  # an earlier output is replaced
+    assert r.returncode == 0, r.stderr
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    r = _hoi("jobs", "fetch", job_id, "--out", tmp_path / "other", *gw)  # anything else is left alone
+    assert r.returncode != 0 and "is not an earlier output" in r.stderr
+    assert (tmp_path / "other" / "notes.txt").read_text() == "mine"
+
+
+def test_jobs_cancel(stack, tiny_seq, tmp_path):
+    gw = ("--url", stack.gateway_url)
+    r = _hoi("submit", tiny_seq, *gw, "--chunk-size", 1, "--no-reconstruction")
+    assert r.returncode == 0, r.stderr
+    job_id = _job_id(r.stdout)
+    r = _hoi("jobs", "cancel", job_id, *gw)
+    assert r.returncode == 0 and f"job {job_id} cancelled" in r.stdout, r.stdout + r.stderr
+    assert _state(stack, job_id) == "cancelled"
+    r = _hoi("jobs", "cancel", job_id, *gw)  # the gateway's 409, as it wrote it
+    assert r.returncode != 0 and f"409 Conflict: job '{job_id}' already cancelled" in r.stderr, r.stderr
+    r = _hoi("jobs", "fetch", job_id, "--out", tmp_path / "out", *gw)
+    assert r.returncode != 0 and f"job {job_id} was cancelled" in r.stderr and not (tmp_path / "out").exists()
+    r = _hoi("jobs", "show", "nope", *gw)
+    assert r.returncode != 0 and "404 Not Found: job 'nope' not found" in r.stderr
+
+
+def test_video_with_masks(stack, tiny_seq, tmp_path):
+    clip = tmp_path / "clip"
+    for kind in ("target", "occluder"):  # the first 8 frames
+        (clip / "masks" / kind).mkdir(parents=True)
+        for t in range(8):
+            shutil.copy(tiny_seq / "masks" / kind / frame_name(t), clip / "masks" / kind)
+    first = cv2.imread(str(tiny_seq / "frames" / frame_name(0)))
+    vw = cv2.VideoWriter(str(clip / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, first.shape[1::-1])
+    for t in range(8):
+        vw.write(cv2.imread(str(tiny_seq / "frames" / frame_name(t))))
+    vw.release()
+    (clip / "meta.json").write_text(json.dumps({"prompt": "a box"}))
+    run_sequence(clip, tmp_path / "local")
+    r = _hoi("submit", clip / "video.mp4", "--masks", clip / "masks", "--url", stack.gateway_url, "--chunk-size", 4,
+             "--wait", "--out", tmp_path / "out")  # the prompt from the meta.json beside the video
+    assert r.returncode == 0, r.stdout + r.stderr
+    got, want = _files(tmp_path / "out"), _files(tmp_path / "local")
+    assert set(got) == set(want) and all(got[n] == want[n] for n in want if n != "manifest.json")
+
+
+def test_bad_input_prints_the_gateways_message(stack, tiny_seq, tmp_path):
+    bad = tmp_path / "broken"
+    shutil.copytree(tiny_seq, bad)
+    cv2.imwrite(str(bad / "masks/occluder/00004.png"), np.zeros((10, 10), np.uint8))
+    before = httpx.get(stack.gateway_url + "/v1/jobs").json()["total"]
+    r = _hoi("submit", bad, "--url", stack.gateway_url, "--wait", "--out", tmp_path / "out")
+    assert r.returncode != 0 and not (tmp_path / "out").exists()
+    assert "422 Unprocessable" in r.stderr and "broken/masks/occluder/00004.png: mask is 10x10, expected 128x96" \
+        in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and httpx.get(stack.gateway_url + "/v1/jobs").json()["total"] == before
+    (bad / "config.json").write_text("{not json")
+    r = _hoi("submit", tiny_seq, "--url", stack.gateway_url, "--config", bad / "config.json")
+    assert r.returncode != 0 and "config.json: not valid JSON" in r.stderr
+    r = _hoi("submit", tmp_path / "absent", "--url", stack.gateway_url)
+    assert r.returncode != 0 and "absent: no such file or directory" in r.stderr
+    r = _hoi("submit", tiny_seq / "frames" / frame_name(0), "--url", stack.gateway_url)  # not a sequence
+    assert r.returncode != 0 and "needs --masks" in r.stderr
+
+
+def test_wrong_url_is_a_clear_connection_error(tiny_seq, tmp_path):
+    from services.stack import free_port
+
+    url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    for args in (("jobs", "list"), ("submit", tiny_seq, "--wait", "--out", tmp_path / "out")):
+        r = _hoi(*args, "--url", url)
+        assert r.returncode != 0 and f"cannot reach the gateway at {url}: ConnectError" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+    r = _hoi("jobs", "list", cwd=tmp_path)  # no --url, no HOI_URL, no stack started here
+    assert r.returncode != 0 and "no gateway URL: pass --url, set HOI_URL" in r.stderr
+
+
+class _Scripted(http.server.BaseHTTPRequestHandler):
+    """A real HTTP server that answers from a script: for the client's retry logic, which the stack never
+    exercises (its gateway does not answer 503 on its own)."""
+
+    script: list = []
+    seen: list = []
+
+    def _answer(self):
+        length = int(self.headers.get("content-length") or 0)
+        body = self.rfile.read(length) if length else b""
+        type(self).seen.append((time.monotonic(), self.command, self.path, self.headers.get("authorization"), body))
+        status, headers, payload = type(self).script.pop(0) if type(self).script else (500, {}, b"script ended")
+        self.send_response(status)
+        for k, v in headers.items():
+            self.send_header(k, v)
+        self.send_header("content-length", str(len(payload)))
+        self.end_headers()
+        self.wfile.write(payload)
+
+    do_GET = do_POST = do_DELETE = _answer
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture
+def scripted():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Scripted)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    _Scripted.script, _Scripted.seen = [], []
+    yield f"http://127.0.0.1:{server.server_address[1]}", _Scripted
+    server.shutdown()
+    server.server_close()
+
+
+def test_503_is_retried_after_retry_after_and_the_key_is_sent(scripted, tiny_seq):
+    from services.client import Client, ServiceError
+
+    url, handler = scripted
+    accepted = json.dumps({"id": "a" * 32, "state": "queued", "frames": 16, "n_chunks": 1}).encode()
+    handler.script = [(503, {"Retry-After": "1"}, b'{"detail": "busy"}'), (503, {}, b'{"detail": "busy"}'),
+                      (202, {"content-type": "application/json"}, accepted)]
+    with Client(url, "k3y", max_backoff=1) as c:
+        assert c.submit(tiny_seq)["id"] == "a" * 32
+    (t0, *_), (t1, *_), (t2, _, path, auth, body) = handler.seen
+    assert t1 - t0 >= 0.9  # waited the Retry-After it was given
+    assert path == "/v1/jobs" and auth == "Bearer k3y"
+    assert b'filename="tiny.tar"' in body and b"tiny/meta.json" in body and b"tiny/gt/" not in body  # gt stays home
+    assert all(len(s[4]) == len(body) > 0 for s in handler.seen)  # every retry sent the whole upload again
+    handler.script = [(503, {"Retry-After": "0"}, b"overloaded, try later")] * 3
+    with Client(url, retries=2) as c, pytest.raises(ServiceError) as e:
+        c.status("x")
+    assert str(e.value) == "GET /v1/jobs/x: 503 Service Unavailable: overloaded, try later" and e.value.status == 503
+    assert handler.seen[-1][3] is None  # no key, no header
+
+
+def test_event_stream_is_followed_when_the_gateway_has_one(scripted):
+    from services.client import Client
+
+    url, handler = scripted
+
+    def status(state, done):
+        return {"id": "j", "state": state, "stage": "flow", "frames": 4,
+                "progress": {"flow": {"chunks_done": done, "chunks": 1, "frames_done": done * 4, "per_chunk": []}}}
+
+    events = b"".join(b": keep-alive\n\nevent: status\ndata: " + json.dumps(status(s, d)).encode() + b"\n\n"
+                      for s, d in (("running", 0), ("succeeded", 1)))
+    handler.script = [(200, {"content-type": "text/event-stream"}, events)]
+    with Client(url) as c:
+        assert [j["state"] for j in c.events("j")] == ["running", "succeeded"]
+    assert [s[2] for s in handler.seen] == ["/v1/jobs/j/events"]  # no polling needed
+    handler.script = [(404, {}, b'{"detail": "Not Found"}'), (200, {}, json.dumps(status("running", 0)).encode()),
+                      (200, {}, json.dumps(status("succeeded", 1)).encode())]
+    with Client(url) as c:
+        assert c.wait("j")["state"] == "succeeded"
+    assert [s[2] for s in handler.seen[1:]] == ["/v1/jobs/j/events", "/v1/jobs/j", "/v1/jobs/j"]
+
+
+def _follow(stack, tiny_seq, tmp_path, stdin):
+    """Start `hoi submit --wait` on a job of many chunks and Ctrl-C it once it follows the job."""
+    p = subprocess.Popen([sys.executable, "-m", "hoi.cli", "submit", str(tiny_seq), "--url", stack.gateway_url,
+                          "--chunk-size", "1", "--no-reconstruction", "--wait", "--out", str(tmp_path / "out")],
+                         env=_env(), stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = p.stdout.readline()
+    job_id = _job_id(line)
+    time.sleep(0.5)  # inside wait()
+    p.send_signal(signal.SIGINT)
+    return p, job_id
+
+
+def test_ctrl_c_without_a_terminal_leaves_the_job_running(stack, tiny_seq, tmp_path):
+    p, job_id = _follow(stack, tiny_seq, tmp_path, subprocess.DEVNULL)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and f"job {job_id} was not cancelled (stdin is not a terminal" in err, err
+    assert _state(stack, job_id) != "cancelled"
+    httpx.delete(f"{stack.gateway_url}/v1/jobs/{job_id}")  # free the workers for the next test
+
+
+def test_ctrl_c_at_a_terminal_asks_and_cancels(stack, tiny_seq, tmp_path):
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        p, job_id = _follow(stack, tiny_seq, tmp_path, slave)
+        os.write(master, b"y\n")
+        out, err = p.communicate(timeout=60)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert f"cancel job {job_id}? [y/N]" in out and f"job {job_id} cancelled" in err, out + err
+    assert p.returncode == 130 and _state(stack, job_id) == "cancelled" and not (tmp_path / "out").exists()
+
+
+def _readme_service_block() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    m = re.search(r"Locally, without Docker.*?\n```sh\n(.*?)```", text, re.S)
+    assert m, "README: no sh block after 'Locally, without Docker'"
+    return m.group(1).strip().splitlines()
+
+
+def test_readme_service_commands(tmp_path):
+    """The README's service lines, verbatim, in a directory whose .venv is this test's venv. The first line (make
+    the venv, install `.[service]`) is checked, not run: this venv has `.[test]`, which includes `[service]`."""
+    install, *lines = _readme_service_block()
+    assert install == "python3 -m venv .venv && .venv/bin/pip install -e '.[service]'   # the service extra: " \
+                      "moto's S3 server"
+    assert any("hoi stack up" in x for x in lines) and any("hoi submit" in x for x in lines)
+    assert lines[-1].startswith(".venv/bin/hoi stack down")
+    (tmp_path / ".venv").symlink_to(Path(sys.prefix))
+    (tmp_path / "tmp").mkdir()
+    env = _env(TMPDIR=str(tmp_path / "tmp"), PATH=os.environ.get("PATH", ""))
+    if _redis_flush(README_REDIS_DB):
+        env["HOI_REDIS_URL"] = f"redis://127.0.0.1:6379/{README_REDIS_DB}"  # not the machine's database 0
+    try:
+        r = subprocess.run(["bash", "-e", "-c", "\n".join(lines)], cwd=tmp_path, env=env, capture_output=True,
+                           text=True, timeout=240)
+        assert r.returncode == 0, r.stdout + r.stderr
+    finally:
+        if (tmp_path / ".hoi-stack" / "stack.json").exists():
+            _hoi("stack", "down", "--state-dir", tmp_path / ".hoi-stack")
+    assert not (tmp_path / ".hoi-stack" / "stack.json").exists()  # the README's last line stopped it
+    out, = (tmp_path / "tmp").glob("tmp.*/out")
+    assert len(list((out / "completed").glob("*.png"))) == 16 and (out / "masks" / "amodal").is_dir()
+    assert re.search(r"^job [0-9a-f]{32} succeeded: 4 artifacts -> ", r.stdout, re.M), r.stdout
+
+
+def test_bench_service_with_one_worker_count(tmp_path):
+    """`--workers 2` alone: the rows, no speedup (there is no W = 1 to compare with), no crash."""
+    out = tmp_path / "service.json"
+    r = _hoi("bench", "service", "--jobs", 1, "--workers", 2, "--frames", 8, "--size", "128x96", "--chunk-size", 4,
+             "--json", out)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.startswith("W=2: ") and "speedup" not in r.stdout and "overhead" not in r.stdout
+    result = json.loads(out.read_text())
+    assert [row["workers"] for row in result["rows"]] == [2] and "speedup" not in result
+    assert result["overhead"] is None and result["rows"][0]["fps"] > 0
