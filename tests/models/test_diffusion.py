@@ -79,18 +79,21 @@ def test_starts_from_the_fused_latent_at_step_s_and_changes_only_the_hole(tiny_s
     # a region whose long side is the working size (512): SD runs on it as it is, so the initial latent is the fused
     # latent itself
     req = _request(384, 512)
+    # fused as the pipeline makes it with E = the VAE: a latent per 8x8 cell, times the union mask at pixel resolution
+    cells = np.random.default_rng(3).normal(size=(48, 64, 4)).astype(np.float32)
+    req.fused = np.repeat(np.repeat(cells, 8, 0), 8, 1) * req.union_mask[..., None]
     out = comp(req)
     assert out.shape == req.frame.shape and out.dtype == np.uint8
     np.testing.assert_array_equal(out[~req.occlusion_mask], req.occludee[~req.occlusion_mask])
     assert (out[req.occlusion_mask] != req.occludee[req.occlusion_mask]).any()
-    # the initial latent is the fused latent x M^_union noised to timestep s, with the frame's seed; M^_union is the
-    # union mask downsampled to the latent grid and kept as it is (the union covers part of some cells), not binarised
-    z = torch.from_numpy(_to_latent_grid(pad8(req.fused, True))).permute(2, 0, 1)
-    u = torch.from_numpy(_to_latent_grid(pad8(req.union_mask.astype(np.float32), False)[..., None])).permute(2, 0, 1)
-    assert ((u > 0) & (u < 1)).any()
+    # the initial latent is z_fused x M^_union noised to timestep s, with the frame's seed; M^_union is the union
+    # mask downsampled to the latent grid and kept as it is (the union covers part of some cells), not binarised
+    u = _to_latent_grid(pad8(req.union_mask.astype(np.float32), False)[..., None])
+    assert ((u > 0) & (u <= 0.5)).any()  # cells that a binarised mask would drop
+    z = torch.from_numpy(cells * u).permute(2, 0, 1)
     noise = torch.randn(z.shape, generator=torch.Generator().manual_seed(req.seed))
     comp.scheduler.set_timesteps(10)
-    expected = comp.scheduler.add_noise((z * u)[None], noise[None], comp.scheduler.timesteps[4:5])
+    expected = comp.scheduler.add_noise(z[None], noise[None], comp.scheduler.timesteps[4:5])
     torch.testing.assert_close(comp.initial_latents, expected)
 
 

@@ -188,23 +188,28 @@ class DiffusionCompleter:
         with torch.no_grad():
             return self.vae.encode(x[None]).latent_dist.mean[0] * self.sf
 
-    def _fused_latent(self, req: CompletionRequest, size: tuple[int, int]):
-        """z_fused on the latent grid of the working size: the fused VAE latent itself where E is the VAE and the
-        region is already at the working size; otherwise the fused image (the fused latent decoded by this model's
-        VAE, or E's RGB) resized to the working size and encoded (an image resampled, then encoded, gives a latent
-        the UNet knows; a resampled latent is not one)."""
-        if req.fused.ndim == 3 and req.fused.shape[2] == 4 and size == req.fused.shape[:2]:
-            return self._tensor(_to_latent_grid(pad8(req.fused.astype(np.float32), True)))
+    def _fused_latent(self, req: CompletionRequest, size: tuple[int, int], u8):
+        """z_fused * M^_union on the latent grid of the working size, M^_union (u8) the union mask downsampled there.
+
+        req.fused is z_fused * M_union at pixel resolution. Where E is the VAE and the region is at the working size,
+        a cell's mean of it is the cell's latent times the share of the cell inside the union: z_fused * M^_union
+        itself. Otherwise the fused image (the fused latent, divided back out of M^_union, decoded by this model's
+        VAE; or E's RGB) is resized to the working size, encoded and multiplied by u8 (an image resampled, then
+        encoded, gives a latent the UNet knows; a resampled latent is not one)."""
         torch = _torch()
-        if req.fused.shape[2] == 4:  # VAE latents: decoded by this model's VAE, the one that encodes them again
-            with torch.no_grad():
-                cells = self._tensor(_to_latent_grid(pad8(req.fused.astype(np.float32), True)))
-                rgb = _to_uint8(self.vae.decode(cells[None] / self.sf).sample[0])[:req.fused.shape[0],
-                                                                                  :req.fused.shape[1]]
+        h, w = req.fused.shape[:2]
+        if req.fused.shape[2] == 4:  # VAE latents
+            cells = _to_latent_grid(pad8(req.fused.astype(np.float32), True))
+            if size == (h, w):
+                return self._tensor(cells)
+            share = _to_latent_grid(pad8(req.union_mask.astype(np.float32), False)[..., None])
+            cells = np.divide(cells, share, out=np.zeros_like(cells), where=share > 0)
+            with torch.no_grad():  # decoded by this model's VAE, the one that encodes it again
+                rgb = _to_uint8(self.vae.decode(self._tensor(cells)[None] / self.sf).sample[0])[:h, :w]
         else:  # E's features (the identity's RGB in 0..1)
             rgb = self.encoder.decode(req.fused) if self.encoder is not None else np.clip(req.fused * 255, 0, 255)
         rgb = pad8(_resize(rgb.astype(np.uint8), *size), True)
-        return self._latents_of(self._tensor(rgb) / 127.5 - 1)
+        return self._latents_of(self._tensor(rgb) / 127.5 - 1) * u8
 
     def batch(self, reqs: list[CompletionRequest]) -> list[np.ndarray]:
         """Complete several regions of the same size in one pass (each with its own seed): the same images as one
@@ -224,7 +229,7 @@ class DiffusionCompleter:
             image = self._tensor(pad8(_resize(r.occludee, sh, sw), True)) / 127.5 - 1
             masks.append(m8)
             masked.append(self._latents_of(image * self._tensor(1 - hole[..., None])))  # the hole at 0
-            inits.append(self._fused_latent(r, (sh, sw)) * u8)
+            inits.append(self._fused_latent(r, (sh, sw), u8))
             g = torch.Generator().manual_seed(int(r.seed))
             noises.append(torch.randn(inits[-1].shape, generator=g).to(self.device, self.dtype))
         mask, masked_lat, z0, noise = (torch.stack(v) for v in (masks, masked, inits, noises))
