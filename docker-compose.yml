@@ -31,7 +31,10 @@ x-worker: &worker
 services:
   redis:
     image: redis:7-alpine
-    command: ["redis-server", "--save", "", "--appendonly", "no"]
+    # the append-only file (fsync every second): a restart keeps the jobs, their leases and their queued chunks
+    command: ["redis-server", "--save", "", "--appendonly", "yes", "--appendfsync", "everysec", "--dir", "/data"]
+    volumes: ["redis-data:/data"]
+    restart: unless-stopped
     healthcheck: {test: ["CMD", "redis-cli", "ping"], interval: 5s, retries: 10}
 
   minio:
@@ -55,6 +58,7 @@ services:
     command: ["uvicorn", "services.gateway.app:app", "--host", "0.0.0.0", "--port", "8000"]
     environment: *hoi-env
     ports: ["8000:8000"]
+    restart: unless-stopped  # it runs the reaper too (services/reaper.py): a job it was ingesting is failed or resumed
     depends_on:
       redis: {condition: service_healthy}
       minio-init: {condition: service_completed_successfully}
@@ -84,3 +88,4 @@ services:
 
 volumes:
   minio-data: {}
+  redis-data: {}

@@ -13,6 +13,8 @@ STAGE_SECONDS = Counter("hoi_stage_seconds_total", "Seconds spent per pipeline s
 FRAMES = Counter("hoi_frames_processed_total", "Frames (pairs, for flow) a stage finished", ["stage"])
 RETRIES = Counter("hoi_task_retries_total", "Chunk tasks retried", ["stage"])
 FAILURES = Counter("hoi_task_failures_total", "Chunk tasks that failed for good", ["stage"])
+REAPED = Counter("hoi_reaper_actions_total", "What the reaper did: chunks queued again, jobs finished, failed or "
+                 "restored", ["reason"])
 S3_BYTES = Counter("hoi_s3_bytes_total", "Bytes moved to and from object storage", ["direction"])
 
 

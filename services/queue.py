@@ -35,6 +35,20 @@ def enqueue(job_id: str, stage: str, n_chunks: int) -> None:
 
 
 def send(job_id: str, stage: str, chunk: int) -> None:
+    """Queue one chunk. The gateway queues a job's flow chunks in order while it stores the input: each one tells
+    the reaper the ingest is alive, and the last one that it is over."""
+    requeue(job_id, stage, chunk)
+    if stage == STAGES[0]:
+        from . import jobs
+
+        n = jobs.db().hget(f"hoi:job:{job_id}", "n_chunks")
+        if n is not None and chunk >= int(n) - 1:
+            jobs.ingested(job_id)
+        else:
+            jobs.ingest_alive(job_id)
+
+
+def requeue(job_id: str, stage: str, chunk: int) -> None:
     app.send_task(f"hoi.{stage}", args=[job_id, chunk], queue=stage)
 
 
@@ -52,20 +66,72 @@ def _child_start(**_):
         metrics.serve(_s.metrics_port)
 
 
+@signals.worker_process_shutdown.connect
+def _child_stop(**_):
+    """The pool process's input cache goes with it."""
+    import shutil
+
+    from .worker import cache_base
+
+    if not _s.cache_dir:
+        shutil.rmtree(cache_base(), ignore_errors=True)
+
+
+def _alive_loop(host: str, stop) -> None:
+    """The worker's main process says it is alive (its key lives three beats): /readyz lists only such workers."""
+    from . import jobs
+
+    while not stop.wait(_s.lease_seconds / 3):
+        try:
+            jobs.db().sadd("hoi:workers", host)  # again after a Redis that lost its data
+            jobs.worker_alive(host, _s.lease_seconds)
+        except Exception:
+            pass
+
+
+_stop_alive = None
+
+
 @signals.worker_ready.connect
 def _ready(sender=None, **_):
-    """Tell `hoi stack up` (and /readyz) that this worker is consuming, and the gateway which models it has."""
+    """Tell `hoi stack up` (and /readyz) that this worker is consuming, and the gateway which models it has; make
+    the bucket when S3 lost it, and remove what dead workers left in the temporary directory."""
+    import logging
+    import threading
+
     from hoi.models.hub import scan
 
     from . import jobs
+    from .storage import shared_store
+    from .worker import remove_dead_dirs
 
+    global _stop_alive
+    log = logging.getLogger("hoi.worker")
     host = sender.hostname if sender is not None else "?"
+    gone = remove_dead_dirs()
+    if gone:
+        log.info("removed folders of processes that no longer run: %s", ", ".join(gone))
+    try:
+        shared_store().ensure_bucket()
+    except Exception as e:  # S3 down at start: chunks wait for it (HOI_OUTAGE_SECONDS)
+        log.warning("bucket %s not checked: %s", _s.s3_bucket, e)
+    jobs.worker_alive(host, _s.lease_seconds)
     jobs.db().sadd("hoi:workers", host)
     jobs.report_models(list(app.amqp.queues.consume_from), scan(_s.models_dir), host)
+    _stop_alive = threading.Event()
+    threading.Thread(target=_alive_loop, args=(host, _stop_alive), daemon=True, name="alive").start()
 
 
 @signals.worker_shutdown.connect
 def _gone(sender=None, **_):
     from . import jobs
+    from .worker import remove_dead_dirs
 
-    jobs.db().srem("hoi:workers", sender.hostname if sender is not None else "?")
+    if _stop_alive is not None:
+        _stop_alive.set()
+    host = sender.hostname if sender is not None else "?"
+    try:
+        jobs.db().srem("hoi:workers", host)
+        jobs.db().delete(f"hoi:worker:{host}")
+    finally:
+        remove_dead_dirs()

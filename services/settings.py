@@ -42,6 +42,24 @@ class Settings(BaseSettings):
                                    "(`hoi models pull NAME DIR`); a job naming others is refused at submission")
     one_thread: bool = Field(True, description="limit OpenCV and BLAS to one thread per worker process")
 
+    # -- faults: no stranded job, outages answered with 503 (README, "When something fails") --------------------
+    # A job ends (or moves on) within about lease_seconds + 2 * reaper_seconds of its worker dying or of Redis or S3
+    # coming back, plus the time to run the chunk again.
+    lease_seconds: float = Field(10, gt=0, description="a running chunk's lease; its worker renews it every third "
+                                 "of this, and the reaper queues again a chunk whose lease ran out")
+    reaper_seconds: float = Field(2, gt=0, description="how often the reaper (in the gateway) looks for stranded "
+                                  "chunks and jobs")
+    ingest_timeout: float = Field(60, gt=0, description="a job whose gateway stored none of its input for this long "
+                                  "(it died mid-upload) is failed by the reaper")
+    outage_seconds: float = Field(60, ge=0, description="how long a chunk keeps retrying while S3 or Redis is "
+                                  "unreachable before that counts as one of its failed attempts")
+    redis_retries: int = Field(8, ge=0, description="retries of a Redis command while Redis is unreachable "
+                               "(backoff 0.1 s doubling to 1 s: about 5 s)")
+    redis_timeout: float = Field(5, gt=0, description="seconds a Redis connect or reply may take")
+    s3_connect_timeout: float = Field(3, gt=0, description="seconds an S3 connect may take")
+    s3_read_timeout: float = Field(20, gt=0, description="seconds an S3 reply may take")
+    retry_after: int = Field(5, ge=1, description="Retry-After of a 503 while Redis or S3 is unreachable")
+
 
 @lru_cache
 def settings() -> Settings:

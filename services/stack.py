@@ -77,7 +77,7 @@ class Stack:
         log = self.state_dir / f"{name}.log"
         proc = subprocess.Popen(argv, stdout=log.open("wb"), stderr=subprocess.STDOUT, start_new_session=True,
                                 env={**os.environ, **self.env, **(env or {})}, cwd=self.state_dir)
-        entry = {"name": name, "pid": proc.pid, "log": str(log), **({"env": env} if env else {})}
+        entry = {"name": name, "pid": proc.pid, "log": str(log), "argv": argv, **({"env": env} if env else {})}
         self.processes.append(entry)
         self.save()
         return entry
@@ -95,6 +95,25 @@ class Stack:
         names = {f"{p['name']}@{self.id}" for p in self.processes if "HOI_METRICS_PORT" in p.get("env", {})}
         _wait("workers " + ", ".join(sorted(names)), lambda: names <= r.smembers("hoi:workers"), timeout,
               [Path(p["log"]) for p in self.processes])
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> list[int]:
+        """Send `sig` to the main process of `name` alone (not its group: a worker's pool child is left to notice),
+        and forget it; returns the pids. For the fault tests: `restart` starts it again."""
+        pids = []
+        for p in [p for p in self.processes if p["name"] == name]:
+            try:
+                os.kill(p["pid"], sig)
+                os.waitpid(p["pid"], 0)
+            except (ProcessLookupError, ChildProcessError):
+                pass
+            pids.append(p["pid"])
+            self.processes.remove(p)
+        self.save()
+        return pids
+
+    def restart(self, entry: dict) -> dict:
+        """Start again a process that `kill` stopped, from its entry (as a supervisor would)."""
+        return self.start(entry["name"], entry["argv"], entry.get("env"))
 
     def stop(self, name: str) -> None:
         for p in [p for p in self.processes if p["name"] == name]:
@@ -137,13 +156,20 @@ def up(state_dir: str | os.PathLike = ".hoi-stack", workers: dict[str, int] | No
 
 
 def _start_services(stack: Stack, workers: dict, generalists: int, redis_db: int, env: dict, timeout: float):
-    redis_url = f"redis://127.0.0.1:6379/{redis_db}"
-    if not _redis_answers(redis_url):
+    given = env.get("HOI_REDIS_URL") or os.environ.get("HOI_REDIS_URL") or os.environ.get("REDIS_URL")
+    if given:  # a Redis of the caller's: used as it is, never started or stopped here
+        if not _redis_answers(given):
+            raise RuntimeError(f"HOI_REDIS_URL={given}: no Redis answers there")
+        redis_url = given
+    else:
+        redis_url = f"redis://127.0.0.1:6379/{redis_db}"
+    if not given and not _redis_answers(redis_url):
         if not shutil.which("redis-server"):
             raise RuntimeError("no Redis on 127.0.0.1:6379 and no redis-server to start one")
         port = free_port()
+        # with its append-only file, as in docker-compose: a restart keeps the jobs and their queued chunks
         stack.start("redis", ["redis-server", "--bind", "127.0.0.1", "--port", str(port), "--save", "",
-                              "--appendonly", "no"])
+                              "--appendonly", "yes", "--dir", str(stack.state_dir)])
         redis_url = f"redis://127.0.0.1:{port}/{redis_db}"
         _wait("redis", lambda: _redis_answers(redis_url), timeout, [stack.state_dir / "redis.log"])
 
@@ -152,8 +178,12 @@ def _start_services(stack: Stack, workers: dict, generalists: int, redis_db: int
              "AWS_SECRET_ACCESS_KEY": os.environ.get("AWS_SECRET_ACCESS_KEY", "hoi-dev-secret")}
     stack.env = {**creds, "AWS_DEFAULT_REGION": "us-east-1", "HOI_REDIS_URL": redis_url,
                  "HOI_S3_ENDPOINT_URL": f"http://127.0.0.1:{s3_port}", "HOI_S3_BUCKET": "hoi",
-                 "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **env}
-    if shutil.which("minio"):
+                 "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                 "HOI_AUTH": "off",  # local work: no API keys (the gateway warns); env={"HOI_AUTH": "on"} for keys
+                 **env}
+    if "HOI_S3_ENDPOINT_URL" in env:  # an S3 of the caller's
+        pass
+    elif shutil.which("minio"):
         stack.start("s3", ["minio", "server", str(stack.state_dir / "minio-data"), "--address",
                            f"127.0.0.1:{s3_port}"], {"MINIO_ROOT_USER": creds["AWS_ACCESS_KEY_ID"],
                                                       "MINIO_ROOT_PASSWORD": creds["AWS_SECRET_ACCESS_KEY"]})
@@ -223,4 +253,7 @@ def down(state_dir: str | os.PathLike = ".hoi-stack") -> list[str]:
         _kill(p["pid"])
         stopped.append(p["name"])
     path.unlink()
+    from .worker import remove_dead_dirs
+
+    remove_dead_dirs()  # the caches and scratch folders the stopped processes left
     return stopped

@@ -24,7 +24,13 @@ from pathlib import Path
 import boto3
 import numpy as np
 from botocore.config import Config
-from botocore.exceptions import ClientError
+from botocore.exceptions import (
+    ClientError,
+    ConnectionClosedError,
+    ConnectTimeoutError,
+    EndpointConnectionError,
+    ReadTimeoutError,
+)
 
 from .metrics import S3_BYTES
 from .settings import Settings, settings
@@ -74,10 +80,24 @@ def decode_npz(data: bytes) -> dict:
 
 
 def _client(s: Settings, endpoint: str | None):
+    """Short connect and read timeouts: a hanging S3 fails a call in seconds (a chunk retries it, the gateway answers
+    503) instead of holding a worker or a gateway thread. Signature V4, which every region accepts (presigned URLs
+    too: V2 is refused by newer regions)."""
     return boto3.client("s3", endpoint_url=endpoint, region_name=s.s3_region, aws_access_key_id=s.s3_access_key,
                         aws_secret_access_key=s.s3_secret_key,
-                        config=Config(max_pool_connections=max(10, s.transfer_threads * 2),
+                        config=Config(max_pool_connections=max(10, s.transfer_threads * 2), signature_version="s3v4",
+                                      connect_timeout=s.s3_connect_timeout, read_timeout=s.s3_read_timeout,
                                       retries={"max_attempts": 3, "mode": "standard"}))
+
+
+def unavailable(e: BaseException) -> bool:
+    """S3 could not be reached or answered as a server in trouble (not: the request was wrong)."""
+    if isinstance(e, (EndpointConnectionError, ConnectTimeoutError, ReadTimeoutError, ConnectionClosedError)):
+        return True
+    if isinstance(e, ClientError):
+        status = e.response.get("ResponseMetadata", {}).get("HTTPStatusCode") or 0
+        return status >= 500 or e.response.get("Error", {}).get("Code") in ("SlowDown", "ServiceUnavailable")
+    return False
 
 
 class Store:
@@ -90,10 +110,18 @@ class Store:
         self._presigner = _client(self.s, self.s.s3_public_endpoint_url or self.s.s3_endpoint_url)
 
     def ensure_bucket(self) -> None:
+        """Create the bucket when it is missing (a fresh or restarted S3); the gateway and every worker call this
+        at start."""
         try:
             self.client.head_bucket(Bucket=self.bucket)
-        except ClientError:
-            self.client.create_bucket(Bucket=self.bucket)
+        except ClientError as e:
+            if unavailable(e):
+                raise
+            try:
+                self.client.create_bucket(Bucket=self.bucket)
+            except ClientError as e2:  # another process made it meanwhile
+                if e2.response.get("Error", {}).get("Code") not in ("BucketAlreadyOwnedByYou", "BucketAlreadyExists"):
+                    raise
 
     def check(self) -> None:
         self.client.head_bucket(Bucket=self.bucket)

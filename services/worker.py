@@ -2,15 +2,22 @@
 the results, report progress, retry or fail the job, and hand the job to the next stage.
 
 A chunk's task is idempotent: it writes the same keys with the same bytes whenever it runs.
+
+While a chunk runs, a thread renews its lease in Redis (jobs.hold_lease); when the process dies the renewals stop,
+and the reaper (services/reaper.py) queues the chunk again. S3 or Redis being unreachable is not the chunk's fault:
+such a failure is retried without using up one of its attempts, for up to HOI_OUTAGE_SECONDS. When Redis itself is
+gone in the error path, the chunk is left to its lease.
 """
 from __future__ import annotations
 
 import json
 import logging
 import os
+import re
 import shutil
 import socket
 import tempfile
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import MutableMapping
@@ -35,6 +42,7 @@ from .storage import (
     pack_groups,
     pack_key,
     shared_store,
+    unavailable,
     untar_files,
 )
 
@@ -48,6 +56,10 @@ def handoff_key(job_id: str, kind: str, chunk: int) -> str:
 
 def output_key(job_id: str, rel: str) -> str:
     return f"{job_prefix(job_id)}output/{rel}"
+
+
+class Cancelled(Exception):
+    """A chunk stopped because its job ended meanwhile (cancelled, or failed in another chunk)."""
 
 
 @dataclass
@@ -201,10 +213,15 @@ class _JobView(MutableMapping):
 DECODED = DecodedCache(int(settings().decoded_cache_mb * 2**20))
 
 
+def cache_base() -> Path:
+    """This process's folder of input files (HOI_CACHE_DIR, or hoi-cache-PID in the temporary directory)."""
+    return Path(settings().cache_dir or Path(tempfile.gettempdir()) / f"hoi-cache-{os.getpid()}")
+
+
 def input_cache(job_id: str) -> Path:
     """This worker's folder of a job's input files; the folders of all but the most recent jobs are removed."""
     s = settings()
-    base = Path(s.cache_dir or Path(tempfile.gettempdir()) / f"hoi-cache-{os.getpid()}")
+    base = cache_base()
     root = base / job_id / "input"
     root.mkdir(parents=True, exist_ok=True)
     os.utime(root.parent)
@@ -217,49 +234,109 @@ def input_cache(job_id: str) -> Path:
 store = shared_store
 
 
+_PID_DIR = re.compile(r"^hoi-[a-z_]+-(\d+)(?:-.+)?$")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_dead_dirs(root: Path | None = None) -> list[str]:
+    """Remove the folders that processes which no longer run left in the temporary directory: a worker's input
+    cache (hoi-cache-PID), a chunk's scratch folder (hoi-STAGE-PID-*), an upload being unpacked (hoi-upload-PID-*).
+    Called when a worker or the gateway starts, by `hoi stack down`, and by the reaper; returns what went."""
+    root = Path(root or tempfile.gettempdir())
+    gone = []
+    try:
+        entries = list(root.iterdir())
+    except OSError:
+        return gone
+    for d in entries:
+        m = _PID_DIR.match(d.name)
+        if m and d.is_dir() and not d.is_symlink() and not _alive(int(m.group(1))):
+            shutil.rmtree(d, ignore_errors=True)
+            gone.append(d.name)
+    return gone
+
+
+def public_message(e: BaseException) -> str:
+    """A chunk's error as the client sees it: the worker's own folders (its cache, its scratch folders) are cut
+    from the paths, which then read as the input's own names (input/frames/00010.png)."""
+    m = f"{type(e).__name__}: {e}"
+    m = re.sub(re.escape(str(cache_base())) + r"/[0-9a-f]+/input/", "input/", m)
+    m = re.sub(r"(?:/[^\s'\"]*)?/hoi-cache-\d+/[0-9a-f]+/input/", "input/", m)
+    m = re.sub(r"(?:/[^\s'\"]*)?/hoi-[a-z_]+-\d+-[^/\s'\"]+/", "", m)
+    return m.replace(tempfile.gettempdir() + "/", "")
+
+
+class Heartbeat:
+    """Renews a chunk's lease every third of HOI_LEASE_SECONDS from a thread of the process that runs it: when that
+    process dies (kill -9, out of memory, a hard time limit), the renewals stop and the lease runs out."""
+
+    def __init__(self, job_id: str, stage: str, index: int):
+        self.args, self.stop = (job_id, stage, index), threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True, name=f"lease-{stage}-{index}")
+
+    def _run(self) -> None:
+        lease = settings().lease_seconds
+        while not self.stop.wait(lease / 3):
+            try:
+                jobs.hold_lease(*self.args, lease)
+            except Exception as e:  # Redis unreachable: the next beat tries again
+                log.warning("lease of chunk %s not renewed: %s", self.args, e)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(2)
+
+
 def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk], tuple[int, dict]]) -> None:
     """Run `work` on one chunk. work returns (frames finished, per-step seconds)."""
     s = settings()
     current = jobs.state(job_id)
     if current is None or current in jobs.TERMINAL:
         log.info("job %s is %s: chunk %s:%d dropped", job_id, current or "unknown", stage, index)
+        jobs.drop_lease(job_id, stage, index)
         return
+    jobs.hold_lease(job_id, stage, index, s.lease_seconds)
+    attempt = jobs.started_attempt(job_id, stage, index)
     jobs.set_state(job_id, "running", stage=stage)
-    attempt = task.request.retries + 1
     jobs.chunk_update(job_id, stage, index, state="running", worker=task.request.hostname or socket.gethostname(),
                       attempt=attempt, started=round(time.time(), 3))
     st = store()
     started = time.perf_counter()
     try:
-        with tempfile.TemporaryDirectory(prefix=f"hoi-{stage}-") as tmp:
+        with Heartbeat(job_id, stage, index), \
+                tempfile.TemporaryDirectory(prefix=f"hoi-{stage}-{os.getpid()}-") as tmp:
             chunk = Chunk(job_id, stage, index, jobs.get(job_id), described(st, job_id), st, Path(tmp))
             frames, steps = work(chunk)
     except Exception as e:  # any failure of a chunk: retried a bounded number of times, then the job fails
-        if jobs.state(job_id) in jobs.TERMINAL:
-            return
-        message = f"{type(e).__name__}: {e}"
-        if task.request.retries < s.task_max_retries:
-            metrics.RETRIES.labels(stage).inc()
-            jobs.chunk_update(job_id, stage, index, state="retrying", error=message)
-            log.warning("chunk %s:%d of job %s failed (attempt %d), retrying: %s", stage, index, job_id, attempt,
-                        message)
-            raise task.retry(exc=e, countdown=s.retry_backoff * 2 ** task.request.retries)
-        metrics.FAILURES.labels(stage).inc()
-        jobs.chunk_update(job_id, stage, index, state="failed", error=message)
-        fail_job(job_id, stage, index, message)
+        chunk_failed(task, stage, job_id, index, attempt, e)
         return
     seconds = time.perf_counter() - started
     chunk.checked = 0.0  # asked afresh, not throttled: a job cancelled since the last frame's check counts
     if chunk.should_stop():  # cancelled (or failed elsewhere) mid-chunk: remove what it may have written after cleanup
-        discard_partial(job_id)
+        settle(job_id, discard=True, manifest=False)
+        jobs.drop_lease(job_id, stage, index)
         return
     metrics.CHUNK_SECONDS.labels(stage).observe(seconds)
     metrics.FRAMES.labels(stage).inc(frames)
     for step, v in steps.items():
         metrics.STAGE_SECONDS.labels(stage, step).inc(v)
     jobs.chunk_update(job_id, stage, index, state="done", frames_done=frames, seconds=round(seconds, 3),
-                      finished=round(time.time(), 3),
+                      finished=round(time.time(), 3), outage_since=None,
                       steps={k: round(v, 4) for k, v in steps.items()})
+    # from here on a Redis outage leaves the lease behind: the reaper sees the chunk done and queues what follows
     if jobs.chunk_done(job_id, stage, index):
         following = jobs.STAGES.index(stage) + 1
         if following < len(jobs.STAGES):
@@ -268,6 +345,50 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
             enqueue(job_id, nxt, jobs.stage_chunks(nxt, chunk.job["n_chunks"]))
         else:
             finish_job(job_id)
+    jobs.drop_lease(job_id, stage, index)
+
+
+def chunk_failed(task, stage: str, job_id: str, index: int, attempt: int, e: Exception) -> None:
+    """A chunk raised: retry it (S3 or Redis unreachable: without using up an attempt, for up to
+    HOI_OUTAGE_SECONDS), or fail the job once its attempts are used up. A Redis outage here leaves it to its lease."""
+    from celery.exceptions import Retry
+
+    s = settings()
+    message = public_message(e)
+    try:
+        if jobs.state(job_id) in jobs.TERMINAL:  # cancelled or failed elsewhere: nothing to retry
+            jobs.drop_lease(job_id, stage, index)
+            return
+        if unavailable(e) or isinstance(e, jobs.UNAVAILABLE):
+            since = (json.loads(jobs.db().hget(f"hoi:job:{job_id}:chunks", f"{stage}:{index}") or "{}")
+                     .get("outage_since")) or time.time()
+            if time.time() - since < s.outage_seconds:
+                jobs.db().hincrby(f"hoi:job:{job_id}:attempts", f"{stage}:{index}", -1)  # not the chunk's fault
+                countdown = min(max(s.retry_backoff, 0.5) * 2 ** min(task.request.retries, 3), 10)
+                jobs.chunk_update(job_id, stage, index, state="waiting for storage", error=message,
+                                  outage_since=since)
+                log.warning("chunk %s:%d of job %s: storage unreachable, retrying in %.1fs: %s", stage, index,
+                            job_id, countdown, message)
+                jobs.hold_lease(job_id, stage, index, countdown + s.lease_seconds)
+                raise task.retry(exc=e, countdown=countdown, max_retries=None)
+            message = f"{message} (storage unreachable for over {s.outage_seconds:g} s)"
+        if attempt < s.task_max_retries + 1:
+            metrics.RETRIES.labels(stage).inc()
+            jobs.chunk_update(job_id, stage, index, state="retrying", error=message)
+            log.warning("chunk %s:%d of job %s failed (attempt %d), retrying: %s", stage, index, job_id, attempt,
+                        message)
+            countdown = s.retry_backoff * 2 ** (attempt - 1)
+            jobs.hold_lease(job_id, stage, index, countdown + s.lease_seconds)
+            raise task.retry(exc=e, countdown=countdown, max_retries=None)
+        metrics.FAILURES.labels(stage).inc()
+        jobs.chunk_update(job_id, stage, index, state="failed", error=message)
+        fail_job(job_id, stage, index, message)
+        jobs.drop_lease(job_id, stage, index)
+    except Retry:
+        raise
+    except Exception as e2:  # Redis (or the broker) unreachable here too: the lease runs out, the reaper re-queues
+        log.error("chunk %s:%d of job %s failed (%s) and could not be handled (%s): left to its lease", stage, index,
+                  job_id, message, e2)
 
 
 def discard_partial(job_id: str) -> None:
@@ -276,11 +397,29 @@ def discard_partial(job_id: str) -> None:
     st.delete_prefix(job_prefix(job_id) + "output/")
 
 
+def settle(job_id: str, discard: bool, manifest: bool = True, **extra) -> bool:
+    """The S3 side of a job that ended: its intermediates removed (with `discard`, its outputs too) and its manifest
+    written. When S3 is unreachable this is left to the reaper (hoi:cleanup), so the job ends in Redis now and its
+    manifest follows once S3 is back. True when done now."""
+    try:
+        st = store()
+        st.delete_prefix(job_prefix(job_id) + "work/")
+        if discard:
+            st.delete_prefix(job_prefix(job_id) + "output/")
+        if manifest:
+            write_manifest(job_id, **extra)
+        return True
+    except Exception as e:
+        log.warning("job %s: S3 side of its end left to the reaper: %s", job_id, e)
+        jobs.cleanup_later(job_id, {"discard": discard, "manifest": manifest, "extra": extra})
+        return False
+
+
 def write_manifest(job_id: str, **extra) -> dict:
     job = jobs.get(job_id) or {}
     manifest = {k: job[k] for k in ("id", "name", "state", "stage", "frames", "height", "width", "prompt",
                                     "chunk_size", "n_chunks", "config", "recon", "backends", "versions", "created",
-                                    "updated", "error") if k in job}
+                                    "updated", "error", "tenant", "self_consistency") if k in job}
     manifest["status"] = manifest.pop("state", None)
     manifest.update(extra)
     store().put(job_prefix(job_id) + "manifest.json", json.dumps(manifest, indent=2).encode(), "application/json")
@@ -292,8 +431,7 @@ def fail_job(job_id: str, stage: str, index: int, message: str) -> None:
     error = {"stage": stage, "chunk": index, "message": message}
     if jobs.set_state(job_id, "failed", error=error):
         log.error("job %s failed in stage %s, chunk %d: %s", job_id, stage, index, message)
-        discard_partial(job_id)
-        write_manifest(job_id)
+        settle(job_id, discard=True)
 
 
 def finish_job(job_id: str) -> None:
@@ -306,8 +444,7 @@ def finish_job(job_id: str) -> None:
                 steps[f"{stage}.{k}"] = round(steps.get(f"{stage}.{k}", 0.0) + v, 4)
     cfg = PipelineConfig.from_dict(job["config"])
     if jobs.set_state(job_id, "succeeded", backends=backends(cfg), versions=versions()):
-        store().delete_prefix(job_prefix(job_id) + "work/")
-        write_manifest(job_id, stage_seconds=steps, finished=time.time())
+        settle(job_id, discard=False, stage_seconds=steps, finished=time.time())
 
 
 def task_options() -> dict:

@@ -17,6 +17,7 @@ kind: Deployment
 metadata: {name: redis, labels: {app: hoi, component: redis}}
 spec:
   replicas: 1
+  strategy: {type: Recreate}  # one Redis on its volume at a time
   selector: {matchLabels: {app: hoi, component: redis}}
   template:
     metadata: {labels: {app: hoi, component: redis}}
@@ -24,8 +25,18 @@ spec:
       containers:
         - name: redis
           image: redis:7-alpine
-          args: ["--save", "", "--appendonly", "no"]
+          # the append-only file on a volume: a restart keeps the jobs, their leases and their queued chunks
+          args: ["--save", "", "--appendonly", "yes", "--appendfsync", "everysec", "--dir", "/data"]
           ports: [{containerPort: 6379}]
+          volumeMounts: [{name: data, mountPath: /data}]
+      volumes: [{name: data, persistentVolumeClaim: {claimName: hoi-redis}}]
+---
+apiVersion: v1
+kind: PersistentVolumeClaim
+metadata: {name: hoi-redis, labels: {app: hoi}}
+spec:
+  accessModes: [ReadWriteOnce]
+  resources: {requests: {storage: 1Gi}}
 ---
 apiVersion: v1
 kind: Service

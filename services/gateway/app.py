@@ -5,8 +5,11 @@ Blocking work (unpacking, validation, S3 transfers) runs in FastAPI's thread poo
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
 import tempfile
+import threading
 import time
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -28,6 +31,70 @@ app = FastAPI(title="hoi job service", version=__version__,
               description="Temporally consistent amodal completion of human-object interaction video, as jobs. "
                           "Upload a data-contract sequence, poll its state, fetch its artifacts.")
 metrics.register_job_collector()
+
+
+# -- outages: Redis or S3 unreachable is a 503 with Retry-After, never a 500 ----------------------------------
+def _unavailable(what: str):
+    async def handler(request: Request, exc: Exception):
+        from fastapi.responses import JSONResponse
+
+        return JSONResponse({"detail": f"{what} is unavailable ({type(exc).__name__}); retry later"}, status_code=503,
+                            headers={"Retry-After": str(settings().retry_after)})
+
+    return handler
+
+
+for _exc in jobs.UNAVAILABLE:
+    app.add_exception_handler(_exc, _unavailable("the job store (Redis)"))
+
+
+def _s3_errors():
+    from botocore.exceptions import (ClientError, ConnectionClosedError, ConnectTimeoutError, EndpointConnectionError,
+                                     ReadTimeoutError)
+
+    async def handler(request: Request, exc: Exception):
+        from ..storage import unavailable
+
+        if isinstance(exc, ClientError) and not unavailable(exc):
+            raise exc
+        return await _unavailable("object storage (S3)")(request, exc)
+
+    for e in (ClientError, ConnectionClosedError, ConnectTimeoutError, EndpointConnectionError, ReadTimeoutError):
+        app.add_exception_handler(e, handler)
+
+
+_s3_errors()
+
+
+class _Lifecycle:
+    """At start: the bucket made when S3 lost it, what dead processes left in the temporary directory removed, and
+    the reaper started (services/reaper.py); at stop, the reaper stopped."""
+
+    reaper = None
+
+    @classmethod
+    def start(cls):
+        import logging
+
+        from ..reaper import ReaperThread
+        from ..worker import remove_dead_dirs
+
+        remove_dead_dirs()
+        try:
+            store().ensure_bucket()
+        except Exception as e:  # S3 down at start: /readyz says so, requests get 503 until it is back
+            logging.getLogger("hoi.gateway").warning("bucket not checked: %s", e)
+        cls.reaper = ReaperThread()
+        cls.reaper.start()
+
+    @classmethod
+    def stop(cls):
+        if cls.reaper is not None:
+            cls.reaper.stop.set()
+
+
+app.router.on_startup.append(_Lifecycle.start)
+app.router.on_shutdown.append(_Lifecycle.stop)
 store = shared_store
 
 
@@ -127,14 +194,27 @@ _UPLOAD_DOC = {
 }
 
 
+_JOB_ID = re.compile(r"[0-9a-f]{32}")
+# a GET of a job Redis does not have asks S3 for its manifest: at most this many at once, so a hanging S3 can't take
+# every thread of the pool (the others get 503 at once)
+_S3_LOOKUPS = threading.BoundedSemaphore(4)
+
+
 def _job_or_404(job_id: str) -> dict:
+    if not _JOB_ID.fullmatch(job_id):  # not an id this service makes: no Redis or S3 call for it
+        raise HTTPException(404, f"job {job_id[:64]!r} not found")
     job = jobs.get(job_id)
-    if job is None:  # Redis lost it (it keeps nothing on disk): rebuild from the durable manifest
+    if job is None:  # Redis lost it (restarted without persistence): rebuild from the durable manifest
+        if not _S3_LOOKUPS.acquire(blocking=False):
+            raise HTTPException(503, "too many lookups of unknown jobs at once; retry later",
+                                headers={"Retry-After": str(settings().retry_after)})
         try:
             manifest = json.loads(store().get(job_prefix(job_id) + "manifest.json"))
         except KeyError:
             raise HTTPException(404, f"job {job_id!r} not found") from None
-        jobs.restore(job_id, manifest)
+        finally:
+            _S3_LOOKUPS.release()
+        jobs.restore(job_id, manifest)  # one that had not ended runs again (the reaper queues it)
         job = jobs.get(job_id)
     return job
 
@@ -185,7 +265,7 @@ async def create_job(request: Request) -> JobAccepted:
     if length and length.isdigit():
         _too_large(int(length), "request body")
     ctype = request.headers.get("content-type", "")
-    tmp = Path(tempfile.mkdtemp(prefix="hoi-upload-"))
+    tmp = Path(tempfile.mkdtemp(prefix=f"hoi-upload-{os.getpid()}-"))
     try:
         if ctype.startswith("application/json"):
             try:
@@ -246,7 +326,7 @@ def get_job(job_id: str) -> JobStatus:
 
 
 @app.get("/v1/jobs", response_model=JobList)
-def list_jobs(offset: int = Query(0, ge=0), limit: int = Query(20, ge=1, le=200)) -> JobList:
+def list_jobs(offset: int = Query(0, ge=0, le=10 ** 9), limit: int = Query(20, ge=1, le=200)) -> JobList:
     """Jobs, newest first."""
     ids, total = jobs.list_jobs(offset, limit)
     found = [j for j in (jobs.get(i) for i in ids) if j is not None]
@@ -261,10 +341,9 @@ def cancel_job(job_id: str) -> JobStatus:
     job = _job_or_404(job_id)
     if not jobs.set_state(job_id, "cancelled"):
         raise HTTPException(409, f"job {job_id!r} already {job['state']}")
-    from ..worker import discard_partial, write_manifest
+    from ..worker import settle
 
-    discard_partial(job_id)
-    write_manifest(job_id)
+    settle(job_id, discard=True)  # S3 unreachable: the reaper does it once S3 is back
     return JobStatus(**jobs.get(job_id))
 
 
@@ -300,7 +379,7 @@ def readyz(response: Response) -> dict:
             checks[name] = f"{type(e).__name__}: {e}"
     ready = all(v == "ok" for v in checks.values())
     response.status_code = 200 if ready else 503
-    return {"ready": ready, "checks": checks, "workers": sorted(jobs.db().smembers("hoi:workers")) if ready else [],
+    return {"ready": ready, "checks": checks, "workers": jobs.live_workers() if ready else [],
             "models": jobs.worker_models() if ready else {}}
 
 

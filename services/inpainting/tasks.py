@@ -35,7 +35,8 @@ def work(chunk: Chunk) -> tuple[int, dict]:
         chunk.progress(len(pngs))
 
     steps = complete_frames(seq, chunk.config, core=chunk.core, on_frame=on_frame, should_stop=chunk.should_stop,
-                            motions=chunk.motions(range(halo.start, halo.stop - 1)), masks=masks.__getitem__)
+                            motions=chunk.motions(range(halo.start, halo.stop - 1)), masks=masks.__getitem__,
+                            memory=chunk.memory())
     chunk.hand_on("completed", pngs)
     return len(pngs), steps
 

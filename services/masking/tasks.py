@@ -23,7 +23,8 @@ def work(chunk: Chunk) -> tuple[int, dict]:
         chunk.progress(len(handed) // 3)
 
     steps = identify_frames(seq, chunk.config, chunk.core, on_frame,
-                            motions=chunk.motions(range(halo.start, halo.stop - 1)), should_stop=chunk.should_stop)
+                            motions=chunk.motions(range(halo.start, halo.stop - 1)), should_stop=chunk.should_stop,
+                            memory=chunk.memory())
     chunk.hand_on("masks", handed)
     return len(handed) // 3, steps
 

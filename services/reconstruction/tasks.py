@@ -5,6 +5,8 @@ It gathers what the chunks handed on into the job's outputs, laid out as `hoi ru
 video, and, when the input has camera.json and the job asked for it (the default), trains the 3D Gaussian splat of
 the completed target: object.ply, object.splat, turntable.mp4 and reconstruction.json (held-out scores against the
 completed frames). One writer at the end, a few large objects: the output does not depend on the chunking.
+
+A cancel stops it between two chunks' hand-offs while gathering and between two training iterations of the splat.
 """
 import io
 import tarfile
@@ -13,7 +15,7 @@ import time
 from hoi.contract import frame_name, write_preview
 
 from ..queue import app
-from ..worker import Chunk, output_key, run_chunk, task_options
+from ..worker import Cancelled, Chunk, output_key, run_chunk, task_options
 
 
 def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
@@ -28,6 +30,8 @@ def work(chunk: Chunk) -> tuple[int, dict]:
     (wd / "completed").mkdir()
     with tarfile.open(wd / "completed.tar", "w") as ct, tarfile.open(wd / "masks.tar", "w") as mt:
         for i in range(len(chunk.chunks_of(range(T)))):  # one chunk's hand-offs in memory at a time
+            if chunk.should_stop():
+                raise Cancelled(f"stopped while gathering chunk {i}")
             frames = chunk.job_chunk(i)
             completed, masks = chunk.handed("completed", frames), chunk.handed("masks", frames)
             for t in frames:
@@ -66,7 +70,7 @@ def splat(chunk: Chunk, wd) -> float:
                                     cv2.COLOR_BGRA2RGBA)
     cfg = recon_config(chunk.job["recon"])
     g, stats = reconstruct(frames, d["n_frames"], seq.camera.K, seq.camera.poses, d["fps"], d["name"], cfg,
-                           seq.object_points(0))
+                           seq.object_points(0), should_stop=chunk.should_stop)
     write_outputs(g, stats, wd, seq.camera.K, seq.camera.poses, (d["height"], d["width"]), d["fps"], cfg.rasterizer)
     return time.perf_counter() - t0
 

@@ -77,10 +77,14 @@ def test_config_errors_name_the_field():
 
 
 def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq):
-    """What the chunked service does: flow stage -> packed motions, masking stage -> masks, then completion."""
+    """What the chunked service does: flow stage -> packed motions, memory stage -> the clip's shape memory, masking
+    stage -> masks, then completion."""
+    import io
+
     import cv2
     from hoi.amodal.btf_warping import pack_motions, unpack_motions
-    from hoi.amodal.pipeline import identify_frames, pair_motions
+    from hoi.amodal.pipeline import clip_memory, identify_frames, pair_motions
+    from hoi.amodal.shape_memory import ShapeMemory
     from hoi.contract import encode_png
 
     seq = load_sequence(tiny_seq)
@@ -97,6 +101,10 @@ def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq):
     def motions(k):
         return stored[k]
 
+    buf = io.BytesIO()  # the memory travels as one npz
+    np.savez(buf, **clip_memory(seq, cfg, motions).pack())
+    memory = ShapeMemory.unpack(dict(np.load(io.BytesIO(buf.getvalue()))))
+
     def keep(m):  # masks travel as PNG
         dec = lambda a: cv2.imdecode(np.frombuffer(encode_png(a), np.uint8), cv2.IMREAD_UNCHANGED) > 0
         masks[m.t] = type(m)(m.t, m.roi, dec(m.amodal), dec(m.occlusion))
@@ -104,8 +112,9 @@ def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq):
     staged = []
     for a in range(0, seq.n_frames, 5):
         core = range(a, min(a + 5, seq.n_frames))
-        identify_frames(seq, cfg, core, keep, motions=motions)
-        complete_frames(seq, cfg, core=core, on_frame=staged.append, motions=motions, masks=masks.__getitem__)
+        identify_frames(seq, cfg, core, keep, motions=motions, memory=memory)
+        complete_frames(seq, cfg, core=core, on_frame=staged.append, motions=motions, masks=masks.__getitem__,
+                        memory=memory)
     assert all(set(a) == {"pairs", "H", "size"} for a in handed)  # parametric pairs travel as 3x3 matrices alone
     assert _digest(staged) == _digest(_run(seq))
 

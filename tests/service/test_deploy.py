@@ -77,3 +77,29 @@ def test_kubernetes_manifests_deploy_and_autoscale_each_worker_kind():
 def test_dockerfile_installs_the_package():
     text = (ROOT / "deploy" / "Dockerfile").read_text()
     assert "COPY shared" in text and "COPY services" in text and "pip install ." in text
+
+
+def test_redis_keeps_its_data_across_restarts_and_the_gateway_runs_the_reaper():
+    """Redis with its append-only file on a volume (compose and Kubernetes), so a restart strands no job; the reaper
+    runs inside every gateway (services/gateway/app.py starts it), which both deployments run and restart."""
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    cmd = compose["services"]["redis"]["command"]
+    assert cmd[cmd.index("--appendonly") + 1] == "yes" and cmd[cmd.index("--dir") + 1] == "/data"
+    assert any(v.split(":")[0] == "redis-data" and v.split(":")[1] == "/data"
+               for v in compose["services"]["redis"]["volumes"])
+    assert "redis-data" in compose["volumes"]
+    assert compose["services"]["gateway"]["restart"] == "unless-stopped"
+    docs = _k8s_docs()
+    redis = next(d for d in docs if d["kind"] == "Deployment" and d["metadata"]["name"] == "redis")
+    spec = redis["spec"]["template"]["spec"]
+    args = spec["containers"][0]["args"]
+    assert args[args.index("--appendonly") + 1] == "yes"
+    mount = spec["containers"][0]["volumeMounts"][0]
+    assert mount["mountPath"] == args[args.index("--dir") + 1]
+    claim = next(v for v in spec["volumes"] if v["name"] == mount["name"])["persistentVolumeClaim"]["claimName"]
+    assert any(d["kind"] == "PersistentVolumeClaim" and d["metadata"]["name"] == claim for d in docs)
+    gw = next(d for d in docs if d["kind"] == "Deployment" and d["metadata"]["name"] == "hoi-gateway")
+    assert gw["spec"]["template"]["spec"]["containers"][0]["command"][:2] == ["uvicorn", "services.gateway.app:app"]
+    from services.gateway import app as gateway
+
+    assert any(getattr(f, "__self__", None) is gateway._Lifecycle for f in gateway.app.router.on_startup)

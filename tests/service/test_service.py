@@ -125,7 +125,7 @@ def test_end_to_end_equals_hoi_run(stack, tiny_seq, local_run):
     assert manifest["status"] == "succeeded" and manifest["n_chunks"] == 4 and manifest["frames"] == 16
     assert "inpainting.completion" in manifest["stage_seconds"] and manifest["backends"]["flow"] == "dis-medium"
     assert {p: v["chunks_done"] for p, v in job["progress"].items()} == \
-        {"flow": 4, "masking": 4, "inpainting": 4, "reconstruction": 1}
+        {"flow": 4, "memory": 1, "masking": 4, "inpainting": 4, "reconstruction": 1}
     # intermediates are gone once the job succeeded; the input stays
     keys = [o["Key"] for o in stack.store().list(f"jobs/{job['id']}/")]
     assert not [k for k in keys if "/work/" in k] and any("/input/packs/" in k for k in keys)

@@ -34,6 +34,10 @@ class CompletionRequest:
     fused_valid: np.ndarray  # bool [h, w]
     prompt: str
     seed: int
+    # the shape memory's colour of the target where some frame of the clip saw it (None without a memory): what a
+    # point hidden throughout the window looked like when it was last in view
+    memory_rgb: np.ndarray | None = None  # uint8 [h, w, 3]
+    memory_valid: np.ndarray | None = None  # bool [h, w]
 
 
 class Completer(Protocol):
@@ -50,7 +54,8 @@ def spatial_fill(frame: np.ndarray, hole: np.ndarray, radius: int = 5) -> np.nda
 
 
 class TemporalCompleter:
-    """Default CPU completer: fused features where valid, Telea for the rest."""
+    """Default CPU completer: fused features where a neighbour in the window saw the point, the shape memory's colour
+    where only a frame beyond the window did, Telea from the target's own pixels for the rest."""
 
     name = "temporal"
     margin = 16  # pixels around the unfilled region that Telea sees (3x its radius)
@@ -63,6 +68,10 @@ class TemporalCompleter:
         take = req.occlusion_mask & req.fused_valid
         decoded = self.encoder.decode(req.fused)
         out[take] = decoded[take]
+        if req.memory_valid is not None:
+            remembered = req.occlusion_mask & ~take & req.memory_valid
+            out[remembered] = req.memory_rgb[remembered]
+            take = take | remembered
         rest = req.occlusion_mask & ~take
         if rest.any():
             # fill what no neighbour saw from the target alone (its visible and temporally filled pixels):
@@ -87,4 +96,18 @@ class SpatialCompleter:
         out = req.occludee.copy()
         filled = spatial_fill(req.frame, req.occluder_mask | req.occlusion_mask)
         out[req.occlusion_mask] = filled[req.occlusion_mask]
+        return out
+
+
+class SpatialTargetCompleter:
+    """Per-frame baseline that fills from the target's own visible pixels only (Telea, everything else unknown): the
+    fill our completer falls back to where no neighbour saw a point, with no temporal context at all."""
+
+    name = "spatial-target"
+
+    def __call__(self, req: CompletionRequest) -> np.ndarray:
+        out = req.occludee.copy()
+        if req.occlusion_mask.any():
+            filled = spatial_fill(out, ~(req.union_mask & ~req.occlusion_mask))
+            out[req.occlusion_mask] = filled[req.occlusion_mask]
         return out

@@ -54,8 +54,10 @@ def alpha_shape_mask(uv: np.ndarray, height: int, width: int, alpha_factor: floa
 
 
 def temporal_projected_mask(support: WarpedSupport, visible: np.ndarray, occluder: np.ndarray,
-                            min_share: float = 0.5, occluder_dilation: int = 3) -> np.ndarray:
-    """Amodal estimate from the window: the weighted share of observing neighbours that saw the target at each point.
+                            min_share: float = 0.5, occluder_dilation: int = 3,
+                            unobserved: np.ndarray | None = None) -> np.ndarray:
+    """Amodal estimate from the window: the weighted share of observing neighbours that saw the target at each point;
+    where no neighbour observed a point, `unobserved` (the clip's shape memory) decides, when given.
 
     A neighbour's weight is its agreement with frame t itself, IoU squared between its warped visible mask and t's
     visible mask over the points both frames see: one whose chain of pair motions went astray (the target deformed,
@@ -63,7 +65,7 @@ def temporal_projected_mask(support: WarpedSupport, visible: np.ndarray, occlude
     (t's target wholly hidden) every neighbour counts the same.
     """
     if len(support.taus) == 0:
-        return np.zeros(support.visible.shape[1:], bool)
+        return np.zeros(support.visible.shape[1:], bool) if unobserved is None else unobserved.copy()
     seen = (~dilate(occluder, occluder_dilation)).astype(np.float32)
     vis_t = visible.astype(np.float32) * seen
     V, O = support.visible, support.observed  # V implies O
@@ -73,8 +75,26 @@ def temporal_projected_mask(support: WarpedSupport, visible: np.ndarray, occlude
     votes = np.tensordot(weight, V, 1)
     observed = np.tensordot(weight, O, 1)
     est = (observed > 1e-6) & (votes >= min_share * observed)
+    if unobserved is not None:  # the window saw target or background there: it knows better than the clip's memory
+        est |= (observed <= 1e-6) & unobserved
     est = cv2.morphologyEx(est.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     return est > 0
+
+
+def silhouette_closure(visible: np.ndarray, occluder: np.ndarray, max_radius: int = 40) -> np.ndarray:
+    """The shape prior for a part that no frame saw: the target's silhouette closed across the occluder. A morphological
+    closing of the visible mask with a disk as wide as the occluder is thick bridges the target wherever it shows on
+    both sides of the occluder (a hand over the middle of an object), and adds nothing where it shows on one side only
+    (fingers that reach past the object's edge). Kept inside the occluder: outside, the visible mask is the truth."""
+    if not occluder.any() or not visible.any():
+        return np.zeros_like(visible)
+    thick = cv2.distanceTransform(occluder.astype(np.uint8), cv2.DIST_L2, 3).max()
+    r = int(min(max_radius, np.ceil(thick) + 2))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    pad = r + 1  # so that the closing does not stop at the box's edge
+    v = cv2.copyMakeBorder(visible.astype(np.uint8), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+    closed = cv2.morphologyEx(v, cv2.MORPH_CLOSE, k)[pad:-pad, pad:-pad] > 0
+    return closed & occluder
 
 
 def identify_occlusion(visible: np.ndarray, occluder: np.ndarray, projected: np.ndarray,

@@ -2,8 +2,10 @@
 
 For core frames [a, b) the pipeline reads frames [a - n, b + n) (clamped), computes 2 flows per adjacent pair,
 and for each core frame t: BTF warping of S(t) -> temporal fusion attention -> occlusion identification ->
-completion. Every quantity of frame t depends only on frames t - n .. t + n, so a job's output does not depend on
-how it was chunked. Memory holds one window, whatever the video's length.
+completion. Every quantity of frame t depends only on frames t - n .. t + n and on the clip's shape memory (where
+each hidden point was last seen and how it looked, built once per clip from every frame's masks, colours and pair
+motions: shape_memory.py), so a job's output does not depend on how it was chunked. Memory holds one window and the
+shape memory (a canvas per pass and a few KB a frame), whatever the video's length.
 """
 from __future__ import annotations
 
@@ -37,8 +39,10 @@ from .occlusion import (
     alpha_shape_mask,
     identify_occlusion,
     project_points,
+    silhouette_closure,
     temporal_projected_mask,
 )
+from .shape_memory import ShapeMemory, build_shape_memory
 
 
 @dataclass
@@ -56,6 +60,9 @@ class PipelineConfig:
     occluder_dilation: int = 3
     fb_check: bool = True
     roi_margin: int = 16
+    # the clip's shape memory (shape where there are no points/, colour for points no neighbour saw); needs the
+    # target layer's motion, so it is off with motion="flow"
+    memory: bool = True
 
     def validate(self) -> "PipelineConfig":
         """Check every field, backend names included, without touching model files: workers load the models when
@@ -75,6 +82,9 @@ class PipelineConfig:
             bad("projection", ("auto", "temporal"))
         if self.completion_region not in ("occlusion", "occluder"):
             bad("completion_region", ("occlusion", "occluder"))
+        for name in ("warping", "fb_check", "memory"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"config field {name!r} = {getattr(self, name)!r}; expected true or false")
         from ..models.hub import (
             parse,  # the registry of backend names; amodal/ imports models/ only when it runs
         )
@@ -134,8 +144,9 @@ class _Window:
     """Frames, masks, features and pair motions of the frames around t; drops what falls out of the window.
     Pair motions are computed here, or read from `motions` (a chunked job's flow stage wrote them)."""
 
-    def __init__(self, seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None = None):
-        self.seq, self.cfg, self.timer, self.motions = seq, config, timer, motions
+    def __init__(self, seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None = None,
+                 memory: ShapeMemory | None = None):
+        self.seq, self.cfg, self.timer, self.motions, self.memory = seq, config, timer, motions, memory
         self.frames, self.visible, self.occluder, self.features, self.boxes = {}, {}, {}, {}, {}
         # what a neighbour contributes to warping: its visible mask as float32 and its occluder grown by a pixel (so
         # samples on the occluder's edge count as unseen), made once per frame, not once per frame that uses it. The
@@ -258,9 +269,13 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         projected_full = alpha_shape_mask(project_points(seq.points(t), seq.camera.K), H, W)
     if config.masks == "gt":
         gt_amodal = seq.gt_amodal(t)
+    remembered = None
+    if win.memory is not None and projected_full is None and gt_amodal is None:
+        # the memory's shape where the occluder is: the part of the target that no frame of the window may show
+        remembered = win.memory.project(t, (0, H, 0, W))[0] & dilate(win.occluder[t], config.occluder_dilation)
     timer.add("occlusion", t0)
     roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
-               [bbox(m) for m in (projected_full, gt_amodal) if m is not None], H, W, config.roi_margin)
+               [bbox(m) for m in (projected_full, gt_amodal, remembered) if m is not None], H, W, config.roi_margin)
     if roi is not None and config.encoder.startswith("vae:"):  # on the VAE latent's 8-px cells (models/diffusion.py)
         roi = (roi[0] // 8 * 8, min(H, -(-roi[1] // 8) * 8), roi[2] // 8 * 8, min(W, -(-roi[3] // 8) * 8))
     amodal, occlusion = np.zeros((H, W), bool), np.zeros((H, W), bool)
@@ -280,8 +295,16 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         union = gt_amodal[sl] | vis_r
         occl = union & occ_dilated
     else:
-        projected = (projected_full[sl] if projected_full is not None else
-                     temporal_projected_mask(support, vis_r, occ_r, occluder_dilation=config.occluder_dilation))
+        if projected_full is not None:
+            projected = projected_full[sl]
+        else:
+            # where no neighbour of the window observed a point: the clip's memory, and the silhouette closed across
+            # the occluder for what no frame showed
+            unobserved = silhouette_closure(vis_r, occ_dilated)
+            if remembered is not None:
+                unobserved |= remembered[sl]
+            projected = temporal_projected_mask(support, vis_r, occ_r, occluder_dilation=config.occluder_dilation,
+                                                unobserved=unobserved)
         union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
     amodal[sl], occlusion[sl] = union, occl
     timer.add("occlusion", t0)
@@ -309,10 +332,14 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
         z_t = sample_at(win.feature(t), gx, gy, win.encoder.scale)
     fused, fused_valid = fuse(config.attention, z_t, support, visible[sl], t)
     t0 = timer.add("fusion_attention", t0)
+    memory_rgb = memory_valid = None
+    if win.memory is not None:
+        _, memory_rgb, memory_valid = win.memory.project(t, masks.roi)
     req = CompletionRequest(
         frame=frame[sl], occludee=frame[sl] * union[..., None], occlusion_mask=occl,
         occluder_mask=dilate(win.occluder[t][sl], config.occluder_dilation), union_mask=union,
         fused=fused * union[..., None], fused_valid=fused_valid, prompt=seq.prompt, seed=frame_seed(seq.name, t),
+        memory_rgb=memory_rgb, memory_valid=memory_valid,
     )
     rgb = completer(req)
     completed[sl] = np.dstack([rgb * union[..., None], union.astype(np.uint8) * 255])
@@ -343,12 +370,41 @@ def pair_motions(seq: Sequence, config: PipelineConfig, pairs: range,
     return dict(timer.seconds)
 
 
+def clip_memory(seq: Sequence, config: PipelineConfig, motions: MotionSource) -> ShapeMemory | None:
+    """The job-level step between flow and masking: the shape memory of the whole clip, from every frame's masks and
+    colours and every pair motion (None when config.memory is off or the motion is raw flow)."""
+    if not config.memory or config.motion != "target" or seq.n_frames < 2:
+        return None
+    return build_shape_memory(seq.n_frames, (seq.height, seq.width),
+                              lambda t: (seq.target_mask(t), seq.occluder_mask(t)), seq.frame, motions,
+                              config.occluder_dilation)
+
+
+def _in_process(seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None,
+                memory: ShapeMemory | None) -> tuple[MotionSource | None, ShapeMemory | None]:
+    """In-process (no motions handed in: the whole clip is ours), the pair motions of the whole clip first, then its
+    shape memory; a chunk of a job gets both from the job's flow and memory stages."""
+    if motions is not None or memory is not None or not config.memory or config.motion != "target":
+        return motions, memory
+    found: dict[int, tuple[PairMotion, PairMotion]] = {}
+    for k, stage in pair_motions(seq, config, range(seq.n_frames - 1),
+                                 lambda k, f, b: found.__setitem__(k, (f, b))).items():
+        timer.seconds[k] += stage
+    timer.seconds.pop("write", None)
+    t0 = time.perf_counter()
+    memory = clip_memory(seq, config, found.__getitem__)
+    timer.add("memory", t0)
+    return found.__getitem__, memory
+
+
 def identify_frames(seq: Sequence, config: PipelineConfig, core: range, on_frame: Callable[[FrameMasks], None],
-                    motions: MotionSource | None = None, should_stop: Callable[[], bool] | None = None) -> dict:
+                    motions: MotionSource | None = None, should_stop: Callable[[], bool] | None = None,
+                    memory: ShapeMemory | None = None) -> dict:
     """The masking stage: occlusion identification of core frames, handed to on_frame. Per-stage seconds."""
     _check(seq, config)
     timer = StageTimer()
-    win = _Window(seq, config, timer, motions)
+    motions, memory = _in_process(seq, config, timer, motions, memory)
+    win = _Window(seq, config, timer, motions, memory)
     for t in _each(core, should_stop):
         masks, _ = _frame_masks(win, t, features=False)
         t0 = time.perf_counter()
@@ -360,16 +416,17 @@ def identify_frames(seq: Sequence, config: PipelineConfig, core: range, on_frame
 def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = None,
                     on_frame: Callable[[FrameResult], None] | None = None,
                     should_stop: Callable[[], bool] | None = None, motions: MotionSource | None = None,
-                    masks: Callable[[int], FrameMasks] | None = None) -> dict:
+                    masks: Callable[[int], FrameMasks] | None = None, memory: ShapeMemory | None = None) -> dict:
     """Run the method on core frames `core` (default: all) and hand each FrameResult to on_frame, in order.
     Returns per-stage seconds. `should_stop` is checked at every frame boundary (cancellation).
 
-    In-process, every step runs here. A chunked job passes what its earlier stages stored: `motions` (flow stage)
-    and `masks` (masking stage); the result is the same bytes either way.
+    In-process, every step runs here. A chunked job passes what its earlier stages stored: `motions` (flow stage),
+    `memory` (memory stage) and `masks` (masking stage); the result is the same bytes either way.
     """
     _check(seq, config)
     timer = StageTimer()
-    win = _Window(seq, config, timer, motions)
+    motions, memory = _in_process(seq, config, timer, motions, memory)
+    win = _Window(seq, config, timer, motions, memory)
     from ..models.backends import make_completer
 
     completer = make_completer(config.completer, win.encoder)
@@ -417,8 +474,13 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
 
             bar = tqdm(total=seq.n_frames, unit="frame", desc="completing")
 
+        from ..eval.consistency import SelfConsistency
+
+        consistency = SelfConsistency()  # the manifest's no-ground-truth temporal score, as frames are written
+
         def on_frame(r: FrameResult):
             writer.write_frame(r.t, r.completed, r.amodal, r.occlusion)
+            consistency.add(r.completed)
             if bar is not None:
                 bar.update(1)
 
@@ -427,7 +489,7 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
             bar.close()
         manifest.update(status="succeeded", sequence=seq.name, frames=seq.n_frames, size=[seq.height, seq.width],
                         prompt=seq.prompt, stage_seconds={k: round(v, 4) for k, v in timings.items()},
-                        wall_seconds=round(time.time() - started, 3))
+                        self_consistency=consistency.result(), wall_seconds=round(time.time() - started, 3))
         writer.finish(manifest, seq.fps)
     except Exception as e:
         manifest.update(status="failed", error=f"{type(e).__name__}: {e}", wall_seconds=round(time.time() - started, 3))

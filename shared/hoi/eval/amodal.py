@@ -1,6 +1,9 @@
 """The amodal benchmark (a command, not a timed test): `hoi bench amodal`, the ablation table.
 
-Every (method, sequence) pair runs in a fresh child process, so its peak memory is its own.
+Two suites. "synthetic": procedural sequences with exact ground truth (the default). "real": the DAVIS sequences of
+../shared/data, each with both composited occluders (bars, hand), without points/: what a user's footage gives.
+Every (method, sequence) pair runs in a fresh child process, so its peak memory is its own. Only this benchmark and
+`hoi eval` read gt/, apart from the rows named as upper bounds or oracles.
 """
 from __future__ import annotations
 
@@ -12,7 +15,9 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from ..amodal.pipeline import PipelineConfig, complete_frames
+from ..amodal.btf_warping import PairMotion
+from ..amodal.flow import DISFlow
+from ..amodal.pipeline import PipelineConfig, complete_frames, identify_frames
 from ..contract import load_sequence
 from ..threads import limit_threads
 from .metrics import SequenceScorer
@@ -29,6 +34,57 @@ AMODAL_ROWS: dict[str, dict] = {
     "per-frame spatial (Telea)": {"completer": "spatial"},
     "ours + GT masks (upper bound)": {"masks": "gt"},
 }
+
+# The real suite: ours against per-frame fills given the same masks, the best a per-frame fill can do (the true
+# shape), and the best pure propagation can do (dense flow computed on the occluder-free frames, the only row that
+# reads them; the masks are still the method's own).
+ORACLE_FLOW = "oracle_flow"  # a row key, not a config field
+REAL_ROWS: dict[str, dict] = {
+    "ours": {},
+    "per-frame Telea, target's pixels": {"completer": "spatial-target"},
+    "per-frame Telea, whole frame": {"completer": "spatial"},
+    "per-frame Telea, target's pixels, GT shape (best per-frame)": {"completer": "spatial-target", "masks": "gt"},
+    "propagation, flow on occluder-free frames (oracle)": {ORACLE_FLOW: True},
+}
+REAL_SEQUENCES = ("bmx-trees", "car-roundabout", "drift-chicane", "blackswan")
+OCCLUDERS = ("bars", "hand")
+
+
+def shared_data() -> Path | None:
+    """../shared/data beside the checkout (or HOI_SHARED_DATA), when it is there."""
+    env = os.environ.get("HOI_SHARED_DATA")
+    for d in ([Path(env)] if env else []) + [Path(__file__).resolve().parents[3].parent / "shared" / "data",
+                                              Path.cwd().parent / "shared" / "data"]:
+        if d.is_dir():
+            return d
+    return None
+
+
+def real_suite(root: Path, data: Path) -> list[Path]:
+    """The DAVIS sequences of `data` with each occluder composited, made once under root."""
+    from ..synth.from_video import synth_from_video
+
+    dirs = []
+    for name in REAL_SEQUENCES:
+        src = data / f"davis-{name}"
+        if not src.is_dir():
+            continue
+        for occ in OCCLUDERS:
+            d = root / f"{name}-{occ}"
+            if not (d / "meta.json").is_file():
+                synth_from_video(src / "frames", src / "masks", d, occluder=occ)
+            dirs.append(d)
+    return dirs
+
+
+def _oracle_motions(seq):
+    """Dense flow between consecutive occluder-free frames (gt/target_rgb), computed when the pipeline asks."""
+    flow = DISFlow("medium")
+
+    def motions(k: int):
+        a, b = seq.gt_target_rgb(k), seq.gt_target_rgb(k + 1)
+        return PairMotion(flow(a, b)), PairMotion(flow(b, a))
+    return motions
 
 
 def _peak_rss_mb() -> float:
@@ -53,7 +109,15 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
             scoring[0] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        stages = complete_frames(seq, PipelineConfig(**config), on_frame=on_frame)
+        config = dict(config)
+        if config.pop(ORACLE_FLOW, False):  # the method's masks, then completion along the clean frames' flow
+            cfg = PipelineConfig(**config)
+            found = {}
+            identify_frames(seq, cfg, range(seq.n_frames), lambda m: found.__setitem__(m.t, m))
+            stages = complete_frames(seq, PipelineConfig(**{**config, "motion": "flow"}), on_frame=on_frame,
+                                     motions=_oracle_motions(seq), masks=found.__getitem__)
+        else:
+            stages = complete_frames(seq, PipelineConfig(**config), on_frame=on_frame)
         seconds = time.perf_counter() - t0 - scoring[0]
         clip = {}
         if clip_dir:
@@ -94,12 +158,23 @@ def synthetic_suite(root: Path, seeds=(0, 1, 2), frames: int = 48) -> list[Path]
     return dirs
 
 
-def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = None, progress: bool = True) -> dict:
-    rows = rows or AMODAL_ROWS
+def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = None, progress: bool = True,
+                 suite: str = "synthetic", work: Path | None = None) -> dict:
+    """The table of `rows` over the sequences `data`, or over the suite's own (made under `work`, default a temporary
+    directory). The real suite needs ../shared/data: ValueError when it is not there."""
+    rows = rows or (REAL_ROWS if suite == "real" else AMODAL_ROWS)
     tmp = None
     if not data:
-        tmp = tempfile.TemporaryDirectory(prefix="hoi-bench-")
-        data = synthetic_suite(Path(tmp.name))
+        if work is None:
+            tmp = tempfile.TemporaryDirectory(prefix="hoi-bench-")
+            work = Path(tmp.name)
+        if suite == "real":
+            shared = shared_data()
+            if shared is None:
+                raise ValueError("the real suite needs ../shared/data (or HOI_SHARED_DATA); it is not here")
+            data = real_suite(Path(work), shared)
+        else:
+            data = synthetic_suite(Path(work))
     results = {}
     for d in data:
         seq = load_sequence(d, check_masks=False)
@@ -120,7 +195,8 @@ def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = 
 def _pool(runs: list[dict]) -> dict:
     frames = sum(r["frames"] for r in runs)
     mean = lambda k: sum(r[k] * r["frames"] for r in runs) / frames  # noqa: E731 (frame-weighted over sequences)
-    pooled = {"iou": mean("iou"), "psnr_hidden": mean("psnr_hidden"), "warp_err": mean("warp_err"),
+    pooled = {"iou": mean("iou"), "coverage": mean("coverage"), "psnr_hidden": mean("psnr_hidden"),
+              "psnr_claimed": mean("psnr_claimed"), "warp_err": mean("warp_err"),
               "tc_ncc": mean("tc_ncc"), "fps": frames / sum(r["seconds"] for r in runs),
               "peak_rss_mb": max(r["peak_rss_mb"] for r in runs), "frames": frames}
     if all("clip_score" in r for r in runs):
@@ -130,11 +206,27 @@ def _pool(runs: list[dict]) -> dict:
 
 def format_table(result: dict) -> str:
     clip = all("clip_score" in r for r in result["rows"].values())
-    lines = ["| method | IoU % | PSNR hidden dB | warp err x1e-3 | TC-NCC | frames/s | peak RSS MB |"
-             + (" CLIP score | TC score |" if clip else ""),
-             "|---|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if clip else "")]
+    lines = ["| method | IoU % | coverage % | PSNR hidden dB | PSNR claimed dB | warp err x1e-3 | TC-NCC | frames/s "
+             "| peak RSS MB |" + (" CLIP score | TC score |" if clip else ""),
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if clip else "")]
     for name, r in result["rows"].items():
-        lines.append(f"| {name} | {r['iou']:.1f} | {r['psnr_hidden']:.2f} | {r['warp_err']:.1f} | {r['tc_ncc']:.3f} "
+        lines.append(f"| {name} | {r['iou']:.1f} | {r['coverage']:.1f} | {r['psnr_hidden']:.2f} "
+                     f"| {r['psnr_claimed']:.2f} | {r['warp_err']:.1f} | {r['tc_ncc']:.3f} "
                      f"| {r['fps']:.1f} | {r['peak_rss_mb']:.0f} |"
                      + (f" {r['clip_score']:.2f} | {r['tc_score']:.4f} |" if clip else ""))
+    return "\n".join(lines)
+
+
+def format_per_sequence(result: dict) -> str:
+    """One line per (sequence, row): the per-sequence targets are read here."""
+    lines = ["| sequence | method | IoU % | coverage % | PSNR hidden dB | PSNR claimed dB | warp err x1e-3 | frames/s |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    seqs = sorted({r["sequence"] for runs in result["per_sequence"].values() for r in runs})
+    for s in seqs:
+        for name, runs in result["per_sequence"].items():
+            for r in runs:
+                if r["sequence"] == s:
+                    lines.append(f"| {s} | {name} | {r['iou']:.1f} | {r['coverage']:.1f} | {r['psnr_hidden']:.2f} "
+                                 f"| {r['psnr_claimed']:.2f} | {r['warp_err']:.1f} "
+                                 f"| {r['frames'] / r['seconds']:.1f} |")
     return "\n".join(lines)

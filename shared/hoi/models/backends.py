@@ -6,7 +6,7 @@ defaults' interfaces) and hoi.amodal imports this module only inside the functio
 """
 from __future__ import annotations
 
-from ..amodal.completion import Completer, SpatialCompleter, TemporalCompleter
+from ..amodal.completion import Completer, SpatialCompleter, SpatialTargetCompleter, TemporalCompleter
 from ..amodal.encoders import Encoder, IdentityEncoder
 from ..amodal.flow import DISFlow, FlowBackend
 from .hub import loaded
@@ -39,14 +39,17 @@ def make_encoder(name: str) -> Encoder:
 
 
 def make_completer(name: str, encoder: Encoder) -> Completer:
-    """'temporal' (default), 'spatial' (baseline), or 'diffusion:DIR' for Stable Diffusion inpainting from a local
+    """'temporal' (default), 'spatial' or 'spatial-target' (per-frame baselines: Telea from the whole frame or from
+    the target's own pixels), or 'diffusion:DIR' for Stable Diffusion inpainting from a local
     diffusers directory (loaded once per process)."""
     if name == "temporal":
         return TemporalCompleter(encoder)
     if name == "spatial":
         return SpatialCompleter()
+    if name == "spatial-target":
+        return SpatialTargetCompleter()
     if name.startswith("diffusion:"):
         from .diffusion import DiffusionCompleter
 
         return loaded(name, lambda: DiffusionCompleter(name[len("diffusion:"):], encoder))
-    raise ValueError(f"unknown completer {name!r}; available: temporal, spatial, diffusion:DIR")
+    raise ValueError(f"unknown completer {name!r}; available: temporal, spatial, spatial-target, diffusion:DIR")

@@ -18,7 +18,7 @@ KINDS = {
     "diffusion": ("completer", "inpainting", "a diffusers inpainting directory (unet/ vae/ text_encoder/ ...)"),
 }
 PLAIN = {"flow": ("dis-ultrafast", "dis-fast", "dis-medium"), "encoder": ("identity", "identity-rgb"),
-         "completer": ("temporal", "spatial")}
+         "completer": ("temporal", "spatial", "spatial-target")}
 DIFFUSERS_NEEDS = {"vae": ("vae",), "diffusion": ("unet", "vae", "text_encoder", "tokenizer", "scheduler")}
 
 

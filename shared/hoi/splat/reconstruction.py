@@ -132,8 +132,10 @@ def _seed(name: str) -> int:
 
 
 def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray | None = None,
-          progress: Callable[[int, float], None] | None = None) -> tuple[Gaussians, dict]:
-    """Optimise a splat on the views; returns it and the training statistics."""
+          progress: Callable[[int, float], None] | None = None,
+          should_stop: Callable[[], bool] | None = None) -> tuple[Gaussians, dict]:
+    """Optimise a splat on the views; returns it and the training statistics. `should_stop` is asked before every
+    iteration (a cancelled job): when it says so, Stopped is raised."""
     rast_name, rasterize = make_rasterizer(config.rasterizer)
     gen = torch.Generator().manual_seed(_seed(name))
     rng = np.random.default_rng(_seed(name))
@@ -150,6 +152,8 @@ def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray 
     until = int(config.densify_until * config.iterations)
     started, losses = time.perf_counter(), []
     for it in range(config.iterations):
+        if should_stop is not None and should_stop():
+            raise Stopped(f"{name}: stopped at iteration {it} of {config.iterations}")
         view = views[int(rng.integers(len(views)))]
         # SH degree grows with training, as in 3DGS: colour first, view dependence later
         degree = min(config.sh_degree, it // 500)
@@ -280,10 +284,14 @@ def split_frames(n_frames: int, fps: float, cfg: ReconConfig) -> tuple[list[int]
     return train_t, held
 
 
+class Stopped(Exception):
+    """Training was stopped by its should_stop callback."""
+
+
 def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarray, poses: np.ndarray, fps: float,
                 name: str, cfg: ReconConfig, points: np.ndarray | None = None,
                 reference: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
-                progress: bool = False) -> tuple[Gaussians, dict]:
+                progress: bool = False, should_stop: Callable[[], bool] | None = None) -> tuple[Gaussians, dict]:
     """Train a splat on the completed RGBA frames `frames(t)`; score it on held-out frames against
     `reference(t) -> (rgb, mask)` (ground truth where there is some, else the completed frames themselves)."""
     train_t, held = split_frames(n_frames, fps, cfg)
@@ -295,7 +303,7 @@ def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarra
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.iterations, unit="it", desc="splatting")
-    g, stats = train(views, cfg, name, points, (lambda it, loss: bar.update(1)) if bar else None)
+    g, stats = train(views, cfg, name, points, (lambda it, loss: bar.update(1)) if bar else None, should_stop)
     if bar is not None:
         bar.close()
     stats["held_out"] = evaluate(g, held, K, poses, reference or (lambda t: _completed_reference(frames(t))),

@@ -1,5 +1,12 @@
-"""Real footage with a target mask, plus the articulated figure of scene.py composited over the target, so the
-hidden pixels are known (they are the original frame)."""
+"""Real footage with a target mask, plus a synthetic occluder composited over the target, so the hidden pixels are
+known (they are the original frame).
+
+Two occluders, for the two ways a target is hidden in human-object interaction:
+- "bars": the articulated figure of scene.py sweeping back and forth across the target (limbs like bars); every part
+  of the target is seen again within a few frames.
+- "hand": a palm with fingers that grips the target, moves with it, and slides slowly across it over the clip, so
+  a part stays hidden for dozens of frames (what a hand holding an object does).
+"""
 from __future__ import annotations
 
 import json
@@ -20,10 +27,35 @@ from .scene import (
     render,
 )
 
+OCCLUDERS = ("bars", "hand")
+
+
+def hand_mask(cx: float, cy: float, size: float, angle: float, height: int, width: int) -> np.ndarray:
+    """A palm (ellipse) with four fingers and a thumb (thick strokes), centred at (cx, cy), `size` the palm's width in
+    pixels, rotated by `angle` radians; bool [height, width]."""
+    mask = np.zeros((height, width), np.uint8)
+    c, s = np.cos(angle), np.sin(angle)
+
+    def at(u, v):  # hand coordinates (palm widths; y down) -> pixels
+        return int(round(cx + size * (c * u - s * v))), int(round(cy + size * (s * u + c * v)))
+
+    cv2.ellipse(mask, at(0, 0), (max(1, round(0.5 * size)), max(1, round(0.42 * size))), np.degrees(angle), 0, 360, 1,
+                -1)
+    thick = max(2, round(0.2 * size))
+    for i, (u, length) in enumerate(zip((-0.33, -0.11, 0.11, 0.33), (0.62, 0.75, 0.72, 0.55))):
+        bend = 0.08 * (i - 1.5)
+        cv2.line(mask, at(u, -0.3), at(u + bend, -0.3 - length), 1, thick)
+    cv2.line(mask, at(0.42, 0.1), at(0.85, -0.25), 1, max(2, round(0.22 * size)))
+    return mask > 0
+
 
 def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | Path, seed: int = 0,
-                     prompt: str = "a person riding a bicycle", max_frames: int | None = None) -> Path:
-    """Composite the articulated figure over real footage's target; hidden pixels keep their true values."""
+                     prompt: str = "a person riding a bicycle", max_frames: int | None = None,
+                     occluder: str = "bars") -> Path:
+    """Composite an occluder ("bars" or "hand", see above) over real footage's target; hidden pixels keep their
+    true values."""
+    if occluder not in OCCLUDERS:
+        raise ValueError(f"occluder {occluder!r}; expected one of {', '.join(OCCLUDERS)}")
     frames_dir, masks_dir = Path(frames_dir), Path(masks_dir)
     frame_files = _list_images(frames_dir)[:max_frames]
     mask_files = _list_images(masks_dir)[:max_frames]
@@ -51,16 +83,34 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
     ph = rng.uniform(0, 2 * np.pi, 3)
     z = 3.0
     stats = []
+    if occluder == "hand":  # skin with texture that moves with the hand, so flow can follow it
+        skin = procedural_texture(rng, 256, base=rng.uniform((0.55, 0.35, 0.25), (0.9, 0.7, 0.55)), stripes=True)
+        side = rng.choice((-1.0, 1.0))  # which way it slides
+        grip = rng.uniform(-0.15, 0.15)  # where across the target's height it holds
     for t in range(T):
         cy, cx, bh, bw = boxes[t]
         s = t / max(T - 1, 1)
-        u = cx + 0.3 * bw * np.sin(2 * np.pi * 4.0 * s + ph[0])
-        scale = 0.85 * bh * z / f / 1.4  # the figure is about 1.4 units tall at scale 1
-        root = np.array([(u - W / 2) * z / f, (cy - H / 2) * z / f, z])
-        rgb, mat = render(figure_parts(root, scale, 2 * np.pi * 2 * s + ph[1], 0.5 + 0.5 * np.sin(2 * np.pi * s + ph[2])),
-                          textures, K, H, W)
-        occ = mat >= SHIRT
         frame = cv2.cvtColor(cv2.imread(str(frame_files[t])), cv2.COLOR_BGR2RGB)
+        if occluder == "hand":
+            size = 0.45 * min(bw, 1.6 * bh)
+            hx, hy = cx + side * (0.3 - 0.6 * s) * bw, cy + grip * bh
+            angle = 0.35 * np.sin(2 * np.pi * s + ph[0]) + (0 if side > 0 else np.pi / 8)
+            occ = hand_mask(hx, hy, size, angle, H, W)
+            yy, xx = np.mgrid[:H, :W].astype(np.float32)
+            ca, sa = np.cos(angle), np.sin(angle)
+            u = ((xx - hx) * ca + (yy - hy) * sa) / size  # the hand's own coordinates: the texture moves with it
+            v = (-(xx - hx) * sa + (yy - hy) * ca) / size
+            tex = cv2.remap(skin, (((u * 0.5 + 0.5) * 255) % 255).astype(np.float32),
+                            (((v * 0.5 + 0.5) * 255) % 255).astype(np.float32), cv2.INTER_LINEAR)
+            shade = np.clip(1.1 - 0.35 * (u * u + v * v), 0.6, 1.1)[..., None]
+            rgb = np.clip(tex * shade, 0, 1)
+        else:
+            u = cx + 0.3 * bw * np.sin(2 * np.pi * 4.0 * s + ph[0])
+            scale = 0.85 * bh * z / f / 1.4  # the figure is about 1.4 units tall at scale 1
+            root = np.array([(u - W / 2) * z / f, (cy - H / 2) * z / f, z])
+            rgb, mat = render(figure_parts(root, scale, 2 * np.pi * 2 * s + ph[1],
+                                           0.5 + 0.5 * np.sin(2 * np.pi * s + ph[2])), textures, K, H, W)
+            occ = mat >= SHIRT
         composite = np.where(occ[..., None], (rgb * 255).round().astype(np.uint8), frame)
         name = frame_name(t)
         _write_png(out / "frames" / name, composite)
@@ -69,6 +119,7 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
         _write_png(out / "gt" / "amodal" / name, masks[t])
         _write_png(out / "gt" / "target_rgb" / name, frame)
         stats.append(float((masks[t] & occ).sum() / max(masks[t].sum(), 1)))
-    (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": 24, "name": f"{frames_dir.parent.name}-occ{seed}",
+    name = f"{frames_dir.parent.name}-{occluder}{seed}"
+    (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": 24, "name": name,
                                                "occlusion_ratio": [round(r, 4) for r in stats]}))
     return out

@@ -1,0 +1,196 @@
+"""A memory of the whole target over the whole clip: where each hidden point of frame t was last seen, and how it
+looked then.
+
+The window of ±n frames sees a hidden part only if the occluder moves off it within n frames. A hand that holds an
+object moves with it, so the part under the hand stays hidden for dozens of frames and no neighbour in the window
+ever saw it. The memory looks further, in two passes over the clip, one forwards and one backwards. Each pass carries
+a map of the target, in the current frame's own coordinates (on a canvas padded around the frame, so parts that
+leave the frame are kept), from frame to frame along the target layer's pair motion, and updates it with what the
+frame sees: at a point the frame observes (not under its occluder), the old evidence fades (by `forget` a frame) and
+the new counts in; at a point under the occluder the old evidence is kept as it was. So a visible part follows the
+target as it moves and deforms, and a hidden part keeps the shape and colour it had when it was last in view, however
+long ago that was. Each frame's evidence is weighted by how well its visible mask lines up with the map (IoU², as
+the window's vote weights its neighbours), so a frame whose motion went astray hardly counts. For frame t, the two
+passes' evidence is added: the last sighting before t and the first after it.
+
+The result is kept only where it is used, over the box of frame t's grown occluder: the shape (the memory's
+M_projected, where no points/ exist) and the colour (for hidden points that no neighbour of the window saw), a few
+KB a frame compressed. A job-level step: it reads every frame's masks and colours, holds one canvas per pass and the
+per-frame results, and depends on the whole clip and nothing else, so every chunk of a job sees the same memory and
+the output does not depend on the chunking.
+"""
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .btf_warping import PairMotion, bbox, dilate
+
+MIN_SHARE = 0.5  # a point is target when at least this weighted share of the evidence there saw target
+FORGET = 0.3  # share of the old evidence that a new observation of a point replaces
+
+
+@dataclass
+class ShapeMemory:
+    """Per frame t: the box (y0, y1, x0, x1) over which the memory is kept, and, packed, the remembered shape (bool)
+    and colour (RGB, with whether any frame saw the target there) over that box."""
+
+    boxes: np.ndarray  # int64 [T, 4]; y0 == y1 where nothing is kept
+    packed: list[bytes]  # zlib of [h, w, 5] uint8: shape, R, G, B, has_colour
+
+    def select(self, frames: range) -> "ShapeMemory":
+        """The same memory keeping only `frames` (what one chunk of a job reads)."""
+        boxes = np.zeros_like(self.boxes)
+        boxes[frames.start:frames.stop] = self.boxes[frames.start:frames.stop]
+        return ShapeMemory(boxes, [p if t in frames else b"" for t, p in enumerate(self.packed)])
+
+    def pack(self) -> dict[str, np.ndarray]:
+        sizes = np.array([len(p) for p in self.packed], np.int64)
+        return {"boxes": self.boxes, "sizes": sizes,
+                "data": np.frombuffer(b"".join(self.packed), np.uint8) if self.packed else np.zeros(0, np.uint8)}
+
+    @classmethod
+    def unpack(cls, a: dict[str, np.ndarray]) -> "ShapeMemory":
+        data, ends = a["data"].tobytes(), np.cumsum(a["sizes"])
+        return cls(np.asarray(a["boxes"], np.int64),
+                   [data[e - s:e] for s, e in zip(a["sizes"].tolist(), ends.tolist())])
+
+    def project(self, t: int, roi: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(shape bool [h, w], colour uint8 [h, w, 3], has_colour bool [h, w]) of frame t over roi = (y0, y1, x0, x1):
+        nothing outside the kept box."""
+        y0, y1, x0, x1 = roi
+        shape = np.zeros((y1 - y0, x1 - x0), bool)
+        colour = np.zeros((y1 - y0, x1 - x0, 3), np.uint8)
+        has = np.zeros((y1 - y0, x1 - x0), bool)
+        b0, b1, c0, c1 = self.boxes[t].tolist()
+        iy0, iy1, ix0, ix1 = max(y0, b0), min(y1, b1), max(x0, c0), min(x1, c1)
+        if iy0 >= iy1 or ix0 >= ix1:
+            return shape, colour, has
+        kept = np.frombuffer(zlib.decompress(self.packed[t]), np.uint8).reshape(b1 - b0, c1 - c0, 5)
+        src = kept[iy0 - b0:iy1 - b0, ix0 - c0:ix1 - c0]
+        dst = np.s_[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0]
+        shape[dst], colour[dst], has[dst] = src[..., 0] > 0, src[..., 1:4], src[..., 4] > 0
+        return shape, colour, has
+
+
+class _Pass:
+    """One direction's map of the target on the padded canvas, in the current frame's coordinates."""
+
+    def __init__(self, size: tuple[int, int], pad: tuple[int, int], with_colour: bool):
+        (H, W), (py, px) = size, pad
+        self.pad, self.size = pad, size
+        self.canvas = (W + 2 * px, H + 2 * py)
+        self.target = np.zeros((H + 2 * py, W + 2 * px), np.float32)
+        self.seen = np.zeros_like(self.target)
+        self.colour = np.zeros(self.target.shape + (3,), np.float32) if with_colour else None
+        self.frame = np.s_[py:py + H, px:px + W]
+
+    def move(self, H_back: np.ndarray) -> None:
+        """Carry the map into the next frame: H_back maps the next frame's pixels to the current frame's."""
+        py, px = self.pad
+        S = np.array([[1, 0, px], [0, 1, py], [0, 0, 1.0]])
+        M = S @ H_back @ np.linalg.inv(S)
+
+        def warp(img):
+            if np.array_equal(M[2], (0, 0, 1)):  # the target layer's similarities: an affine lookup
+                return cv2.warpAffine(img, M[:2], self.canvas, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+            return cv2.warpPerspective(img, M, self.canvas, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+
+        self.target, self.seen = warp(self.target), warp(self.seen)
+        if self.colour is not None:
+            self.colour = warp(self.colour)
+
+    def observe(self, visible: np.ndarray, ok: np.ndarray, rgb: np.ndarray | None) -> None:
+        """Frame's evidence: visible (target seen), ok (point observed: not under the occluder), float32 [H, W]."""
+        f = self.frame
+        target, seen = self.target[f], self.seen[f]
+        shape = (seen > 1e-6) & (target >= MIN_SHARE * seen)
+        both = ok * (seen > 1e-6)
+        inter = float((visible * shape * both).sum())
+        union = float(((visible + shape - visible * shape) * both).sum())
+        w = (inter / union) ** 2 if union > 0 else 1.0
+        keep = 1.0 - FORGET * ok  # under the occluder the old evidence stays as it was
+        target *= keep
+        target += w * visible * ok
+        seen *= keep
+        seen += w * ok
+        if self.colour is not None:
+            colour = self.colour[f]
+            colour *= keep[..., None]
+            colour += (w * visible * ok)[..., None] * rgb
+
+    def at(self, box: tuple[int, int, int, int]):
+        py, px = self.pad
+        y0, y1, x0, x1 = box
+        sl = np.s_[py + y0:py + y1, px + x0:px + x1]
+        return self.target[sl], self.seen[sl], (self.colour[sl] if self.colour is not None else None)
+
+
+def _matrix(m: PairMotion) -> np.ndarray:
+    return m.H if m.H is not None else np.eye(3)  # a pair with no parametric motion (nothing to fit) counts as still
+
+
+def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[int], tuple[np.ndarray, np.ndarray]],
+                       frame: Callable[[int], np.ndarray] | None,
+                       motions: Callable[[int], tuple[PairMotion, PairMotion]], occluder_dilation: int = 3,
+                       pad: float = 0.25) -> ShapeMemory:
+    """The memory of a clip of n_frames of size (H, W): masks(t) -> (visible, occluder) bool [H, W], frame(t) -> RGB
+    uint8 (None: shape only), motions(k) -> the target layer's pair motions k -> k+1 and k+1 -> k.
+
+    The backward pass runs first and keeps its evidence over each frame's box (compressed); the forward pass adds it
+    and keeps the result. The backward pass reads frames last to first: a data-contract directory of frames (what the
+    service stores) reads in any order; a video.mp4 is decoded again from the start for each step back past its
+    reader's cache."""
+    H, W = size
+    padding = (int(round(pad * H)), int(round(pad * W)))
+    boxes = np.zeros((n_frames, 4), np.int64)
+    colours = frame is not None
+
+    def evidence(t):
+        visible, occluder = masks(t)
+        occ = dilate(occluder, occluder_dilation)
+        return visible.astype(np.float32), (~occ).astype(np.float32), occ
+
+    backward = _Pass(size, padding, colours)
+    kept: dict[int, bytes] = {}
+    for t in range(n_frames - 1, -1, -1):
+        if t < n_frames - 1:
+            backward.move(_matrix(motions(t)[0]))  # the map of t+1, looked up through t -> t+1
+        visible, ok, occ = evidence(t)
+        backward.observe(visible, ok, _rgb(frame, t))
+        box = bbox(occ)
+        if box is not None:
+            boxes[t] = box
+            target, seen, colour = backward.at(box)
+            kept[t] = zlib.compress(np.dstack([target, seen] + ([colour] if colours else [])).astype(np.float16)
+                                    .tobytes(), 1)
+    forward = _Pass(size, padding, colours)
+    packed = []
+    for t in range(n_frames):
+        if t > 0:
+            forward.move(_matrix(motions(t - 1)[1]))  # the map of t-1, looked up through t -> t-1
+        visible, ok, _ = evidence(t)
+        forward.observe(visible, ok, _rgb(frame, t))
+        if t not in kept:
+            packed.append(b"")
+            continue
+        y0, y1, x0, x1 = boxes[t].tolist()
+        target, seen, colour = forward.at((y0, y1, x0, x1))
+        back = np.frombuffer(zlib.decompress(kept.pop(t)), np.float16).reshape(y1 - y0, x1 - x0, 5 if colours else 2)
+        target, seen = target + back[..., 0], seen + back[..., 1]
+        out = np.zeros((y1 - y0, x1 - x0, 5), np.uint8)
+        out[..., 0] = (seen > 1e-6) & (target >= MIN_SHARE * seen)
+        if colours:
+            colour = colour + back[..., 2:5]
+            out[..., 1:4] = np.clip(np.rint(colour / np.maximum(target, 1e-6)[..., None] * 255), 0, 255)
+            out[..., 4] = target > 1e-3
+        packed.append(zlib.compress(out.tobytes(), 1))
+    return ShapeMemory(boxes, packed)
+
+
+def _rgb(frame, t):
+    return frame(t).astype(np.float32) / 255.0 if frame is not None else None

@@ -1,0 +1,101 @@
+"""The clip's shape memory: a part hidden for longer than the window is still found, and filled with the colour it had
+when it was seen; the output does not depend on the chunking."""
+import json
+
+import numpy as np
+import pytest
+from hoi.amodal.pipeline import PipelineConfig, clip_memory, complete_frames, identify_frames, pair_motions
+from hoi.contract import encode_png, frame_name, load_sequence
+from hoi.eval.metrics import SequenceScorer
+
+T, H, W = 30, 72, 112
+
+
+def _write(path, img):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(encode_png(img))
+
+
+@pytest.fixture(scope="module")
+def held_seq(tmp_path_factory):
+    """A textured box drifting right; from frame 6 on, a hand-like occluder moving with it hides its right half, so
+    after frame 13 no frame of the ±7 window shows that half. No points/: the shape must come from the masks."""
+    rng = np.random.default_rng(0)
+    root = tmp_path_factory.mktemp("held") / "seq"
+    texture = (rng.uniform(0, 1, (40, 48, 3)) * 255).astype(np.uint8)
+    background = (np.indices((H, W)).sum(0)[..., None] * np.array([1, 2, 3]) % 97 + 60).astype(np.uint8)
+    for t in range(T):
+        x0, y0 = 20 + t, 16
+        frame = background.copy()
+        frame[y0:y0 + 40, x0:x0 + 48] = texture
+        amodal = np.zeros((H, W), bool)
+        amodal[y0:y0 + 40, x0:x0 + 48] = True
+        occ = np.zeros((H, W), bool)
+        if t >= 6:
+            occ[y0 - 4:y0 + 44, x0 + 24:x0 + 52] = True
+        composite = frame.copy()
+        composite[occ] = (200, 170, 140)
+        name = frame_name(t)
+        _write(root / "frames" / name, composite)
+        _write(root / "masks" / "target" / name, amodal & ~occ)
+        _write(root / "masks" / "occluder" / name, occ)
+        _write(root / "gt" / "amodal" / name, amodal)
+        _write(root / "gt" / "target_rgb" / name, frame)
+    (root / "meta.json").write_text(json.dumps({"prompt": "a box", "fps": 10}))
+    return root
+
+
+def _score(seq, frames, **cfg):
+    sc = SequenceScorer(seq)
+    complete_frames(seq, PipelineConfig(**cfg), on_frame=lambda r: r.t in frames and sc.add(r.t, r.completed))
+    return sc.result()
+
+
+def test_a_part_hidden_beyond_the_window_is_found_and_filled_from_memory(held_seq):
+    seq = load_sequence(held_seq)
+    late = range(14, T)  # no frame within ±7 shows the right half
+    ours, window_only = _score(seq, late), _score(seq, late, memory=False)
+    assert window_only["coverage"] < 40
+    assert ours["coverage"] > 95 and ours["iou"] > 95
+    # the colour it had when seen, not a smear of its left half
+    telea = _score(seq, late, completer="spatial-target")
+    assert ours["psnr_claimed"] > telea["psnr_claimed"] + 3
+
+
+def test_memory_chunked_and_staged_equal_in_process(held_seq):
+    seq = load_sequence(held_seq)
+    cfg = PipelineConfig()
+    whole = []
+    complete_frames(seq, cfg, on_frame=whole.append)
+    stored = {}
+    pair_motions(seq, cfg, range(T - 1), lambda k, f, b: stored.__setitem__(k, (f, b)))
+    memory = clip_memory(seq, cfg, stored.__getitem__)
+    masks, staged = {}, []
+    for a in range(0, T, 7):
+        core = range(a, min(a + 7, T))
+        identify_frames(seq, cfg, core, lambda m: masks.__setitem__(m.t, m), motions=stored.__getitem__, memory=memory)
+        complete_frames(seq, cfg, core=core, on_frame=staged.append, motions=stored.__getitem__,
+                        masks=masks.__getitem__, memory=memory)
+    for a, b in zip(whole, staged):
+        assert a.t == b.t
+        np.testing.assert_array_equal(a.completed, b.completed)
+
+
+def test_memory_is_bounded_by_its_canvas_and_round_trips(held_seq):
+    from hoi.amodal.shape_memory import ShapeMemory
+
+    seq = load_sequence(held_seq)
+    cfg = PipelineConfig()
+    stored = {}
+    pair_motions(seq, cfg, range(T - 1), lambda k, f, b: stored.__setitem__(k, (f, b)))
+    memory = clip_memory(seq, cfg, stored.__getitem__)
+    packed = memory.pack()
+    # what it keeps: the box of each frame's grown occluder, compressed; nothing for the frames with no occluder
+    assert packed["boxes"].shape == (T, 4) and (packed["sizes"][:6] == 0).all()
+    areas = (packed["boxes"][:, 1] - packed["boxes"][:, 0]) * (packed["boxes"][:, 3] - packed["boxes"][:, 2])
+    assert (packed["sizes"] <= 5 * areas + 64).all()  # at most 5 bytes a pixel of the box, not of the clip or frame
+    again = ShapeMemory.unpack(packed)
+    for a, b in zip(memory.project(20, (0, H, 0, W)), again.project(20, (0, H, 0, W))):
+        np.testing.assert_array_equal(a, b)
+    assert clip_memory(seq, PipelineConfig(memory=False), stored.__getitem__) is None
+    assert clip_memory(seq, PipelineConfig(motion="flow"), stored.__getitem__) is None
