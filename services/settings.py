@@ -42,6 +42,39 @@ class Settings(BaseSettings):
                                    "(`hoi models pull NAME DIR`); a job naming others is refused at submission")
     one_thread: bool = Field(True, description="limit OpenCV and BLAS to one thread per worker process")
 
+    # -- authentication, tenants, and the bounds on what a request may cost (the gateway refuses before the work) --
+    auth: bool = Field(True, description="API keys (`hoi keys create`) on every /v1 route; off only where this says "
+                       "so (HOI_AUTH=off, which `hoi stack up` sets for local work): every caller is then the tenant "
+                       "'local', granted s3://BUCKET/uploads/, without tenant limits")
+    tenant_jobs_in_flight: int = Field(4, ge=1, description="a tenant's queued and running jobs at most (429 beyond); "
+                                       "`hoi keys create --jobs-in-flight` sets one tenant's")
+    tenant_frames_per_day: int = Field(100_000, ge=1, description="frames a tenant may submit per UTC day (429 "
+                                       "beyond, Retry-After: the next midnight); `--frames-per-day` sets one tenant's")
+    s3_input_max_objects: int = Field(50_000, ge=1, description="objects an s3:// input may hold (its bytes: "
+                                      "max_upload_mb), counted by listing before anything is downloaded")
+    max_json_mb: float = Field(16, gt=0, description="a JSON body, meta.json or camera.json, counted as it arrives")
+    max_field_kb: float = Field(64, gt=0, description="a multipart field that is not a file (prompt, config, ...)")
+    max_archive_members: int = Field(50_000, ge=1, description="files and folders in an uploaded archive")
+    max_unpacked_mb: float = Field(4096, gt=0, description="bytes an archive unpacks to, counted as it is extracted")
+    max_frame_pixels: int = Field(4096 * 4096, ge=1, description="width x height of a frame or mask, read from its "
+                                  "header before it is decoded")
+    max_frames: int = Field(10_000, ge=1, description="frames in one job")
+    max_prompt_chars: int = Field(1000, ge=1, description="characters of the prompt")
+    max_json_depth: int = Field(32, ge=2, description="nesting of any JSON the gateway reads")
+    max_window: int = Field(30, ge=1, description="upper bound of the config field 'window'")
+    max_chunk_size: int = Field(1024, ge=1, description="upper bound of 'chunk_size'")
+    max_dilation: int = Field(64, ge=0, description="upper bound of the config field 'occluder_dilation'")
+    max_recon_iterations: int = Field(30_000, ge=1, description="upper bound of reconstruction 'iterations'")
+    max_recon_crop: int = Field(512, ge=16, description="upper bound of reconstruction 'crop'")
+
+    def input_limits(self):
+        """These bounds, as the data contract's reader takes them."""
+        from hoi.contract import Limits
+
+        return Limits(max_frames=self.max_frames, max_frame_pixels=self.max_frame_pixels,
+                      max_prompt_chars=self.max_prompt_chars, max_json_depth=self.max_json_depth,
+                      max_json_bytes=int(self.max_json_mb * 2 ** 20), setting_prefix="HOI_")
+
     # -- faults: no stranded job, outages answered with 503 (README, "When something fails") --------------------
     # A job ends (or moves on) within about lease_seconds + 2 * reaper_seconds of its worker dying or of Redis or S3
     # coming back, plus the time to run the chunk again.

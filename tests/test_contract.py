@@ -1,4 +1,6 @@
 import json
+import os
+import re
 import shutil
 
 import cv2
@@ -70,3 +72,93 @@ def test_failed_run_leaves_only_a_manifest(seq_copy, tmp_path):
     m = json.loads((out / "manifest.json").read_text())
     assert m["status"] == "failed" and "00007.png" in m["error"]
     assert not list(tmp_path.glob(".out.partial-*"))
+
+
+def _meta(d, text):
+    (d / "meta.json").write_text(text)
+
+
+def _camera(d, change):
+    cam = json.loads((d / "camera.json").read_text())
+    change(cam)
+    (d / "camera.json").write_text(json.dumps(cam))
+
+
+def _shrink(d, side):
+    for sub in ("frames", "masks/target", "masks/occluder"):
+        for p in sorted((d / sub).iterdir()):
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(p), cv2.resize(img, (side, side), interpolation=cv2.INTER_NEAREST))
+
+
+def _patch_ihdr(path, width, height):
+    """The PNG's header says width x height (the pixel data stays small: only the header may be read)."""
+    import struct
+
+    data = bytearray(path.read_bytes())
+    data[16:24] = struct.pack(">II", width, height)
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("breakage, expected", [
+    (lambda d: _meta(d, '{"prompt": "a box", "fps": 0}'), "meta.json: field 'fps' = 0; expected a finite number > 0"),
+    (lambda d: _meta(d, '{"prompt": "a box", "fps": NaN}'), "field 'fps' = nan"),
+    (lambda d: _meta(d, '{"prompt": "a box", "fps": -Infinity}'), "field 'fps' = -inf"),
+    (lambda d: _meta(d, '{"prompt": "a box", "fps": "abc"}'), "field 'fps' = 'abc'"),
+    (lambda d: _meta(d, '{"prompt": "a box", "fps": true}'), "field 'fps' = True"),
+    (lambda d: _meta(d, "[" * 100_000 + "]" * 100_000), "meta.json: JSON nested 100000 deep is over the limit of 64"),
+    (lambda d: _camera(d, lambda c: c["K"][1].__setitem__(1, float("nan"))), "camera.json: field 'K' holds NaN"),
+    (lambda d: _camera(d, lambda c: c["poses"][5][2].__setitem__(3, float("inf"))), "'poses' holds NaN or infinity (pose 5)"),
+    (lambda d: _camera(d, lambda c: c.__setitem__("K", [[1, 2, 3], [2, 4, 6], [0, 0, 1]])), "field 'K' is not invertible"),
+    (lambda d: _shrink(d, 11), "frames are 11x11; the pipeline needs at least 12 pixels on each side"),
+    (lambda d: (d / "points/00004.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\ngarbage"),
+     "points/00004.ply: cannot read point cloud"),
+    (lambda d: (d / "points/00002.ply").write_bytes(os.urandom(2000)), "points/00002.ply: cannot read point cloud"),
+    (lambda d: _patch_ihdr(d / "frames/00006.png", 20000, 20000), "00006.png: frame is 20000x20000"),
+    (lambda d: cv2.imwrite(str(d / "frames/00003.png"), np.zeros((50, 60, 3), np.uint8)),
+     "00003.png: frame is 60x50, expected 128x96 like the first frame"),
+    (lambda d: (d / "frames/00000.png").write_bytes(cv2.imencode(".bmp", np.zeros((96, 128, 3), np.uint8))[1].tobytes()),
+     "00000.png: not a PNG or JPEG image"),
+    (lambda d: _meta(d, json.dumps({"prompt": "a box", "name": ["x"]})), "field 'name'"),
+])
+def test_input_the_pipeline_would_fail_on_late_is_named(seq_copy, breakage, expected):
+    breakage(seq_copy)
+    with pytest.raises(InputError, match=re.escape(expected)):
+        load_sequence(seq_copy)
+
+
+def test_limits_name_the_setting_and_are_checked_from_headers(seq_copy):
+    from hoi.contract import Limits
+
+    limits = Limits(max_frames=10, max_frame_pixels=100 * 100, max_prompt_chars=3, setting_prefix="HOI_")
+    with pytest.raises(InputError, match=r"16 frames is over the limit of 10 frames \(HOI_MAX_FRAMES = 10\)"):
+        load_sequence(seq_copy, limits=Limits(max_frames=10, setting_prefix="HOI_"))
+    with pytest.raises(InputError, match=r"field 'prompt' of 5 characters is over the limit of 3 characters"):
+        load_sequence(seq_copy, limits=limits)
+    # the header alone decides: a frame whose header says 20000 x 20000 is refused without decoding it
+    _patch_ihdr(seq_copy / "masks/target/00009.png", 20000, 20000)
+    with pytest.raises(InputError, match=r"00009.png: mask is 20000x20000 = 400000000 pixels, over the limit of "
+                                         r"16777216 per frame \(max_frame_pixels = 16777216\)"):
+        load_sequence(seq_copy, limits=Limits(max_frame_pixels=4096 * 4096))
+
+
+def test_image_size_from_headers(tmp_path):
+    from hoi.contract import image_size, json_depth
+
+    img = np.zeros((37, 51, 3), np.uint8)
+    for ext in (".png", ".jpg"):
+        p = tmp_path / f"a{ext}"
+        cv2.imwrite(str(p), img)
+        assert image_size(p) == (51, 37)
+    (tmp_path / "cut.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    assert image_size(tmp_path / "cut.png") is None  # left to the decoder, which names it
+    assert json_depth('{"a": [1, {"b": "[[[["}]}') == 3 and json_depth("1") == 0
+
+
+def test_twelve_pixel_frames_run(seq_copy, tmp_path):
+    """The smallest size the contract takes is one the pipeline runs on."""
+    _shrink(seq_copy, 12)
+    shutil.rmtree(seq_copy / "points")
+    (seq_copy / "camera.json").unlink()
+    run_sequence(seq_copy, tmp_path / "out")
+    assert len(list((tmp_path / "out" / "completed").iterdir())) == 16

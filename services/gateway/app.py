@@ -5,6 +5,7 @@ Blocking work (unpacking, validation, S3 transfers) runs in FastAPI's thread poo
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -14,22 +15,29 @@ import time
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from fastapi import FastAPI, HTTPException, Query, Request, Response
+from fastapi import Depends, FastAPI, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field, ValidationError
 
 from hoi import __version__
-from hoi.contract import InputError
+from hoi.contract import InputError, loads_bounded
 
-from .. import jobs, metrics
+from .. import auth, jobs, metrics
 from ..settings import settings
 from ..storage import job_prefix, shared_store
-from . import ingest
+from . import ingest, limits, schema
 
 app = FastAPI(title="hoi job service", version=__version__,
               description="Temporally consistent amodal completion of human-object interaction video, as jobs. "
-                          "Upload a data-contract sequence, poll its state, fetch its artifacts.")
+                          "Upload a data-contract sequence, poll its state, fetch its artifacts. Every /v1 route "
+                          "takes 'Authorization: Bearer KEY' (`hoi keys create`).",
+              # once, app-wide: every /v1 route, those other modules add included, needs a tenant's key
+              dependencies=[Depends(auth.authenticate)])
+if not settings().auth:
+    logging.getLogger("hoi.gateway").warning(
+        "HOI_AUTH is off: every caller is the tenant 'local', with no API key and no tenant limits; "
+        "for local work only")
 metrics.register_job_collector()
 
 
@@ -102,7 +110,8 @@ store = shared_store
 class JsonJob(BaseModel):
     input: str = Field(description="s3://bucket/prefix/ of a data-contract directory already uploaded")
     config: dict[str, Any] = Field(default_factory=dict, description="pipeline config fields (see `hoi run --help`)")
-    chunk_size: int | None = Field(None, description="core frames per chunk (default from HOI_CHUNK_SIZE)")
+    chunk_size: int | None = Field(None, strict=True, description="core frames per chunk (default from "
+                                   "HOI_CHUNK_SIZE, at most HOI_MAX_CHUNK_SIZE)")
     reconstruction: dict[str, Any] | bool | None = Field(
         None, description="3D reconstruction fields (iterations, sample_fps, ...), or false for none; "
                           "default: on when the input has camera.json")
@@ -131,6 +140,7 @@ class StageProgress(BaseModel):
 
 class JobStatus(BaseModel):
     id: str
+    tenant: str | None = None
     state: str = Field(description="queued | running | succeeded | failed | cancelled")
     stage: str
     name: str | None = None
@@ -200,8 +210,11 @@ _JOB_ID = re.compile(r"[0-9a-f]{32}")
 _S3_LOOKUPS = threading.BoundedSemaphore(4)
 
 
-def _job_or_404(job_id: str) -> dict:
-    if not _JOB_ID.fullmatch(job_id):  # not an id this service makes: no Redis or S3 call for it
+def _job_or_404(job_id: str, tenant: auth.Tenant | None = None) -> dict:
+    """The job, when it belongs to the calling tenant (the request's, when not given); otherwise 404, the answer
+    for a job that does not exist, so another tenant's ids can't be probed. Every route that reads a job uses it."""
+    tenant = tenant or auth.current_tenant()
+    if tenant is None or not _JOB_ID.fullmatch(job_id):  # not an id this service makes: no Redis or S3 call for it
         raise HTTPException(404, f"job {job_id[:64]!r} not found")
     job = jobs.get(job_id)
     if job is None:  # Redis lost it (restarted without persistence): rebuild from the durable manifest
@@ -216,119 +229,116 @@ def _job_or_404(job_id: str) -> dict:
             _S3_LOOKUPS.release()
         jobs.restore(job_id, manifest)  # one that had not ended runs again (the reaper queues it)
         job = jobs.get(job_id)
+    if job is None or job.get("tenant") != tenant.name:
+        raise HTTPException(404, f"job {job_id!r} not found")
     return job
 
 
-def _accept(root: Path, tmp: Path, label: str, config, chunk_size, reconstruction=None) -> JobAccepted:
+def _json_field(value, name: str):
+    """A form field holding JSON, under the depth and size bounds; '' is absent."""
+    if not isinstance(value, str):
+        return value
+    if not value.strip():
+        return None
+    return loads_bounded(value, f"field {name!r}", settings().input_limits())
+
+
+def _accept(root: Path, tmp: Path, label: str, config, chunk_size, reconstruction=None,
+            tenant: auth.Tenant = auth.LOCAL_TENANT) -> JobAccepted:
     s = settings()
+    config = _json_field(config, "config")
     if config is None:
         config = {}
-    elif isinstance(config, str):
-        try:
-            config = json.loads(config) if config.strip() else {}
-        except json.JSONDecodeError as e:
-            raise InputError(f"field 'config': not valid JSON ({e})") from None
     if not isinstance(config, dict):
         raise InputError("field 'config': expected a JSON object of pipeline config fields")
-    if chunk_size in (None, ""):
-        chunk_size = s.chunk_size
-    elif isinstance(chunk_size, str):
-        try:
-            chunk_size = int(chunk_size)
-        except ValueError:
-            raise InputError(f"field 'chunk_size' = {chunk_size!r}; expected an integer >= 1") from None
-    if isinstance(reconstruction, str):
-        try:
-            reconstruction = json.loads(reconstruction) if reconstruction.strip() else None
-        except json.JSONDecodeError as e:
-            raise InputError(f"field 'reconstruction': not valid JSON ({e})") from None
+    chunk_size = s.chunk_size if chunk_size in (None, "") else schema.chunk_size(chunk_size)
+    reconstruction = _json_field(reconstruction, "reconstruction")
     if not isinstance(reconstruction, (dict, bool, type(None))):
         raise InputError("field 'reconstruction': expected a JSON object of fields, or false")
-    rec = ingest.submit(root, tmp, label, config, chunk_size, store(), reconstruction)
+    rec = ingest.submit(root, tmp, label, config, chunk_size, store(), reconstruction, tenant)
     return JobAccepted(id=rec["id"], state="queued", frames=rec["frames"], n_chunks=rec["n_chunks"],
                        status_url=f"/v1/jobs/{rec['id']}")
 
 
-def _too_large(size: int, what: str):
-    limit = settings().max_upload_mb
-    if size > limit * 2 ** 20:
-        raise HTTPException(413, f"{what}: {size / 2 ** 20:.1f} MB is over the upload limit of {limit:g} MB "
-                                 "(HOI_MAX_UPLOAD_MB)")
-
-
 @app.post("/v1/jobs", status_code=202, response_model=JobAccepted, openapi_extra=_UPLOAD_DOC,
-          responses={400: {"description": "malformed request"}, 413: {"description": "upload over the limit"},
-                     422: {"description": "the input breaks the data contract; the message names the file"}})
-async def create_job(request: Request) -> JobAccepted:
-    """Submit a sequence: multipart (an archive, or a video plus a masks archive) or JSON naming s3:// input."""
-    length = request.headers.get("content-length")
-    if length and length.isdigit():
-        _too_large(int(length), "request body")
+          responses={400: {"description": "malformed request"}, 401: {"description": "no valid API key"},
+                     413: {"description": "upload, field or archive over a limit (the message names it)"},
+                     422: {"description": "the input breaks the data contract; the message names the file"},
+                     429: {"description": "the tenant's jobs in flight or frames per day are used up"}})
+async def create_job(request: Request, tenant: auth.Tenant = Depends(auth.authenticate)) -> JobAccepted:
+    """Submit a sequence: multipart (an archive, or a video plus a masks archive) or JSON naming s3:// input.
+    Every bound (HOI_MAX_*) is checked as the request arrives, before the work it would cause."""
+    await run_in_threadpool(auth.admit, tenant)
     ctype = request.headers.get("content-type", "")
     tmp = Path(tempfile.mkdtemp(prefix=f"hoi-upload-{os.getpid()}-"))
+    form = None
     try:
         if ctype.startswith("application/json"):
+            raw = await limits.json_body(request)
             try:
-                body = JsonJob.model_validate_json(await request.body())
+                data = loads_bounded(raw.decode("utf-8", "replace"), "JSON body", settings().input_limits())
+                body = JsonJob.model_validate(data)
+            except InputError as e:
+                raise HTTPException(400, f"malformed JSON body: {e}") from None
             except ValidationError as e:
                 first = e.errors()[0]
                 where = ".".join(str(p) for p in first["loc"]) or "body"
                 raise HTTPException(400, f"malformed JSON body: {where}: {first['msg']}") from None
-            root = await run_in_threadpool(ingest.fetch_s3_input, body.input, tmp, store())
+            root = await run_in_threadpool(ingest.fetch_s3_input, body.input, tmp, store(), tenant)
             return await run_in_threadpool(_accept, root, tmp, body.input, body.config, body.chunk_size,
-                                           body.reconstruction)
+                                           body.reconstruction, tenant)
         if not ctype.startswith("multipart/form-data"):
-            raise HTTPException(415, f"content-type {ctype or '(none)'!r}: send multipart/form-data or application/json")
-        try:
-            form = await request.form(max_part_size=int(settings().max_upload_mb * 2 ** 20))
-        except Exception as e:  # starlette's multipart errors
-            raise HTTPException(400, f"malformed multipart body: {e}") from None
+            raise HTTPException(415, f"content-type {ctype[:100] or '(none)'!r}: send multipart/form-data or "
+                                     "application/json")
+        form = await limits.form(request)
         files = {k: v for k, v in form.multi_items() if hasattr(v, "filename")}
         fields = {k: v for k, v in form.multi_items() if not hasattr(v, "filename")}
-        for name, f in files.items():
-            _too_large(f.size or 0, f"file {name!r}")
 
         def save(name: str) -> Path:
             f = files[name]
             path = tmp / f"upload-{name}"
             with path.open("wb") as out:
                 shutil.copyfileobj(f.file, out)
+            f.file.close()  # its spooled copy goes now, not when the request ends
             return path
 
         def build() -> JobAccepted:
             if "archive" in files:
-                label = files["archive"].filename or "archive"
+                label = (files["archive"].filename or "archive")[:200]
                 unpacked = tmp / "unpacked"
                 ingest.unpack(save("archive"), unpacked, label)
                 return _accept(ingest.find_root(unpacked, label), unpacked, label, fields.get("config"),
-                               fields.get("chunk_size"), fields.get("reconstruction"))
+                               fields.get("chunk_size"), fields.get("reconstruction"), tenant)
             if "video" in files:
                 if "masks" not in files:
                     raise InputError("field 'masks': a video upload needs a masks archive (target/ and occluder/)")
-                label = files["video"].filename or "video.mp4"
+                label = (files["video"].filename or "video.mp4")[:200]
                 root = ingest.assemble_video_job(save("video"), save("masks"), fields.get("prompt", ""), tmp,
                                                  PurePosixPath(label).stem)
                 return _accept(root, root, label, fields.get("config"),
-                               fields.get("chunk_size"), fields.get("reconstruction"))
+                               fields.get("chunk_size"), fields.get("reconstruction"), tenant)
             raise InputError("field 'archive': missing (or send 'video' with 'masks' and 'prompt')")
 
         return await run_in_threadpool(build)
     except InputError as e:
         raise HTTPException(422, str(e)) from None
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if form is not None:
+            await form.close()
+        await run_in_threadpool(shutil.rmtree, tmp, True)
 
 
 @app.get("/v1/jobs/{job_id}", response_model=JobStatus, responses={404: {"description": "unknown job"}})
-def get_job(job_id: str) -> JobStatus:
+def get_job(job_id: str, tenant: auth.Tenant = Depends(auth.authenticate)) -> JobStatus:
     """State, per-stage and per-chunk progress, and the error (with stage and chunk) of a failed job."""
-    return JobStatus(**_job_or_404(job_id))
+    return JobStatus(**_job_or_404(job_id, tenant))
 
 
 @app.get("/v1/jobs", response_model=JobList)
-def list_jobs(offset: int = Query(0, ge=0, le=10 ** 9), limit: int = Query(20, ge=1, le=200)) -> JobList:
-    """Jobs, newest first."""
-    ids, total = jobs.list_jobs(offset, limit)
+def list_jobs(offset: int = Query(0, ge=0, le=10 ** 9), limit: int = Query(20, ge=1, le=200),
+              tenant: auth.Tenant = Depends(auth.authenticate)) -> JobList:
+    """The calling tenant's jobs, newest first."""
+    ids, total = jobs.list_jobs(offset, limit, tenant.name)
     found = [j for j in (jobs.get(i) for i in ids) if j is not None]
     nxt = f"/v1/jobs?offset={offset + limit}&limit={limit}" if offset + limit < total else None
     return JobList(jobs=[JobStatus(**j) for j in found], total=total, offset=offset, limit=limit, next=nxt)
@@ -336,9 +346,9 @@ def list_jobs(offset: int = Query(0, ge=0, le=10 ** 9), limit: int = Query(20, g
 
 @app.delete("/v1/jobs/{job_id}", status_code=202, response_model=JobStatus,
             responses={404: {"description": "unknown job"}, 409: {"description": "the job already ended"}})
-def cancel_job(job_id: str) -> JobStatus:
+def cancel_job(job_id: str, tenant: auth.Tenant = Depends(auth.authenticate)) -> JobStatus:
     """Cancel: queued chunks are dropped when they come up, running ones stop at a frame boundary within 0.25 s."""
-    job = _job_or_404(job_id)
+    job = _job_or_404(job_id, tenant)
     if not jobs.set_state(job_id, "cancelled"):
         raise HTTPException(409, f"job {job_id!r} already {job['state']}")
     from ..worker import settle
@@ -348,9 +358,9 @@ def cancel_job(job_id: str) -> JobStatus:
 
 
 @app.get("/v1/jobs/{job_id}/artifacts", response_model=Artifacts, responses={404: {"description": "unknown job"}})
-def artifacts(job_id: str) -> Artifacts:
+def artifacts(job_id: str, tenant: auth.Tenant = Depends(auth.authenticate)) -> Artifacts:
     """Every output object of the job (and its manifest), each with size, SHA-256 and a presigned URL."""
-    job = _job_or_404(job_id)
+    job = _job_or_404(job_id, tenant)
     prefix = job_prefix(job_id)
     objects = store().list(prefix + "output/") + [o for o in store().list(prefix + "manifest.json")]
     out = []

@@ -11,6 +11,7 @@ import shutil
 import tarfile
 import uuid
 import zipfile
+import zlib
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path, PurePosixPath
@@ -19,30 +20,71 @@ from hoi.models import hub as model_hub
 from hoi.amodal.pipeline import PipelineConfig
 from hoi.contract import InputError, describe_sequence, frames_from_video, load_sequence
 
-from .. import jobs
+from .. import auth, jobs
 from ..queue import send
+from ..settings import settings
 from ..storage import PACK_FRAMES, Store, job_prefix, pack_groups, pack_key, tar_files
+from . import schema
 
 
 def unpack(archive: Path, dest: Path, label: str) -> None:
-    """Extract a zip or tar (any compression) into dest; members that would land outside dest are refused."""
+    """Extract a zip or tar (any compression) into dest, one member at a time under the bounds: members counted
+    (HOI_MAX_ARCHIVE_MEMBERS) and bytes counted as they are written (HOI_MAX_UNPACKED_MB), whatever sizes the
+    archive declares. Members that would land outside dest, links and devices are refused."""
+    s = settings()
+    max_members, max_mb = s.max_archive_members, s.max_unpacked_mb
+    max_bytes = int(max_mb * 2 ** 20)
+    too_many = InputError(f"{label}: more than {max_members} members, over the limit of {max_members} "
+                          f"(HOI_MAX_ARCHIVE_MEMBERS = {max_members})")
+    too_big = InputError(f"{label}: unpacks to more than {max_mb:g} MB, over the limit of {max_mb:g} MB "
+                         f"(HOI_MAX_UNPACKED_MB = {max_mb:g})")
+    dest.mkdir(parents=True, exist_ok=True)
+    total = 0
     try:
         if zipfile.is_zipfile(archive):
             with zipfile.ZipFile(archive) as z:
-                for name in z.namelist():
-                    p = PurePosixPath(name)
-                    if p.is_absolute() or ".." in p.parts:
-                        raise InputError(f"{label}: member {name!r} points outside the archive")
-                z.extractall(dest)
+                infos = z.infolist()
+                if len(infos) > max_members:
+                    raise too_many
+                for info in infos:
+                    p = PurePosixPath(info.filename)
+                    if p.is_absolute() or ".." in p.parts or "\\" in info.filename:
+                        raise InputError(f"{label}: member {info.filename!r} points outside the archive")
+                    target = dest.joinpath(*p.parts)
+                    if info.is_dir():
+                        target.mkdir(parents=True, exist_ok=True)
+                        continue
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    with z.open(info) as src, target.open("wb") as out:
+                        while block := src.read(1 << 20):
+                            total += len(block)
+                            if total > max_bytes:
+                                raise too_big
+                            out.write(block)
         elif tarfile.is_tarfile(archive):
             with tarfile.open(archive) as t:
-                t.extractall(dest, filter="data")  # refuses absolute paths, '..', links outside and devices
+                n = 0
+                while (m := t.next()) is not None:  # streamed: a compressed tar is decompressed as it is read
+                    t.members.clear()  # TarFile keeps every header it read; a tar of 100k files needs none of them
+                    n += 1
+                    if n > max_members:
+                        raise too_many
+                    if m.issym() or m.islnk():
+                        raise InputError(f"{label}: member {m.name!r} is a link; the archive must hold files")
+                    if m.isfile():
+                        total += m.size
+                        if total > max_bytes:
+                            raise too_big
+                    t.extract(m, dest, filter="data")  # refuses absolute paths, '..' and devices
         else:
             raise InputError(f"{label}: not a zip or tar archive (or a corrupt one)")
-    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, ValueError) as e:
+    except tarfile.FilterError as e:
+        raise InputError(f"{label}: member refused ({e})") from None
+    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, ValueError, RuntimeError,
+            NotImplementedError, zlib.error) as e:
         if isinstance(e, InputError):
             raise
-        raise InputError(f"{label}: corrupt archive ({e})") from None
+        raise InputError(f"{label}: corrupt archive ({type(e).__name__}: {e})") from None
 
 
 def find_root(dest: Path, label: str) -> Path:
@@ -63,11 +105,13 @@ def relabel(error: Exception, tmp: Path, label: str) -> InputError:
 
 
 def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: int, store: Store,
-           reconstruction: dict | bool | None = None) -> dict:
-    """Validate the sequence at root (a directory under tmp) and create its job; returns the job record.
-    `reconstruction`: fields of the 3D reconstruction, or False for none (default: on when camera.json is there)."""
+           reconstruction: dict | bool | None = None, tenant: auth.Tenant = auth.LOCAL_TENANT) -> dict:
+    """Validate the sequence at root (a directory under tmp) and create its job, the tenant's; returns the job
+    record. `reconstruction`: fields of the 3D reconstruction, or False for none (default: on when camera.json is
+    there). Every field is checked against its schema (schema.py) before anything else is read."""
+    fields = schema.pipeline_fields(config or {})
     try:
-        cfg = PipelineConfig.from_dict(config or {})
+        cfg = PipelineConfig.from_dict(fields)
     except (TypeError, ValueError) as e:
         raise InputError(f"field 'config': {e}") from None
     missing = jobs.missing_models(model_hub.required(cfg))
@@ -78,8 +122,9 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     if reconstruction is not False:
         from hoi.splat.reconstruction import recon_config
 
+        recon = schema.recon_fields({} if reconstruction in (None, True) else reconstruction)
         try:
-            recon = asdict(recon_config({} if reconstruction in (None, True) else reconstruction))
+            recon = asdict(recon_config(recon))
         except (TypeError, ValueError) as e:
             raise InputError(f"field 'reconstruction': {e}") from None
     if cfg.masks == "gt":
@@ -87,7 +132,7 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
         raise InputError(f"field 'chunk_size' = {chunk_size!r}; expected an integer >= 1")
     try:
-        seq = load_sequence(root)
+        seq = load_sequence(root, limits=settings().input_limits())
         if seq.frame_files is None:
             frames_from_video(seq)
     except InputError as e:
@@ -99,7 +144,7 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
         recon = None
     if root == tmp:  # an archive without a top folder: the sequence is named after the upload
         meta = json.loads((root / "meta.json").read_text())
-        desc["name"] = str(meta.get("name", PurePosixPath(label).name.split(".")[0]))
+        desc["name"] = str(meta.get("name", PurePosixPath(label).name.split(".")[0]))[:256]
 
     job_id = uuid.uuid4().hex
     prefix = job_prefix(job_id) + "input/"
@@ -108,7 +153,8 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     chunks = jobs.chunk_ranges(desc["n_frames"], chunk_size)
     record = {"name": desc["name"], "frames": desc["n_frames"], "height": desc["height"], "width": desc["width"],
               "prompt": desc["prompt"], "chunk_size": chunk_size, "n_chunks": len(chunks), "config": asdict(cfg),
-              "recon": recon}
+              "recon": recon, "tenant": tenant.name}
+    reserved = auth.reserve_frames(tenant, desc["n_frames"])  # 429 when over the tenant's frames per day
     try:
         store.put_many(objects)
         jobs.create(job_id, record)
@@ -117,9 +163,11 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
         write_manifest(job_id)
         store_packs_and_enqueue(store, job_id, root, desc, chunks)
     except Exception:
+        auth.release_frames(reserved, desc["n_frames"])
         store.delete_prefix(job_prefix(job_id))
         jobs.db().delete(f"hoi:job:{job_id}")
         jobs.db().zrem("hoi:jobs", job_id)
+        jobs.db().zrem(f"hoi:jobs:{tenant.name}", job_id)
         jobs.db().srem("hoi:state:queued", job_id)
         raise
     return {"id": job_id, **record}
@@ -165,22 +213,57 @@ def assemble_video_job(video: Path, masks: Path, prompt: str, dest: Path, name: 
         shutil.move(str(found[0]), root / "masks" / kind)
     if not prompt or not prompt.strip():
         raise InputError("field 'prompt': missing or empty (required with a video upload)")
+    limit = settings().max_prompt_chars
+    if len(prompt) > limit:
+        raise InputError(f"field 'prompt': {len(prompt)} characters is over the limit of {limit} characters "
+                         f"(HOI_MAX_PROMPT_CHARS = {limit})")
     (root / "meta.json").write_text(json.dumps({"prompt": prompt, "name": name}))
     return root
 
 
-def fetch_s3_input(url: str, dest: Path, store: Store) -> Path:
-    """An s3://bucket/prefix/ already uploaded (in the service's bucket) -> a local data-contract directory."""
+def _granted(prefix: str, tenant: auth.Tenant) -> bool:
+    parts = prefix.rstrip("/").split("/")
+    if not prefix or any(p in ("", ".", "..") for p in parts):
+        return False
+    return any(prefix.startswith(g) for g in tenant.grants)
+
+
+def fetch_s3_input(url: str, dest: Path, store: Store, tenant: auth.Tenant = auth.LOCAL_TENANT) -> Path:
+    """An s3://bucket/prefix/ in the service's bucket, under a prefix the tenant is granted -> a local data-contract
+    directory. The prefix is listed first, and refused past HOI_S3_INPUT_MAX_OBJECTS objects or HOI_MAX_UPLOAD_MB
+    bytes; nothing is downloaded until the listing is within both. A prefix that is not granted, does not exist or
+    is empty gets one and the same refusal, so that the answer says nothing about what exists."""
+    s = settings()
+    refusal = InputError(f"field 'input': not an input you may read; expected s3://{store.bucket}/PREFIX/ holding "
+                         f"a data-contract directory, under a prefix granted to you ({', '.join(tenant.grants)})")
     if not url.startswith("s3://"):
-        raise InputError(f"field 'input' = {url!r}; expected s3://bucket/prefix/")
+        raise refusal
     bucket, _, prefix = url[5:].partition("/")
-    if bucket != store.bucket:
-        raise InputError(f"field 'input': bucket {bucket!r} is not the service's bucket {store.bucket!r}")
     prefix = prefix.rstrip("/") + "/" if prefix else ""
-    keys = [o["Key"] for o in store.list(prefix)]
-    if not keys:
-        raise InputError(f"field 'input': nothing under {url}")
+    if bucket != store.bucket or not _granted(prefix, tenant):
+        raise refusal
+    max_objects, max_bytes = s.s3_input_max_objects, int(s.max_upload_mb * 2 ** 20)
+    objects, size, token = [], 0, None
+    while True:
+        kw = {"Bucket": store.bucket, "Prefix": prefix, "MaxKeys": 1000}
+        if token:
+            kw["ContinuationToken"] = token
+        page = store.client.list_objects_v2(**kw)
+        objects += page.get("Contents", [])
+        size += sum(o["Size"] for o in page.get("Contents", []))
+        if len(objects) > max_objects:
+            raise InputError(f"field 'input': {url} holds more than {max_objects} objects, over the limit of "
+                             f"{max_objects} (HOI_S3_INPUT_MAX_OBJECTS = {max_objects})")
+        if size > max_bytes:
+            raise InputError(f"field 'input': {url} holds more than {s.max_upload_mb:g} MB, over the upload limit "
+                             f"of {s.max_upload_mb:g} MB (HOI_MAX_UPLOAD_MB = {s.max_upload_mb:g})")
+        if not page.get("IsTruncated"):
+            break
+        token = page["NextContinuationToken"]
+    rel = {o["Key"]: PurePosixPath(o["Key"][len(prefix):]) for o in objects if not o["Key"].endswith("/")}
+    rel = {k: r for k, r in rel.items() if r.parts and ".." not in r.parts and not r.is_absolute()}
+    if not rel:
+        raise refusal
     root = dest / (PurePosixPath(prefix.rstrip("/")).name or "sequence")
-    rel = {k: PurePosixPath(k[len(prefix):]) for k in keys if not k.endswith("/")}
-    store.download({k: root / r for k, r in rel.items() if ".." not in r.parts and not r.is_absolute()})
+    store.download({k: root.joinpath(*r.parts) for k, r in rel.items()})
     return root

@@ -18,8 +18,11 @@ Output directory:
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
+import struct
 import tempfile
 from collections.abc import MutableMapping
 from dataclasses import dataclass, field
@@ -29,10 +32,131 @@ import cv2
 import numpy as np
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+# OpenCV's DIS flow refuses smaller images ("width or height >= 12"); below this a run failed in its first flow call
+MIN_FRAME_SIDE = 12
+MAX_NAME_CHARS = 256
 
 
 class InputError(ValueError):
     """Bad input: the message names the file or field and the problem."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds on what reading a sequence may cost, checked before the costly part (decoding, parsing). `hoi run`
+    uses these defaults; the job service passes its settings (`setting_prefix="HOI_"` makes each refusal name the
+    environment variable that sets the limit). None: unbounded."""
+
+    max_frames: int | None = None
+    max_frame_pixels: int | None = None  # width x height, read from each image's header before it is decoded
+    max_prompt_chars: int | None = None
+    max_json_depth: int = 64  # meta.json and camera.json; Python's parser recurses, so 100k levels crashed it
+    max_json_bytes: int | None = 64 * 2 ** 20
+    setting_prefix: str = ""
+
+    def name(self, limit: str) -> str:
+        return f"{self.setting_prefix}{limit}".upper() if self.setting_prefix else limit
+
+    def refuse(self, what: str, value, limit: str, unit: str = "") -> InputError:
+        bound = getattr(self, limit)
+        return InputError(f"{what} {value}{unit} is over the limit of {bound}{unit} ({self.name(limit)} = {bound})")
+
+
+DEFAULT_LIMITS = Limits()
+
+
+def json_depth(text: str) -> int:
+    """Nesting depth of a JSON text, without parsing it (strings, which may hold brackets, are skipped)."""
+    stripped = re.sub(r'"(?:[^"\\]|\\.)*"', "", text).encode()
+    b = np.frombuffer(stripped, np.uint8)
+    if b.size == 0:
+        return 0
+    step = np.isin(b, (ord("["), ord("{"))).astype(np.int64) - np.isin(b, (ord("]"), ord("}")))
+    return int(np.cumsum(step).max(initial=0))
+
+
+def loads_bounded(text: str, what: str, limits: Limits = DEFAULT_LIMITS):
+    """json.loads with the depth bound checked first; every failure is an InputError naming `what`."""
+    if limits.max_json_bytes is not None and len(text) > limits.max_json_bytes:
+        raise limits.refuse(f"{what}: JSON of", len(text), "max_json_bytes", " bytes")
+    depth = json_depth(text)
+    if depth > limits.max_json_depth:
+        raise InputError(f"{what}: JSON nested {depth} deep is over the limit of {limits.max_json_depth} "
+                         f"({limits.name('max_json_depth')} = {limits.max_json_depth})")
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError, UnicodeDecodeError) as e:
+        raise InputError(f"{what}: not valid JSON ({e})") from None
+
+
+def read_json_file(path: Path, limits: Limits = DEFAULT_LIMITS):
+    if limits.max_json_bytes is not None and path.stat().st_size > limits.max_json_bytes:
+        raise limits.refuse(f"{path}: JSON of", path.stat().st_size, "max_json_bytes", " bytes")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path}: not valid JSON ({e})") from None
+    return loads_bounded(text, str(path), limits)
+
+
+_PNG = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG's or JPEG's header, without decoding it. None for a file that starts like one
+    but whose header is cut short: the decoder can only fail on it, and names it then. Any other format is refused,
+    so that no other decoder OpenCV has is reached with an image whose size nobody checked."""
+    with path.open("rb") as f:
+        head = f.read(24)
+        if head[:8] == _PNG:
+            if len(head) < 24 or head[12:16] != b"IHDR":
+                return None
+            return struct.unpack(">II", head[16:24])
+        if head[:4] == b"\x89PNG":
+            return None
+        if head[:2] != b"\xff\xd8":
+            raise InputError(f"{path}: not a PNG or JPEG image")
+        f.seek(2)
+        while True:  # JPEG: walk the marker segments up to the frame header (SOFn)
+            b = f.read(1)
+            if b != b"\xff":
+                return None
+            while b == b"\xff":
+                b = f.read(1)
+            if not b:
+                return None
+            m = b[0]
+            if m == 0x01 or 0xD0 <= m <= 0xD8:
+                continue
+            if m in (0xD9, 0xDA):
+                return None
+            seg = f.read(2)
+            if len(seg) < 2:
+                return None
+            length = struct.unpack(">H", seg)[0]
+            if m in _JPEG_SOF:
+                sof = f.read(5)
+                if len(sof) < 5:
+                    return None
+                h, w = struct.unpack(">HH", sof[1:5])
+                return w, h
+            f.seek(length - 2, 1)
+
+
+def check_image_header(path: Path, limits: Limits, height: int | None = None, width: int | None = None,
+                       what: str = "image") -> tuple[int, int] | None:
+    """Refuse an image by its header: too many pixels, or another size than the first frame's."""
+    size = image_size(path)
+    if size is None:
+        return None
+    w, h = size
+    if limits.max_frame_pixels is not None and w * h > limits.max_frame_pixels:
+        raise InputError(f"{path}: {what} is {w}x{h} = {w * h} pixels, over the limit of {limits.max_frame_pixels} "
+                         f"per frame ({limits.name('max_frame_pixels')} = {limits.max_frame_pixels})")
+    if height is not None and (h, w) != (height, width):
+        raise InputError(f"{path}: {what} is {w}x{h}, expected {width}x{height} like the first frame")
+    return size
 
 
 def frame_name(t: int) -> str:
@@ -129,9 +253,15 @@ def _read_points(path: Path) -> np.ndarray:
     import trimesh
 
     try:
-        return np.asarray(trimesh.load(path, file_type="ply").vertices, dtype=np.float64)
+        loaded = trimesh.load(path, file_type="ply")
+        pts = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)  # no vertices: a Scene
     except Exception as e:  # trimesh raises many kinds
-        raise InputError(f"{path}: cannot read point cloud ({e})") from None
+        raise InputError(f"{path}: cannot read point cloud ({type(e).__name__}: {e})") from None
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise InputError(f"{path}: point cloud has no vertices")
+    if not np.isfinite(pts).all():
+        raise InputError(f"{path}: point cloud holds NaN or infinity")
+    return pts
 
 
 def _read_image(path: Path, height: int | None = None, width: int | None = None) -> np.ndarray:
@@ -194,29 +324,52 @@ class _VideoReader:
         return self._cache[t]
 
 
-def probe_video(path: Path) -> tuple[int, int, int, float]:
-    """(frame count, height, width, fps) by decoding the whole video once; an undecodable video is an InputError."""
+def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> tuple[int, int, int, float]:
+    """(frame count, height, width, fps) by decoding the whole video once; an undecodable video is an InputError.
+    The frame size is checked from the container before the first frame is decoded, the count as it is reached."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise InputError(f"{path}: cannot open video")
-    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
-    n, shape = 0, None
-    while True:
-        ok, img = cap.read()
-        if not ok:
-            break
-        if shape is None:
-            shape = img.shape[:2]
-        n += 1
-    cap.release()
+    try:
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        fps = fps if math.isfinite(fps) and fps > 0 else 30.0
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if limits.max_frame_pixels is not None and w * h > limits.max_frame_pixels:
+            raise InputError(f"{path}: video frames are {w}x{h} = {w * h} pixels, over the limit of "
+                             f"{limits.max_frame_pixels} per frame ({limits.name('max_frame_pixels')} = "
+                             f"{limits.max_frame_pixels})")
+        n, shape = 0, None
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            if shape is None:
+                shape = img.shape[:2]
+                if limits.max_frame_pixels is not None and shape[0] * shape[1] > limits.max_frame_pixels:
+                    raise InputError(f"{path}: video frames are {shape[1]}x{shape[0]}, over the limit of "
+                                     f"{limits.max_frame_pixels} pixels ({limits.name('max_frame_pixels')})")
+            n += 1
+            if limits.max_frames is not None and n > limits.max_frames:
+                raise limits.refuse(f"{path}: video of more than", limits.max_frames, "max_frames", " frames")
+    finally:
+        cap.release()
     if n == 0:
         raise InputError(f"{path}: video has no decodable frames")
     return n, shape[0], shape[1], float(fps)
 
 
-def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool = True) -> Sequence:
+def _check_fps(fps, where: Path) -> float:
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise InputError(f"{where}: field 'fps' = {fps!r}; expected a finite number > 0")
+    return float(fps)
+
+
+def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool = True,
+                  limits: Limits = DEFAULT_LIMITS) -> Sequence:
     """Open and validate an input directory; every problem is an InputError naming the file. masks=False: the
-    frames and meta.json only (what `hoi segment` reads to make the masks)."""
+    frames and meta.json only (what `hoi segment` reads to make the masks). check_masks: also decode every mask and
+    parse every point cloud (what a job's submission does, so that no worker meets bad input late). Every frame's
+    size is read from its header, before anything is decoded."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: input directory does not exist")
@@ -224,13 +377,15 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
     meta_path = root / "meta.json"
     if not meta_path.is_file():
         raise InputError(f"{meta_path}: missing (it must hold at least {{\"prompt\": \"...\"}})")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{meta_path}: not valid JSON ({e})") from None
+    meta = read_json_file(meta_path, limits)
     prompt = meta.get("prompt") if isinstance(meta, dict) else None
     if not isinstance(prompt, str) or not prompt.strip():
         raise InputError(f"{meta_path}: field 'prompt' is missing or empty")
+    if limits.max_prompt_chars is not None and len(prompt) > limits.max_prompt_chars:
+        raise limits.refuse(f"{meta_path}: field 'prompt' of", len(prompt), "max_prompt_chars", " characters")
+    name = meta.get("name", root.name)
+    if not isinstance(name, str) or len(name) > MAX_NAME_CHARS:
+        raise InputError(f"{meta_path}: field 'name' must be a string of at most {MAX_NAME_CHARS} characters")
 
     frames_dir, video = root / "frames", root / "video.mp4"
     video_reader = None
@@ -238,16 +393,24 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
         frame_files = _list_images(frames_dir)
         if not frame_files:
             raise InputError(f"{frames_dir}: no frames (expected 00000.png ...)")
+        if limits.max_frames is not None and len(frame_files) > limits.max_frames:
+            raise limits.refuse(f"{frames_dir}:", len(frame_files), "max_frames", " frames")
+        check_image_header(frame_files[0], limits, what="frame")
         first = _read_image(frame_files[0])
         n, (h, w) = len(frame_files), first.shape[:2]
-        fps = float(meta.get("fps", 30.0))
+        for f in frame_files[1:]:  # headers only: the workers decode the rest
+            check_image_header(f, limits, h, w, what="frame")
+        fps = _check_fps(meta.get("fps", 30.0), meta_path)
     elif video.is_file():
         frame_files = None
-        n, h, w, vfps = probe_video(video)
-        fps = float(meta.get("fps", vfps))
+        n, h, w, vfps = probe_video(video, limits)
+        fps = _check_fps(meta.get("fps", vfps), meta_path)
         video_reader = _VideoReader(video)
     else:
         raise InputError(f"{root}: neither frames/ nor video.mp4 found")
+    if min(h, w) < MIN_FRAME_SIDE:
+        raise InputError(f"{frame_files[0] if frame_files else video}: frames are {w}x{h}; the pipeline needs at "
+                         f"least {MIN_FRAME_SIDE} pixels on each side")
 
     mask_lists = [[], []]
     for kind in ("target", "occluder") if masks else ():
@@ -265,12 +428,14 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
     if check_masks:
         for files in mask_lists:
             for f in files:
+                if f.is_file():
+                    check_image_header(f, limits, h, w, what="mask")
                 read_mask(f, h, w)
 
     camera = None
     cam_path = root / "camera.json"
     if cam_path.is_file():
-        camera = read_camera(cam_path, n)
+        camera = read_camera(cam_path, n, limits)
     points_files = None
     pdir = root / "points"
     if pdir.is_dir():
@@ -279,9 +444,12 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
             raise InputError(f"{pdir}: {len(points_files)} point clouds for {n} frames")
         if camera is None:
             raise InputError(f"{pdir}: point clouds given without camera.json to project them")
+        if check_masks:
+            for p in points_files:
+                _read_points(p)
 
     return Sequence(
-        root=root, name=str(meta.get("name", root.name)), n_frames=n, height=h, width=w, prompt=prompt.strip(),
+        root=root, name=name, n_frames=n, height=h, width=w, prompt=prompt.strip(),
         fps=fps, camera=camera, frame_files=frame_files, target_files=mask_lists[0],
         occluder_files=mask_lists[1], points_files=points_files, _video=video_reader,
     )
@@ -322,17 +490,24 @@ def frames_from_video(seq: Sequence) -> None:
     seq.frame_files, seq._video = files, None
 
 
-def read_camera(path: Path, n: int) -> Camera:
+def read_camera(path: Path, n: int, limits: Limits = DEFAULT_LIMITS) -> Camera:
+    cam = read_json_file(path, limits)
     try:
-        cam = json.loads(path.read_text())
         K = np.asarray(cam["K"], dtype=np.float64)
         poses = np.asarray(cam["poses"], dtype=np.float64)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, IndexError) as e:
         raise InputError(f"{path}: expected {{\"K\": 3x3, \"poses\": [T x 4x4]}} ({e!r})") from None
     if K.shape != (3, 3):
         raise InputError(f"{path}: field 'K' has shape {K.shape}, expected 3x3")
     if poses.shape != (n, 4, 4):
         raise InputError(f"{path}: field 'poses' has shape {poses.shape}, expected ({n}, 4, 4)")
+    if not np.isfinite(K).all():
+        raise InputError(f"{path}: field 'K' holds NaN or infinity")
+    if not np.isfinite(poses).all():
+        bad = int(np.nonzero(~np.isfinite(poses).reshape(n, -1).all(1))[0][0])
+        raise InputError(f"{path}: field 'poses' holds NaN or infinity (pose {bad})")
+    if np.linalg.cond(K) > 1e12:
+        raise InputError(f"{path}: field 'K' is not invertible")
     frame = cam.get("points_frame", "object")
     if frame not in ("object", "camera"):
         raise InputError(f"{path}: field 'points_frame' must be 'object' or 'camera', not {frame!r}")

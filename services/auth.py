@@ -1,0 +1,273 @@
+"""API keys and tenants: who a request is, what it may read, and how much it may submit.
+
+A tenant is one Redis hash, hoi:tenant:{name}: the SHA-256 of its key (never the key), the s3:// prefixes it may
+read input from, its own limits when it has them, and when it was made. A key is `hoi.{tenant}.{secret}`: the
+tenant's name says which record to compare with, so a lookup is one read and needs no index of keys. A key with 256
+random bits needs no slow hash (that is for guessable passwords); comparing digests takes constant time.
+
+Every /v1 route depends on `authenticate` (the gateway adds it once, app-wide), so a route added under /v1 later is
+covered without doing anything. With HOI_AUTH=off every caller is the tenant 'local' (granted uploads/, no tenant
+limits), and the gateway logs a warning at start.
+
+Admission: a tenant's jobs in flight (queued or running) and frames per UTC day are bounded (429, Retry-After).
+Keys: hoi:jobs:{tenant} (sorted set of the tenant's job ids by submission time), hoi:frames:{tenant}:{YYYY-MM-DD}.
+"""
+from __future__ import annotations
+
+import contextvars
+import datetime as dt
+import hashlib
+import hmac
+import json
+import re
+import secrets
+import time
+from dataclasses import dataclass
+
+from fastapi import Depends, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from . import jobs
+from .settings import settings
+
+NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,62}")
+LOCAL = "local"
+IN_FLIGHT_RETRY_S = 30
+
+
+@dataclass(frozen=True)
+class Tenant:
+    name: str
+    grants: tuple[str, ...]  # key prefixes in the service's bucket this tenant may read input from
+    jobs_in_flight: int | None  # None: no limit (auth off)
+    frames_per_day: int | None
+
+
+def _record_key(name: str) -> str:
+    return f"hoi:tenant:{name}"
+
+
+def _digest(key: str) -> str:
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def upload_area(name: str) -> str:
+    return f"uploads/{name}/"
+
+
+# -- admin (the `hoi keys` command) ---------------------------------------------------------------------------
+def create(name: str, grants: list[str] | None = None, jobs_in_flight: int | None = None,
+           frames_per_day: int | None = None) -> str:
+    """Make a tenant and return its key (shown once; only its digest is kept)."""
+    if not NAME.fullmatch(name) or name == LOCAL:
+        raise ValueError(f"tenant name {name!r}: use 1-63 of a-z 0-9 _ - (starting with a letter or digit), "
+                         f"not {LOCAL!r}")
+    for g in grants or []:
+        if not g.endswith("/") or g.startswith("/") or ".." in g.split("/") or g.startswith("jobs/"):
+            raise ValueError(f"--grant {g!r}: a key prefix ending in '/', not under jobs/ (the service's own)")
+    key = f"hoi.{name}.{secrets.token_urlsafe(32)}"
+    record = {"name": name, "key_sha256": _digest(key), "created": time.time(),
+              "grants": json.dumps([upload_area(name), *(grants or [])]),
+              "jobs_in_flight": json.dumps(jobs_in_flight), "frames_per_day": json.dumps(frames_per_day)}
+    if not jobs.db().hsetnx(_record_key(name), "key_sha256", record["key_sha256"]):
+        raise ValueError(f"tenant {name!r} exists; `hoi keys revoke {name}` first to give it a new key")
+    jobs.db().hset(_record_key(name), mapping=record)
+    return key
+
+
+def revoke(name: str) -> bool:
+    """Delete the tenant's record: its key stops working at once. Its jobs stay (and stay its own)."""
+    return bool(jobs.db().delete(_record_key(name)))
+
+
+def tenants() -> list[dict]:
+    out = []
+    for k in sorted(jobs.db().scan_iter(match=_record_key("*"), count=500)):
+        r = jobs.db().hgetall(k)
+        if "key_sha256" in r:
+            out.append({"name": r["name"], "created": float(r["created"]), "grants": json.loads(r["grants"]),
+                        "jobs_in_flight": json.loads(r["jobs_in_flight"]),
+                        "frames_per_day": json.loads(r["frames_per_day"]), "key_id": r["key_sha256"][:12]})
+    return out
+
+
+# -- requests -------------------------------------------------------------------------------------------------
+_bearer = HTTPBearer(auto_error=False, description="an API key from `hoi keys create`")
+
+
+def _unauthorized(why: str, error: str | None = None) -> HTTPException:
+    challenge = "Bearer" + (f' error="{error}"' if error else "")
+    return HTTPException(401, why, headers={"WWW-Authenticate": challenge})
+
+
+def tenant_for_key(key: str) -> Tenant | None:
+    parts = key.split(".")
+    if len(parts) != 3 or parts[0] != "hoi" or not NAME.fullmatch(parts[1]) or len(key) > 200:
+        return None
+    r = jobs.db().hgetall(_record_key(parts[1]))
+    if not r or not hmac.compare_digest(r.get("key_sha256", ""), _digest(key)):
+        return None
+    s = settings()
+    jif, fpd = json.loads(r["jobs_in_flight"]), json.loads(r["frames_per_day"])
+    return Tenant(r["name"], tuple(json.loads(r["grants"])), s.tenant_jobs_in_flight if jif is None else jif,
+                  s.tenant_frames_per_day if fpd is None else fpd)
+
+
+LOCAL_TENANT = Tenant(LOCAL, ("uploads/",), None, None)
+
+
+_current: contextvars.ContextVar[Tenant | None] = contextvars.ContextVar("hoi_tenant", default=None)
+
+
+async def authenticate(request: Request,
+                       credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> Tenant | None:
+    """The calling tenant of a /v1 request (401 without a valid key); None on other routes, which stay open.
+    FastAPI runs it once per request, so a route that asks for it again gets the same tenant. Async, so that the
+    tenant it sets for `current_tenant` is seen by the route (its Redis read goes to the thread pool)."""
+    path = request.url.path
+    if path != "/v1" and not path.startswith("/v1/"):
+        return None
+    if not settings().auth:
+        tenant = LOCAL_TENANT
+    elif credentials is None:
+        raise _unauthorized("missing API key: send the header 'Authorization: Bearer KEY' (`hoi keys create`)")
+    else:
+        tenant = await run_in_threadpool(tenant_for_key, credentials.credentials)
+        if tenant is None:
+            raise _unauthorized("invalid or revoked API key", "invalid_token")
+    _current.set(tenant)
+    return tenant
+
+
+def current_tenant() -> Tenant | None:
+    """The tenant of the request being served (set by `authenticate`); None outside a /v1 request."""
+    return _current.get()
+
+
+# -- admission ------------------------------------------------------------------------------------------------
+def _frames_key(name: str, day: dt.date) -> str:
+    return f"hoi:frames:{name}:{day.isoformat()}"
+
+
+def _until_midnight() -> int:
+    now = dt.datetime.now(dt.timezone.utc)
+    nxt = dt.datetime.combine(now.date() + dt.timedelta(days=1), dt.time(), dt.timezone.utc)
+    return max(1, int((nxt - now).total_seconds()) + 1)
+
+
+def in_flight(name: str) -> int:
+    p = jobs.db().pipeline()
+    for state in ("queued", "running"):
+        p.zintercard(2, [f"hoi:jobs:{name}", f"hoi:state:{state}"])
+    return sum(p.execute())
+
+
+def _check_in_flight(tenant: Tenant) -> None:
+    if tenant.jobs_in_flight is not None:
+        n = in_flight(tenant.name)
+        if n >= tenant.jobs_in_flight:
+            raise HTTPException(429, f"tenant {tenant.name!r} has {n} jobs queued or running, its limit "
+                                     f"(HOI_TENANT_JOBS_IN_FLIGHT = {tenant.jobs_in_flight})",
+                                headers={"Retry-After": str(IN_FLIGHT_RETRY_S)})
+
+
+def admit(tenant: Tenant) -> None:
+    """Before any work on a submission: 429 when the tenant has its limit of jobs in flight, or of frames today."""
+    _check_in_flight(tenant)
+    if tenant.frames_per_day is not None:
+        used = int(jobs.db().get(_frames_key(tenant.name, dt.datetime.now(dt.timezone.utc).date())) or 0)
+        if used >= tenant.frames_per_day:
+            raise _frames_refusal(tenant, used, 0)
+
+
+def _frames_refusal(tenant: Tenant, used: int, asked: int) -> HTTPException:
+    return HTTPException(429, f"tenant {tenant.name!r} submitted {used} frames today; {asked} more is over its limit "
+                              f"of {tenant.frames_per_day} frames per day (HOI_TENANT_FRAMES_PER_DAY = "
+                              f"{tenant.frames_per_day})", headers={"Retry-After": str(_until_midnight())})
+
+
+def reserve_frames(tenant: Tenant, n: int) -> str | None:
+    """Count n frames against today's budget, atomically (two submissions can't both take the last frames);
+    returns the counter's key, for `release_frames` if the job is not created after all. (Two submissions validated
+    at once may both pass the jobs-in-flight check; the bound holds to within the gateway's concurrent uploads.)"""
+    _check_in_flight(tenant)  # again: others may have been accepted while this one was validated
+    if tenant.frames_per_day is None:
+        return None
+    key = _frames_key(tenant.name, dt.datetime.now(dt.timezone.utc).date())
+    p = jobs.db().pipeline()
+    p.incrby(key, n)
+    p.expire(key, 2 * 86400)
+    total, _ = p.execute()
+    if total > tenant.frames_per_day:
+        jobs.db().decrby(key, n)
+        raise _frames_refusal(tenant, total - n, n)
+    return key
+
+
+def release_frames(key: str | None, n: int) -> None:
+    if key:
+        jobs.db().decrby(key, n)
+
+
+# -- `hoi keys` -------------------------------------------------------------------------------------------------
+def _redis_errors(cmd):
+    def run(args) -> int:
+        import redis
+
+        try:
+            return cmd(args)
+        except redis.RedisError as e:
+            raise RuntimeError(f"Redis at HOI_REDIS_URL={settings().redis_url}: {e}") from None
+    return run
+
+
+def _cmd_create(args) -> int:
+    key = create(args.name, args.grant, args.jobs_in_flight, args.frames_per_day)
+    print(f"tenant {args.name} created; its API key (shown only now, only its SHA-256 is kept):\n{key}")
+    return 0
+
+
+def _cmd_list(args) -> int:
+    rows = tenants()
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    if not rows:
+        print("no tenants")
+    for r in rows:
+        created = dt.datetime.fromtimestamp(r["created"], dt.timezone.utc).isoformat(timespec="seconds")
+        print(f"{r['name']:<24} key {r['key_id']}…  created {created}  jobs in flight "
+              f"{r['jobs_in_flight'] or 'default'}  frames/day {r['frames_per_day'] or 'default'}  "
+              f"grants {' '.join(r['grants'])}")
+    return 0
+
+
+def _cmd_revoke(args) -> int:
+    if not revoke(args.name):
+        raise ValueError(f"no tenant {args.name!r}")
+    print(f"tenant {args.name}: key revoked")
+    return 0
+
+
+def add_commands(sub, bench) -> None:
+    k = sub.add_parser("keys", help="API keys of the job service's tenants (admin; talks to HOI_REDIS_URL)",
+                       description="Each tenant has one API key, stored as its SHA-256 in Redis (HOI_REDIS_URL). "
+                       "Clients send it as 'Authorization: Bearer KEY' on every /v1 request.")
+    ks = k.add_subparsers(dest="keys", required=True)
+    c = ks.add_parser("create", help="make a tenant and print its key (once)")
+    c.add_argument("name", help="tenant name: a-z 0-9 _ -")
+    c.add_argument("--grant", action="append", default=[], metavar="PREFIX",
+                   help="also let it read s3:// input under this key prefix of the bucket (repeatable; its own "
+                        "uploads/NAME/ is always granted)")
+    c.add_argument("--jobs-in-flight", type=int, help="its limit of queued + running jobs "
+                   "(default HOI_TENANT_JOBS_IN_FLIGHT)")
+    c.add_argument("--frames-per-day", type=int, help="its limit of frames per UTC day "
+                   "(default HOI_TENANT_FRAMES_PER_DAY)")
+    c.set_defaults(func=_redis_errors(_cmd_create))
+    ls = ks.add_parser("list", help="tenants, with a key id (the digest's start), never the key")
+    ls.add_argument("--json", action="store_true")
+    ls.set_defaults(func=_redis_errors(_cmd_list))
+    rv = ks.add_parser("revoke", help="delete a tenant's key; it stops working at once")
+    rv.add_argument("name")
+    rv.set_defaults(func=_redis_errors(_cmd_revoke))
