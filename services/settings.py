@@ -24,6 +24,9 @@ class Settings(BaseSettings):
     s3_access_key: str | None = Field(None, validation_alias=_env("HOI_S3_ACCESS_KEY", "AWS_ACCESS_KEY_ID"))
     s3_secret_key: str | None = Field(None, validation_alias=_env("HOI_S3_SECRET_KEY", "AWS_SECRET_ACCESS_KEY"))
     s3_region: str = Field("us-east-1", validation_alias=_env("HOI_S3_REGION", "AWS_DEFAULT_REGION"))
+    # the web page fetches artifacts through presigned URLs from its own origin: the bucket's CORS rule allows these
+    s3_cors_origins: str = Field("*", description="comma-separated origins allowed to GET the bucket's objects "
+                                 "from a browser (bucket CORS, set at start); empty: leave the bucket's CORS alone")
 
     chunk_size: int = Field(32, ge=1, description="core frames per chunk")
     max_upload_mb: float = Field(2048, gt=0, description="largest accepted upload")

@@ -123,6 +123,25 @@ class Store:
                 if e2.response.get("Error", {}).get("Code") not in ("BucketAlreadyOwnedByYou", "BucketAlreadyExists"):
                     raise
 
+        self.allow_browser_reads()
+
+    def allow_browser_reads(self) -> None:
+        """The bucket's CORS rule: browsers on HOI_S3_CORS_ORIGINS may GET objects through presigned URLs (the web
+        page). MinIO's community server has no bucket CORS (NotImplemented) and answers every origin unless
+        MINIO_API_CORS_ALLOW_ORIGIN says otherwise; a key without the permission leaves the bucket's rule as it is."""
+        origins = [o.strip() for o in self.s.s3_cors_origins.split(",") if o.strip()]
+        if not origins:
+            return
+        rule = {"AllowedOrigins": origins, "AllowedMethods": ["GET", "HEAD"], "AllowedHeaders": ["*"],
+                "ExposeHeaders": ["Content-Length", "Content-Type", "ETag"], "MaxAgeSeconds": 3600}
+        try:
+            self.client.put_bucket_cors(Bucket=self.bucket, CORSConfiguration={"CORSRules": [rule]})
+        except ClientError as e:
+            import logging
+
+            logging.getLogger(__name__).warning("bucket %s: CORS not set (%s); browsers fetch presigned URLs only "
+                                                "if the S3 server allows their origin itself", self.bucket, e)
+
     def check(self) -> None:
         self.client.head_bucket(Bucket=self.bucket)
 

@@ -396,3 +396,8 @@ def readyz(response: Response) -> dict:
 @app.get("/metrics")
 def prometheus_metrics() -> Response:
     return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+
+
+from . import events, web  # noqa: E402  (they read jobs through _job_or_404 above)
+for _router in (events.router, web.router):  # the live events stream; the web page and the input frames it shows
+    app.include_router(_router)

@@ -12,8 +12,12 @@ import io
 import tarfile
 import time
 
-from hoi.contract import frame_name, write_preview
+import cv2
 
+from hoi.contract import frame_name, write_preview
+from hoi.eval.consistency import SelfConsistency
+
+from .. import jobs
 from ..queue import app
 from ..worker import Cancelled, Chunk, output_key, run_chunk, task_options
 
@@ -28,6 +32,7 @@ def work(chunk: Chunk) -> tuple[int, dict]:
     t0 = time.perf_counter()
     T, wd = chunk.desc["n_frames"], chunk.workdir
     (wd / "completed").mkdir()
+    consistency = SelfConsistency()  # the manifest's no-ground-truth temporal score, the same as `hoi run`'s
     with tarfile.open(wd / "completed.tar", "w") as ct, tarfile.open(wd / "masks.tar", "w") as mt:
         for i in range(len(chunk.chunks_of(range(T)))):  # one chunk's hand-offs in memory at a time
             if chunk.should_stop():
@@ -38,9 +43,12 @@ def work(chunk: Chunk) -> tuple[int, dict]:
                 name = frame_name(t)
                 png = completed[f"completed/{name}"].tobytes()
                 (wd / "completed" / name).write_bytes(png)
+                consistency.add(cv2.cvtColor(cv2.imdecode(completed[f"completed/{name}"], cv2.IMREAD_UNCHANGED),
+                                             cv2.COLOR_BGRA2RGBA))
                 _add(ct, f"completed/{name}", png)
                 for kind in ("amodal", "occlusion"):
                     _add(mt, f"masks/{kind}/{name}", masks[f"{kind}/{name}"].tobytes())
+    jobs.update(chunk.job_id, self_consistency=consistency.result())  # into the manifest when the job ends
     t1 = time.perf_counter()
     write_preview([wd / "completed" / frame_name(t) for t in range(T)], wd / "completed.mp4", chunk.desc["fps"])
     t2 = time.perf_counter()

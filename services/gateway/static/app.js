@@ -1,0 +1,553 @@
+// The job service's page. Every request goes through the public API (/v1/...) a script would use, with the API key
+// (when one is saved) as Authorization: Bearer; artifacts come from their presigned URLs (no key: storage checks
+// the URL's own signature). Views: #/submit, #/jobs, #/jobs/ID (progress, then result), #/jobs/ID/3d.
+"use strict";
+
+const $ = (sel) => document.querySelector(sel);
+const STAGES = ["flow", "masking", "inpainting", "reconstruction"];
+const TERMINAL = ["succeeded", "failed", "cancelled"];
+
+// -- the API ---------------------------------------------------------------------------------------------------
+function apiKey() { return localStorage.getItem("hoi.apiKey") || ""; }
+function authHeaders() { const k = apiKey(); return k ? { Authorization: `Bearer ${k}` } : {}; }
+
+class ApiError extends Error {
+  constructor(status, detail) { super(detail); this.status = status; }
+}
+
+// the gateway's message, verbatim: FastAPI puts it in {"detail": "..."} (a list for its own validation errors)
+function detailOf(status, text) {
+  try {
+    const d = JSON.parse(text).detail;
+    if (typeof d === "string") return d;
+    if (d !== undefined) return JSON.stringify(d);
+  } catch (e) { /* not JSON */ }
+  return text || `HTTP ${status}`;
+}
+
+async function api(path, options = {}) {
+  const r = await fetch(path, { ...options, headers: { ...authHeaders(), ...(options.headers || {}) } });
+  if (!r.ok) {
+    const err = new ApiError(r.status, detailOf(r.status, await r.text()));
+    if (r.status === 401 || r.status === 403) notice(`${err.message} — enter an API key at the top right.`);
+    throw err;
+  }
+  return r;
+}
+const apiJson = async (path, options) => (await api(path, options)).json();
+
+// GET /v1/jobs/{id}/events: server-sent events read with fetch (EventSource can't send the Authorization header);
+// onJob gets each event's job JSON; resolves when the stream ends (the job ended) or is aborted.
+async function watchJob(id, onJob, signal) {
+  const r = await api(`/v1/jobs/${id}/events`, { signal, headers: { Accept: "text/event-stream" } });
+  const reader = r.body.pipeThrough(new TextDecoderStream()).getReader();
+  let buf = "";
+  for (;;) {
+    const { done, value } = await reader.read();
+    if (done) return;
+    buf += value.replace(/\r\n?/g, "\n");
+    let end;
+    while ((end = buf.indexOf("\n\n")) >= 0) {
+      const block = buf.slice(0, end);
+      buf = buf.slice(end + 2);
+      const data = block.split("\n").filter((l) => l.startsWith("data:")).map((l) => l.slice(5).replace(/^ /, ""));
+      if (data.length) onJob(JSON.parse(data.join("\n")));
+    }
+  }
+}
+
+// -- small helpers ---------------------------------------------------------------------------------------------
+function el(tag, attrs = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") e.className = v; else if (k.startsWith("on")) e.addEventListener(k.slice(2), v); else e.setAttribute(k, v);
+  }
+  for (const c of children) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  return e;
+}
+function setBar(bar, fraction, text) {
+  bar.hidden = false;
+  bar.querySelector("div").style.width = `${Math.round(100 * Math.max(0, Math.min(1, fraction)))}%`;
+  bar.querySelector("span").textContent = text;
+}
+function bar(fraction, text) {
+  const b = el("div", { class: "bar" }, el("div"), el("span"));
+  setBar(b, fraction, text);
+  return b;
+}
+function notice(text) { const n = $("#notice"); n.textContent = text; n.hidden = !text; }
+function fmtSeconds(s) {
+  if (!isFinite(s)) return "";
+  if (s < 60) return `${Math.round(s)} s`;
+  if (s < 3600) return `${Math.floor(s / 60)} min ${Math.round(s % 60)} s`;
+  return `${Math.floor(s / 3600)} h ${Math.round((s % 3600) / 60)} min`;
+}
+function fmtTime(t) { return t ? new Date(t * 1000).toLocaleString() : ""; }
+
+// -- routing ---------------------------------------------------------------------------------------------------
+let leaveView = () => {};
+function route() {
+  leaveView();
+  leaveView = () => {};
+  notice("");
+  for (const v of ["submit", "jobs", "job"]) $(`#view-${v}`).hidden = true;
+  const h = location.hash || "#/jobs";
+  let m;
+  $("#nav-submit").classList.toggle("active", h === "#/submit");
+  $("#nav-jobs").classList.toggle("active", h.startsWith("#/jobs"));
+  if (h === "#/submit") showSubmit();
+  else if ((m = h.match(/^#\/jobs\/([^/]+)(\/3d)?$/))) showJob(m[1], m[2] ? "3d" : "result");
+  else showJobs();
+}
+window.addEventListener("hashchange", route);
+
+// -- Submit ----------------------------------------------------------------------------------------------------
+const picked = { archive: null, video: null, masks: null };
+
+function showSubmit() { $("#view-submit").hidden = false; }
+
+function mode() { return document.querySelector("input[name=mode]:checked").value; }
+
+function describePicked() {
+  $("#archive-chosen").textContent = picked.archive ? `${picked.archive.name} (${fmtBytes(picked.archive.size)})` : "";
+  $("#video-chosen").textContent = [picked.video && `video: ${picked.video.name}`, picked.masks && `masks: ${picked.masks.name}`]
+    .filter(Boolean).join(" · ");
+}
+
+function setupSubmit() {
+  for (const r of document.querySelectorAll("input[name=mode]")) {
+    r.addEventListener("change", () => {
+      $("#mode-archive").hidden = mode() !== "archive";
+      $("#mode-video").hidden = mode() !== "video";
+    });
+  }
+  for (const name of ["archive", "video", "masks"]) {
+    $(`#${name}`).addEventListener("change", (e) => { picked[name] = e.target.files[0] || null; describePicked(); });
+  }
+  for (const [zone, assign] of [["#drop-archive", (files) => { picked.archive = files[0]; }],
+    ["#drop-video", (files) => {
+      for (const f of files) {
+        if (/^video\//.test(f.type) || /\.(mp4|avi|mov|mkv|webm)$/i.test(f.name)) picked.video = f; else picked.masks = f;
+      }
+    }]]) {
+    const z = $(zone);
+    z.addEventListener("dragover", (e) => { e.preventDefault(); z.classList.add("over"); });
+    z.addEventListener("dragleave", () => z.classList.remove("over"));
+    z.addEventListener("drop", (e) => {
+      e.preventDefault();
+      z.classList.remove("over");
+      if (e.dataTransfer.files.length) { assign([...e.dataTransfer.files]); describePicked(); }
+    });
+  }
+  $("#submit-form").addEventListener("submit", (e) => { e.preventDefault(); submit(); });
+}
+
+function submitForm() {
+  const form = new FormData();
+  if (mode() === "archive") {
+    if (picked.archive) form.append("archive", picked.archive, picked.archive.name);
+  } else {
+    if (picked.video) form.append("video", picked.video, picked.video.name);
+    if (picked.masks) form.append("masks", picked.masks, picked.masks.name);
+    form.append("prompt", $("#prompt").value);
+  }
+  // config: the JSON field, with the window field on top; sent as typed: the gateway says what is wrong with it
+  let config = $("#config").value.trim();
+  const w = $("#window").value.trim();
+  if (w) {
+    let obj = {};
+    try { obj = config ? JSON.parse(config) : {}; } catch (e) { obj = null; }
+    if (obj && typeof obj === "object") config = JSON.stringify({ ...obj, window: Number(w) });
+  }
+  if (config) form.append("config", config);
+  if ($("#chunk-size").value.trim()) form.append("chunk_size", $("#chunk-size").value.trim());
+  const recon = $("#recon").value;
+  if (recon === "off") form.append("reconstruction", "false");
+  else if (recon === "on") form.append("reconstruction", $("#recon-fields").value.trim() || "{}");
+  return form;
+}
+
+function submit() {
+  const err = $("#submit-error"), button = $("#submit-button"), progress = $("#upload-bar");
+  err.hidden = true;
+  const form = submitForm();
+  // XMLHttpRequest, not fetch: only it reports the upload's progress
+  const xhr = new XMLHttpRequest();
+  xhr.open("POST", "/v1/jobs");
+  for (const [k, v] of Object.entries(authHeaders())) xhr.setRequestHeader(k, v);
+  xhr.upload.onprogress = (e) => {
+    if (e.lengthComputable) setBar(progress, e.loaded / e.total, `uploading ${fmtBytes(e.loaded)} of ${fmtBytes(e.total)}`);
+  };
+  xhr.upload.onload = () => setBar(progress, 1, "uploaded; the gateway is validating and storing the input…");
+  xhr.onload = () => {
+    button.disabled = false;
+    if (xhr.status === 202) {
+      const job = JSON.parse(xhr.responseText);
+      progress.hidden = true;
+      location.hash = `#/jobs/${job.id}`;
+    } else {
+      progress.hidden = true;
+      err.textContent = detailOf(xhr.status, xhr.responseText);
+      err.dataset.status = xhr.status;
+      err.hidden = false;
+    }
+  };
+  xhr.onerror = () => {
+    button.disabled = false;
+    progress.hidden = true;
+    err.textContent = "the upload failed: no answer from the gateway";
+    err.hidden = false;
+  };
+  button.disabled = true;
+  setBar(progress, 0, "uploading…");
+  xhr.send(form);
+}
+
+// -- Jobs ------------------------------------------------------------------------------------------------------
+function overall(job) {
+  // share of the work done: the four stages weigh the same
+  if (job.state === "succeeded") return 1;
+  const p = job.progress || {};
+  let f = 0;
+  for (const s of STAGES) if (p[s]) f += p[s].chunks ? p[s].chunks_done / p[s].chunks : 0;
+  return f / STAGES.length;
+}
+
+function showJobs() {
+  $("#view-jobs").hidden = false;
+  let timer = null, stopped = false;
+  const refresh = async () => {
+    try {
+      const list = await apiJson("/v1/jobs?limit=50");
+      const body = $("#jobs-table tbody");
+      body.replaceChildren(...list.jobs.map((j) => el("tr", { "data-id": j.id, onclick: () => { location.hash = `#/jobs/${j.id}`; } },
+        el("td", {}, el("code", {}, j.id.slice(0, 10))), el("td", {}, j.name || ""),
+        el("td", {}, el("span", { class: `state ${j.state}` }, j.state)), el("td", {}, TERMINAL.includes(j.state) ? "" : j.stage),
+        el("td", {}, j.frames ?? ""), el("td", {}, bar(overall(j), `${Math.round(100 * overall(j))}%`)),
+        el("td", {}, fmtTime(j.created)))));
+      $("#jobs-more").textContent = list.total > list.jobs.length ? `${list.jobs.length} newest of ${list.total}` : "";
+    } catch (e) {
+      if (!(e instanceof ApiError)) notice(`jobs: ${e.message}`);
+    }
+    if (!stopped) timer = setTimeout(refresh, 2000); // the list polls; one job's page streams its events
+  };
+  refresh();
+  leaveView = () => { stopped = true; clearTimeout(timer); };
+}
+
+// -- One job -----------------------------------------------------------------------------------------------------
+let current = null; // {id, job, abort, result?: {...}, viewer?}
+
+function showJob(id, tab) {
+  $("#view-job").hidden = false;
+  if (!current || current.id !== id) {
+    if (current) current.abort.abort();
+    current = { id, job: null, abort: new AbortController(), events: 0 };
+    $("#job-id").textContent = id;
+    $("#job-name").textContent = "";
+    $("#job-state").textContent = "";
+    $("#stages").replaceChildren();
+    $("#job-error").hidden = true;
+    $("#job-tabs").hidden = true;
+    $("#result").hidden = true;
+    $("#view3d").hidden = true;
+    follow(current);
+  }
+  current.tab = tab;
+  showTab();
+}
+
+async function follow(c) {
+  $("#job-live").textContent = "connecting to the job's events…";
+  try {
+    await watchJob(c.id, (job) => { c.events++; renderJob(c, job); }, c.abort.signal);
+    if (c.job && TERMINAL.includes(c.job.state)) {
+      $("#job-live").textContent = `${c.job.state} · the events stream ended after ${c.events} event${c.events === 1 ? "" : "s"}`;
+    } else {
+      $("#job-live").textContent = "the events stream ended early; reload to reconnect";
+    }
+  } catch (e) {
+    if (e.name === "AbortError") return;
+    $("#job-live").textContent = "";
+    notice(`job ${c.id}: ${e.message}`);
+  }
+}
+
+function eta(p, frames, job) {
+  // from the chunks' own clock: frames done since the stage's first chunk started, against the job's last update
+  const started = p.per_chunk.map((c) => c.started).filter(Boolean);
+  if (!p.frames_done || !started.length || p.chunks_done === p.chunks) return "";
+  const elapsed = (job.updated || Date.now() / 1000) - Math.min(...started);
+  if (elapsed <= 0) return "";
+  return `· ETA ${fmtSeconds((elapsed * (frames - p.frames_done)) / p.frames_done)}`;
+}
+
+function renderJob(c, job) {
+  c.job = job;
+  $("#job-name").textContent = job.name || "";
+  const st = $("#job-state");
+  st.textContent = job.state;
+  st.className = `state ${job.state}`;
+  st.dataset.state = job.state;
+  // (an ended job's line is follow()'s, once its stream ends: a late answer to Cancel must not wipe it)
+  if (!TERMINAL.includes(job.state)) $("#job-live").textContent = `live · ${c.events} update${c.events === 1 ? "" : "s"} received`;
+  const frames = job.frames || 0;
+  $("#stages").replaceChildren(...STAGES.map((s) => {
+    const p = (job.progress || {})[s];
+    if (!p) return el("div");
+    const failed = p.per_chunk.some((x) => x.state === "failed");
+    const running = TERMINAL.includes(job.state) ? 0  // a chunk of an ended job may still say running
+      : p.per_chunk.filter((x) => x.state === "running" || x.state === "retrying").length;
+    // flow makes the pairs k -> k+1: one fewer than the frames
+    const total = s === "flow" ? Math.max(frames - 1, 0) : frames, unit = s === "flow" ? "frame pairs" : "frames";
+    const text = s === "reconstruction" && p.chunks_done === 0 && running ? "gathering, preview video, 3D training…"
+      : `${p.frames_done} / ${total} ${unit} · chunks ${p.chunks_done}/${p.chunks}`;
+    return el("div", { class: "stage", "data-stage": s }, el("b", {}, s), bar(total ? p.frames_done / total : 0, text),
+      el("span", { class: "muted" }, failed ? "failed" : running ? `${running} chunk${running > 1 ? "s" : ""} running ${eta(p, total, job)}` : ""));
+  }));
+  const err = $("#job-error");
+  if (job.error) {
+    err.textContent = `failed in stage ${job.error.stage}, chunk ${job.error.chunk}: ${job.error.message}`;
+    err.hidden = false;
+  } else err.hidden = true;
+  const cancel = $("#cancel");
+  cancel.hidden = TERMINAL.includes(job.state);
+  cancel.onclick = async () => {
+    cancel.disabled = true;
+    try { renderJob(c, await apiJson(`/v1/jobs/${c.id}`, { method: "DELETE" })); } catch (e) { notice(e.message); }
+    cancel.disabled = false;
+  };
+  if (job.state === "succeeded" && !c.result) {
+    c.result = loadResult(c).catch((e) => notice(`job ${c.id}: the result could not be loaded: ${e.message}`));
+    $("#job-tabs").hidden = false;
+    showTab();
+  }
+}
+
+function showTab() {
+  const c = current;
+  const tabs = $("#job-tabs");
+  $("#tab-result").classList.toggle("active", c.tab === "result");
+  $("#tab-3d").classList.toggle("active", c.tab === "3d");
+  $("#tab-result").href = `#/jobs/${c.id}`;
+  $("#tab-3d").href = `#/jobs/${c.id}/3d`;
+  if (tabs.hidden) return;
+  $("#result").hidden = c.tab !== "result";
+  $("#view3d").hidden = c.tab !== "3d";
+  if (c.tab === "3d") show3d(c);
+}
+
+// -- Result: artifacts, figures, the side-by-side player -----------------------------------------------------------
+async function loadResult(c) {
+  const arts = await apiJson(`/v1/jobs/${c.id}/artifacts`);
+  const byName = Object.fromEntries(arts.artifacts.map((a) => [a.name, a]));
+  c.artifacts = byName;
+  $("#downloads tbody").replaceChildren(...arts.artifacts.filter((a) => !/\/\d+\.png$/.test(a.name)).map((a) =>
+    el("tr", {}, el("td", {}, el("a", { href: a.url, download: a.name.split("/").pop() }, a.name)),
+      el("td", {}, fmtBytes(a.size)), el("td", {}, el("code", {}, a.sha256.slice(0, 16))))));
+  $("#tab-3d").hidden = !byName["object.splat"];
+  let manifest = {};
+  if (byName["manifest.json"]) {
+    const r = await fetch(byName["manifest.json"].url);
+    if (r.ok) manifest = await r.json(); else notice(`manifest.json: HTTP ${r.status} from storage`);
+  }
+  let recon = null;
+  if (byName["reconstruction.json"]) {
+    const r = await fetch(byName["reconstruction.json"].url);
+    if (r.ok) recon = await r.json();
+  }
+  figures(c.job, manifest, recon);
+  const frames = await frameSources(c.id, byName, c.job.frames || manifest.frames || 0);
+  player(c, frames);
+  return { manifest, frames };
+}
+
+function figures(job, m, recon) {
+  const rows = [["frames", m.frames ?? job.frames], ["size", m.height ? `${m.width} × ${m.height}` : (m.size ? `${m.size[1]} × ${m.size[0]}` : "")],
+    ["prompt", m.prompt ?? ""], ["chunks", m.n_chunks ? `${m.n_chunks} of ${m.chunk_size} frames` : ""]];
+  const sc = m.self_consistency;
+  rows.push(["self-consistency (warp error ×10³, lower is steadier)",
+    sc ? `${sc.warp_err.toFixed(2)} over ${sc.pairs} consecutive pairs (${sc.flow} flow between the completed frames, no ground truth)`
+      : "not in this manifest"]);
+  if (m.wall_seconds) rows.push(["wall time", `${m.wall_seconds.toFixed(1)} s`]);
+  const secs = m.stage_seconds || {};
+  for (const [k, v] of Object.entries(secs)) rows.push([`seconds: ${k}`, Number(v).toFixed(2)]);
+  if (recon) {
+    rows.push(["splat", `${recon.gaussians} Gaussians, ${recon.iterations} iterations, ${recon.rasterizer} rasterizer`]);
+    if (recon.held_out && recon.held_out.frames) rows.push(["splat held-out PSNR-M", `${recon.held_out.psnr_m.toFixed(2)} dB on ${recon.held_out.frames} frames`]);
+  }
+  $("#figures tbody").replaceChildren(...rows.filter((r) => r[1] !== "" && r[1] !== undefined)
+    .map(([k, v]) => el("tr", { "data-figure": k.split(" ")[0] }, el("th", {}, k), el("td", {}, v))));
+}
+
+// A tar (ustar) archive's files, as Blobs by name.
+function untar(buffer) {
+  const u8 = new Uint8Array(buffer), out = {};
+  const str = (a, b) => new TextDecoder().decode(u8.subarray(a, b)).replace(/\0.*$/s, "");
+  for (let at = 0; at + 512 <= u8.length;) {
+    if (u8[at] === 0) break;
+    const name = (str(at + 345, at + 500) ? str(at + 345, at + 500) + "/" : "") + str(at, at + 100);
+    const size = parseInt(str(at + 124, at + 136).trim() || "0", 8);
+    const type = String.fromCharCode(u8[at + 156] || 48);
+    if (type === "0" || type === "\0") out[name] = new Blob([u8.subarray(at + 512, at + 512 + size)], { type: "image/png" });
+    at += 512 + Math.ceil(size / 512) * 512;
+  }
+  return out;
+}
+
+async function frameSources(id, byName, T) {
+  // the outputs' frames: inside completed.tar and masks.tar (the service), or as files (`hoi view`)
+  const blobs = {};
+  for (const tar of ["completed.tar", "masks.tar"]) {
+    if (!byName[tar]) continue;
+    $("#frames-loaded").textContent = `fetching ${tar} (${fmtBytes(byName[tar].size)})…`;
+    const r = await fetch(byName[tar].url);
+    if (!r.ok) throw new Error(`${tar}: HTTP ${r.status} from storage`);
+    Object.assign(blobs, untar(await r.arrayBuffer()));
+  }
+  const name = (t) => String(t).padStart(5, "0") + ".png";
+  const src = (key) => (blobs[key] ? URL.createObjectURL(blobs[key]) : byName[key] ? byName[key].url : null);
+  const frames = [];
+  for (let t = 0; t < T; t++) {
+    frames.push({ completed: src(`completed/${name(t)}`), amodal: src(`masks/amodal/${name(t)}`),
+      occlusion: src(`masks/occlusion/${name(t)}`), input: `/v1/jobs/${id}/input/frames/${t}` });
+  }
+  return frames;
+}
+
+function loadImage(url, withKey) {
+  // input frames come from the API (with the key), outputs from storage or blobs
+  return (async () => {
+    let src = url;
+    if (withKey) {
+      const r = await api(url);
+      src = URL.createObjectURL(await r.blob());
+    }
+    const img = new Image();
+    img.src = src;
+    await img.decode();
+    return img;
+  })();
+}
+
+function player(c, frames) {
+  const T = frames.length;
+  const cache = new Map(); // "t:kind" -> Promise<Image|null>
+  const get = (t, kind) => {
+    const key = `${t}:${kind}`;
+    if (!cache.has(key)) {
+      const url = frames[t][kind];
+      cache.set(key, url ? loadImage(url, kind === "input").catch(() => null) : Promise.resolve(null));
+    }
+    return cache.get(key);
+  };
+  const fps = (c.result_fps = 12);
+  const scrub = $("#scrub"), label = $("#frame-label"), playBtn = $("#play");
+  scrub.max = Math.max(0, T - 1);
+  scrub.value = 0;
+  let t = 0, playing = false, timer = null, shown = -1;
+  const inputCanvas = $("#frame-input"), outCanvas = $("#frame-completed");
+
+  async function draw(k) {
+    const kinds = ["input", "completed"];
+    const overlay = $("#overlay").value;
+    if (overlay) kinds.push(overlay);
+    const [inp, out, mask] = await Promise.all(kinds.map((kind) => get(k, kind)));
+    if (k !== t) return; // a later frame was asked for meanwhile: both sides show the same frame, always
+    const ref = out || inp;
+    if (!ref) return;
+    for (const cv of [inputCanvas, outCanvas]) { cv.width = ref.naturalWidth; cv.height = ref.naturalHeight; }
+    const ci = inputCanvas.getContext("2d"), co = outCanvas.getContext("2d");
+    if (inp) ci.drawImage(inp, 0, 0, ref.naturalWidth, ref.naturalHeight);
+    else { ci.fillStyle = "#ccc"; ci.fillRect(0, 0, ref.naturalWidth, ref.naturalHeight); ci.fillStyle = "#555"; ci.fillText("input not available", 8, 16); }
+    checkerboard(co, ref.naturalWidth, ref.naturalHeight);
+    if (out) co.drawImage(out, 0, 0);
+    if (mask) for (const ctx of [ci, co]) tint(ctx, mask, overlay === "amodal" ? [37, 99, 201] : [230, 60, 30]);
+    label.textContent = `frame ${k + 1} / ${T}`;
+    shown = k;
+    inputCanvas.dataset.frame = outCanvas.dataset.frame = k;
+  }
+  const go = (k) => { t = (k + T) % T; scrub.value = t; draw(t); for (let j = 1; j <= 6 && T; j++) { get((t + j) % T, "input"); get((t + j) % T, "completed"); } };
+  scrub.oninput = () => go(Number(scrub.value));
+  $("#overlay").onchange = () => go(t);
+  playBtn.onclick = () => {
+    playing = !playing;
+    playBtn.textContent = playing ? "Pause" : "Play";
+    clearInterval(timer);
+    if (playing) timer = setInterval(() => { if (shown === t) go(t + 1); }, 1000 / fps);
+  };
+  c.abort.signal.addEventListener("abort", () => clearInterval(timer));
+  $("#frames-loaded").textContent = `${T} frames`;
+  if (T) go(0);
+}
+
+function checkerboard(ctx, w, h) {
+  for (let y = 0; y < h; y += 8) for (let x = 0; x < w; x += 8) {
+    ctx.fillStyle = ((x + y) / 8) % 2 ? "#c8c8c8" : "#f0f0f0";
+    ctx.fillRect(x, y, 8, 8);
+  }
+}
+
+function tint(ctx, mask, rgb) {
+  // the mask (0/255 PNG) as a translucent colour over what is drawn
+  const w = ctx.canvas.width, h = ctx.canvas.height;
+  const tmp = document.createElement("canvas");
+  tmp.width = w; tmp.height = h;
+  const t = tmp.getContext("2d");
+  t.drawImage(mask, 0, 0, w, h);
+  const img = t.getImageData(0, 0, w, h);
+  for (let i = 0; i < img.data.length; i += 4) {
+    const on = img.data[i] > 127;
+    img.data[i] = rgb[0]; img.data[i + 1] = rgb[1]; img.data[i + 2] = rgb[2]; img.data[i + 3] = on ? 110 : 0;
+  }
+  t.putImageData(img, 0, 0);
+  ctx.drawImage(tmp, 0, 0);
+}
+
+// -- 3D ---------------------------------------------------------------------------------------------------------
+async function show3d(c) {
+  if (!c.result) return;
+  await c.result;
+  if (!c.artifacts) return; // the result failed to load (the notice says why)
+  if (c.viewer || !c.artifacts["object.splat"]) {
+    if (!c.artifacts["object.splat"]) $("#splat-info").textContent = "this job has no object.splat (3D reconstruction needs camera.json)";
+    return;
+  }
+  const canvas = $("#splat-canvas");
+  try {
+    c.viewer = window.hoiViewer = new SplatViewer(canvas);
+  } catch (e) {
+    notice(e.message);
+    return;
+  }
+  const turntable = $("#turntable");
+  turntable.checked = true;
+  turntable.onchange = () => c.viewer.setAutoplay(turntable.checked);
+  c.viewer.onautoplay = (on) => { turntable.checked = on; };
+  $("#fit").onclick = () => c.viewer.fit();
+  c.viewer.onbudget = (drawn, n, scale) => {  // what the GPU keeps up with (a software renderer: little)
+    $("#splat-info").textContent = `${n} splats` + (drawn < n ? `; drawing the ${drawn} most visible` : "")
+      + (scale < 1 ? ` at ${Math.round(100 * scale)}% resolution` : "");
+  };
+  const a = c.artifacts["object.splat"];
+  const b = $("#splat-bar");
+  try {
+    const n = await c.viewer.load(a.url, (f, text) => setBar(b, f, text), a.size);
+    $("#splat-info").textContent = `${n} splats`;
+    canvas.dataset.splats = n;
+  } catch (e) {
+    notice(e.message);
+  }
+}
+
+// -- start -------------------------------------------------------------------------------------------------------
+$("#api-key").value = apiKey();
+$("#key-form").addEventListener("submit", (e) => {
+  e.preventDefault();
+  const k = $("#api-key").value.trim();
+  if (k) localStorage.setItem("hoi.apiKey", k); else localStorage.removeItem("hoi.apiKey");
+  notice("");
+  route();
+});
+setupSubmit();
+route();

@@ -1,0 +1,88 @@
+"""The web page (`/` and `/static/...`, plain files, no build step) and the one endpoint it needs beyond the job
+API: `GET /v1/jobs/{id}/input/frames/{t}`, an input frame, so the result view can show the input beside the output.
+
+The page talks to the service only through the public API (`/v1/...`, the artifacts' presigned URLs); nothing here
+is private to it. `hoi view` (services/view.py) serves the same files and the same routes for a `hoi run` output.
+"""
+from __future__ import annotations
+
+import io
+import json
+import tarfile
+from functools import lru_cache
+from pathlib import Path, PurePosixPath
+
+from fastapi import APIRouter, HTTPException
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, Response
+
+from ..storage import PACK_FRAMES, job_prefix, pack_key, shared_store
+
+STATIC = Path(__file__).with_name("static")
+router = APIRouter()
+
+IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp"}
+
+
+def static_file(path: str) -> FileResponse:
+    """A file under static/, never outside it."""
+    target = (STATIC / path).resolve()
+    if STATIC.resolve() not in target.parents or not target.is_file():
+        raise HTTPException(404, f"no static file {path!r}")
+    return FileResponse(target, headers={"Cache-Control": "no-cache"})
+
+
+@router.get("/", include_in_schema=False)
+def index() -> FileResponse:
+    return static_file("index.html")
+
+
+@router.get("/static/{path:path}", include_in_schema=False)
+def static(path: str) -> FileResponse:
+    return static_file(path)
+
+
+def browser_image(name: str, data: bytes) -> Response:
+    """An image a browser shows: PNG/JPEG/WebP as stored, anything else OpenCV reads re-encoded as PNG."""
+    ctype = IMAGE_TYPES.get(PurePosixPath(name).suffix.lower())
+    if ctype is None:
+        import cv2
+        import numpy as np
+
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        data, ctype = cv2.imencode(".png", img)[1].tobytes(), "image/png"
+    return Response(data, media_type=ctype, headers={"Cache-Control": "private, max-age=3600"})
+
+
+@lru_cache(maxsize=64)
+def _described(job_id: str) -> dict:
+    """input/sequence.json: written once at submission, never changed."""
+    return json.loads(shared_store().get(job_prefix(job_id) + "input/sequence.json"))
+
+
+def _input_frame(job_id: str, t: int) -> Response:
+    from . import app as gateway  # at call time: app.py includes this router
+
+    gateway._job_or_404(job_id)  # the same existence and ownership check as GET /v1/jobs/{id}
+    try:
+        desc = _described(job_id)
+    except KeyError:
+        raise HTTPException(404, f"job {job_id!r}: its input is gone") from None
+    if not 0 <= t < desc["n_frames"]:
+        raise HTTPException(404, f"job {job_id!r} has frames 0..{desc['n_frames'] - 1}, not {t}")
+    name = desc["frames"][t]
+    try:
+        with tarfile.open(fileobj=io.BytesIO(shared_store().get(pack_key(job_id, t // PACK_FRAMES)))) as pack:
+            data = pack.extractfile(name).read()
+    except KeyError:
+        raise HTTPException(404, f"job {job_id!r}: input frame {t} is gone") from None
+    return browser_image(name, data)
+
+
+@router.get("/v1/jobs/{job_id}/input/frames/{t}", response_class=Response,
+            responses={200: {"description": "the frame as uploaded (PNG or JPEG; other formats as PNG)",
+                             "content": {"image/png": {}, "image/jpeg": {}}},
+                       404: {"description": "unknown job or frame"}})
+async def input_frame(job_id: str, t: int) -> Response:
+    """Input frame t of a job (a video input: its decoded frame), as the workers read it."""
+    return await run_in_threadpool(_input_frame, job_id, t)

@@ -1,0 +1,145 @@
+"""`hoi view OUT`: the web page's result and 3D views for a `hoi run` output directory, with no services.
+
+A small read-only server with the gateway's own routes and shapes for one job, `local`: GET /v1/jobs,
+/v1/jobs/local, /v1/jobs/local/events (one event: the run already ended), /v1/jobs/local/artifacts (every file
+under OUT, each with its size, SHA-256 and a URL under /files/), and /v1/jobs/local/input/frames/{t} (from the input
+directory the manifest names, when it is still there). The page is the gateway's (services/gateway/static), so it
+behaves here as it does on the service; submitting is refused with a message saying where to submit.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+JOB_ID = "local"
+STAGES = ("flow", "masking", "inpainting", "reconstruction")
+
+
+def _job(out: Path) -> dict:
+    """The output's manifest, as GET /v1/jobs/{id} would describe the job."""
+    path = out / "manifest.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not found; `hoi view` takes the output directory of `hoi run`")
+    m = json.loads(path.read_text())
+    frames = m.get("frames") or 0
+    done = m.get("status") == "succeeded"
+    error = m.get("error")
+    return {"id": JOB_ID, "state": m.get("status", "failed"), "stage": STAGES[-1], "name": m.get("sequence", out.name),
+            "frames": frames, "chunk_size": frames or None, "n_chunks": 1, "config": m.get("config"),
+            "created": path.stat().st_mtime, "updated": path.stat().st_mtime,
+            "progress": {s: {"chunks_done": int(done), "chunks": 1,  # flow: the frame pairs k -> k+1
+                             "frames_done": (frames - (s == "flow")) if done and frames else 0,
+                             "per_chunk": [{"state": "done" if done else "failed"}]} for s in STAGES},
+            "error": {"stage": "run", "chunk": 0, "message": str(error)} if error else None}
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def make_app(out: str | Path):
+    """The FastAPI app serving OUT."""
+    from fastapi import FastAPI, HTTPException
+    from fastapi.responses import FileResponse, Response, StreamingResponse
+
+    from hoi.contract import encode_png, load_sequence
+
+    from .gateway.web import browser_image, static_file
+
+    out = Path(out).resolve()
+    _job(out)  # fail now, not on the first request
+    app = FastAPI(title=f"hoi view {out}", description="A `hoi run` output directory, read-only, through the job "
+                  "service's routes (one job, 'local').")
+
+    def job_or_404(job_id: str) -> dict:
+        if job_id != JOB_ID:
+            raise HTTPException(404, f"job {job_id!r} not found (`hoi view` serves one output, job {JOB_ID!r})")
+        return _job(out)
+
+    @app.get("/", include_in_schema=False)
+    def index():
+        return static_file("index.html")
+
+    @app.get("/static/{path:path}", include_in_schema=False)
+    def static(path: str):
+        return static_file(path)
+
+    @app.get("/v1/jobs")
+    def list_jobs(offset: int = 0, limit: int = 20):
+        jobs = [_job(out)][offset:offset + limit]
+        return {"jobs": jobs, "total": 1, "offset": offset, "limit": limit, "next": None}
+
+    @app.post("/v1/jobs")
+    def submit():
+        raise HTTPException(405, f"`hoi view` only shows {out}; submit jobs to the gateway (`hoi stack up`)")
+
+    @app.get("/v1/jobs/{job_id}")
+    def get_job(job_id: str):
+        return job_or_404(job_id)
+
+    @app.get("/v1/jobs/{job_id}/events", response_class=StreamingResponse)
+    def events(job_id: str):
+        data = json.dumps(job_or_404(job_id))  # the run has ended: one event, then the stream ends
+        return StreamingResponse(iter([f"data: {data}\n\n"]), media_type="text/event-stream")
+
+    @app.get("/v1/jobs/{job_id}/artifacts")
+    def artifacts(job_id: str):
+        job = job_or_404(job_id)
+        files = sorted(p for p in out.rglob("*") if p.is_file() and not p.name.startswith("."))
+        return {"id": JOB_ID, "state": job["state"], "artifacts": [
+            {"name": p.relative_to(out).as_posix(), "key": p.relative_to(out).as_posix(), "size": p.stat().st_size,
+             "sha256": _sha256(p), "url": f"/files/{p.relative_to(out).as_posix()}", "expires_at": ""}
+            for p in files]}
+
+    @app.get("/files/{path:path}", include_in_schema=False)
+    def files(path: str):
+        target = (out / path).resolve()
+        if out not in target.parents or not target.is_file():
+            raise HTTPException(404, f"{path}: not in {out}")
+        return FileResponse(target)
+
+    @app.get("/v1/jobs/{job_id}/input/frames/{t}")
+    def input_frame(job_id: str, t: int):
+        job_or_404(job_id)
+        source = json.loads((out / "manifest.json").read_text()).get("input")
+        try:
+            seq = load_sequence(source, check_masks=False, masks=False)
+        except Exception as e:
+            raise HTTPException(404, f"the input {source!r} this output was made from can't be read: {e}") from None
+        if not 0 <= t < seq.n_frames:
+            raise HTTPException(404, f"the input has frames 0..{seq.n_frames - 1}, not {t}")
+        if seq.frame_files is not None:
+            return browser_image(seq.frame_files[t].name, seq.frame_files[t].read_bytes())
+        return Response(encode_png(seq.frame(t)), media_type="image/png")
+
+    return app
+
+
+def cmd_view(args) -> int:
+    import uvicorn
+
+    from .stack import free_port
+
+    app = make_app(args.out)
+    port = args.port or free_port()
+    print(f"hoi view: {Path(args.out).resolve()} at http://{args.host}:{port}/#/jobs/{JOB_ID}  (Ctrl-C stops)",
+          flush=True)
+    uvicorn.run(app, host=args.host, port=port, log_level="warning")
+    return 0
+
+
+def add_commands(sub, bench) -> None:
+    v = sub.add_parser("view", help="show a `hoi run` output in the browser: the result and 3D views, no services",
+                       description="Serve OUT (a `hoi run` output directory) with the job service's web page: the "
+                       "input beside the completed target, the mask overlays, the manifest's figures, downloads, "
+                       "and the 3D splat viewer when OUT has object.splat (`hoi run --reconstruct`). Prints the URL "
+                       "to open; runs until stopped.")
+    v.add_argument("out", help="output directory of `hoi run`")
+    v.add_argument("--port", type=int, default=0, help="port to listen on (default: a free one)")
+    v.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    v.set_defaults(func=cmd_view)
