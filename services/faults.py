@@ -120,6 +120,7 @@ class FaultStack:
 
         self.root.mkdir(parents=True, exist_ok=True)
         self.redis_port, s3_port = stack_mod.free_port(), stack_mod.free_port()
+        self.s3_port = s3_port
         (self.root / "redis").mkdir(exist_ok=True)
         self.start_redis()
         self.procs["s3"] = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p",
@@ -441,9 +442,16 @@ def corpus_summary(fs: FaultStack) -> dict:
         from .bench_inputs import run_corpus
     except ImportError as e:
         return {"missing": f"no bad-input corpus to run (services/bench_inputs.run_corpus: {e})"}
+    from .storage import Store
+
     gw = next((p["pid"] for p in fs.stack.processes if p["name"] == "gateway"), None)
-    return run_corpus(fs.url, fs.stack.settings(), store=fs.stack.store(), gateway_pid=gw,
-                      tmp_dir=tempfile.gettempdir())
+    # the corpus checks S3 straight at the server, not through the proxy the faults cut
+    direct = Store(fs.stack.settings().model_copy(update={"s3_endpoint_url": f"http://127.0.0.1:{fs.s3_port}",
+                                                          "s3_read_timeout": 120}))
+    try:
+        return run_corpus(fs.url, fs.stack.settings(), store=direct, gateway_pid=gw, tmp_dir=tempfile.gettempdir())
+    except Exception as e:  # the fault table is still printed and written
+        return {"missing": f"the corpus run stopped: {type(e).__name__}: {e}"}
 
 
 def cmd_bench_faults(args) -> int:

@@ -79,6 +79,8 @@ def splat(chunk: Chunk, wd) -> float:
     cfg = recon_config(chunk.job["recon"])
     g, stats = reconstruct(frames, d["n_frames"], seq.camera.K, seq.camera.poses, d["fps"], d["name"], cfg,
                            seq.object_points(0), should_stop=chunk.should_stop)
+    if chunk.should_stop():  # before the turntable's renders (seconds, not stoppable)
+        raise Cancelled("stopped after training")
     write_outputs(g, stats, wd, seq.camera.K, seq.camera.poses, (d["height"], d["width"]), d["fps"], cfg.rasterizer)
     return time.perf_counter() - t0
 
