@@ -68,6 +68,10 @@ services:
     <<: *worker
     command: ["celery", "-A", "services.flow.tasks", "worker", "-Q", "flow", "-c", "1", "--without-gossip", "--without-mingle", "-l", "info"]
 
+  memory:
+    <<: *worker
+    command: ["celery", "-A", "services.memory.tasks", "worker", "-Q", "memory", "-c", "1", "--without-gossip", "--without-mingle", "-l", "info"]
+
   masking:
     <<: *worker
     command: ["celery", "-A", "services.masking.tasks", "worker", "-Q", "masking", "-c", "1", "--without-gossip", "--without-mingle", "-l", "info"]

@@ -8,6 +8,7 @@ scrape_configs:
   - job_name: workers
     dns_sd_configs:
       - {names: [flow], type: A, port: 9100}
+      - {names: [memory], type: A, port: 9100}
       - {names: [masking], type: A, port: 9100}
       - {names: [inpainting], type: A, port: 9100}
       - {names: [reconstruction], type: A, port: 9100}

@@ -23,7 +23,7 @@ import redis
 
 from .settings import settings
 
-STAGES = ("flow", "masking", "inpainting", "reconstruction")
+STAGES = ("flow", "memory", "masking", "inpainting", "reconstruction")
 STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 TERMINAL = ("succeeded", "failed", "cancelled")
 
@@ -34,7 +34,8 @@ def chunk_ranges(n_frames: int, chunk_size: int) -> list[range]:
 
 
 def stage_chunks(stage: str, n_chunks: int) -> int:
-    return 1 if stage == "reconstruction" else n_chunks
+    """Chunks of a stage: the job-level stages (the clip's shape memory, the 3D reconstruction) run once a job."""
+    return 1 if stage in ("memory", "reconstruction") else n_chunks
 
 
 _redis = None

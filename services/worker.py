@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 from hoi.amodal.btf_warping import unpack_motions
 from hoi.amodal.pipeline import PipelineConfig, backends, versions
+from hoi.amodal.shape_memory import ShapeMemory
 from hoi.contract import Sequence, encode_png, open_described
 
 from . import jobs, metrics
@@ -50,7 +51,8 @@ log = logging.getLogger("hoi.worker")
 
 
 def handoff_key(job_id: str, kind: str, chunk: int) -> str:
-    """What stage chunk `chunk` hands on: kind 'motion' (flow), 'masks' (masking), 'completed' (inpainting)."""
+    """What stage chunk `chunk` hands on: kind 'motion' (flow), 'memory' (the memory stage, for chunk `chunk` of the
+    stages after it), 'masks' (masking), 'completed' (inpainting)."""
     return f"{job_prefix(job_id)}work/{kind}/{chunk:04d}.npz"
 
 
@@ -121,8 +123,15 @@ class Chunk:
         """The same, merged (for hand-offs keyed by frame)."""
         return {k: v for arrays in self.handed_each(kind, frames) for k, v in arrays.items()}
 
-    def hand_on(self, kind: str, arrays: dict[str, np.ndarray]) -> None:
-        self.store.put(handoff_key(self.job_id, kind, self.index), encode_npz(arrays))
+    def hand_on(self, kind: str, arrays: dict[str, np.ndarray], index: int | None = None) -> None:
+        """Store what this chunk hands on (a job-level stage hands each chunk of the next stage its own `index`)."""
+        self.store.put(handoff_key(self.job_id, kind, self.index if index is None else index), encode_npz(arrays))
+
+    def memory(self) -> ShapeMemory | None:
+        """The clip's shape memory over this chunk's core frames, as the memory stage handed it on (None when the
+        job's config has none)."""
+        arrays = decode_npz(self.store.get(handoff_key(self.job_id, "memory", self.index)))
+        return ShapeMemory.unpack(arrays) if arrays else None
 
     def motions(self, pairs: range) -> Callable:
         """A MotionSource reading the flow stage's pair motions; fetched on first use (with points, the masking

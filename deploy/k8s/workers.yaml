@@ -35,6 +35,44 @@ spec:
     - type: redis
       metadata: {address: "redis:6379", databaseIndex: "0", listName: flow, listLength: "2"}
 ---
+# memory workers: consume the `memory` queue: one task a job, the clip's shape memory (a reduce between flow and
+# masking; it reads the whole clip's masks and frames, so it gets more memory than a chunk worker).
+apiVersion: apps/v1
+kind: Deployment
+metadata: {name: hoi-memory, labels: {app: hoi, component: memory}}
+spec:
+  replicas: 1
+  selector: {matchLabels: {app: hoi, component: memory}}
+  template:
+    metadata:
+      labels: {app: hoi, component: memory}
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9100"}
+    spec:
+      terminationGracePeriodSeconds: 60
+      containers:
+        - name: memory
+          image: hoi-amodal:latest
+          command: ["celery", "-A", "services.memory.tasks", "worker", "-Q", "memory", "-c", "1", "--without-gossip", "--without-mingle", "-l", "info"]
+          envFrom: [{configMapRef: {name: hoi-config}}, {secretRef: {name: hoi-s3}}]
+          env: [{name: HOI_METRICS_PORT, value: "9100"}, {name: HOI_MODELS_DIR, value: /models}]
+          volumeMounts: [{name: models, mountPath: /models, readOnly: true}]
+          ports: [{name: metrics, containerPort: 9100}]
+          resources: {requests: {cpu: "1", memory: 3Gi}, limits: {memory: 3Gi}}
+      # the weights of the learned backends, the same for every replica (jobs name them as KIND:/models/NAME)
+      volumes: [{name: models, persistentVolumeClaim: {claimName: hoi-models, readOnly: true}}]
+---
+# scale memory workers on the length of their Redis list (KEDA)
+apiVersion: keda.sh/v1alpha1
+kind: ScaledObject
+metadata: {name: hoi-memory, labels: {app: hoi, component: memory}}
+spec:
+  scaleTargetRef: {name: hoi-memory}
+  minReplicaCount: 1
+  maxReplicaCount: 8
+  triggers:
+    - type: redis
+      metadata: {address: "redis:6379", databaseIndex: "0", listName: memory, listLength: "2"}
+---
 # masking workers: consume the `masking` queue, one chunk at a time.
 apiVersion: apps/v1
 kind: Deployment

@@ -99,9 +99,11 @@ def cmd_synth(args) -> int:
 
     if args.from_video:
         frames, masks = args.from_video
-        out = synth_from_video(frames, masks, args.out, seed=args.seed, max_frames=args.frames)
+        out = synth_from_video(frames, masks, args.out, seed=args.seed, max_frames=args.frames,
+                               occluder=args.occluder)
     else:
-        out = synth_sequence(args.out, frames=args.frames or 48, seed=args.seed, size=args.size)
+        out = synth_sequence(args.out, frames=args.frames or 48, seed=args.seed, size=args.size, target=args.target,
+                             points=args.points)
     meta = json.loads((Path(out) / "meta.json").read_text())
     r = meta["occlusion_ratio"]
     print(f"wrote {len(r)} frames to {out}; occlusion ratio of the target {min(r):.0%}..{max(r):.0%}, "
@@ -127,32 +129,61 @@ def cmd_eval(args) -> int:
             raise InputError(f"{path}: missing or not an RGBA image")
         scorer.add(t, cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA))
     r = scorer.result()
-    print(f"IoU {r['iou']:.1f}%  PSNR(hidden) {r['psnr_hidden']:.2f} dB  warp error {r['warp_err']:.1f}e-3  "
-          f"TC-NCC {r['tc_ncc']:.3f}  over {r['frames']} frames")
+    print(f"IoU {r['iou']:.1f}%  coverage {r['coverage']:.1f}%  PSNR(hidden) {r['psnr_hidden']:.2f} dB  "
+          f"PSNR(claimed) {r['psnr_claimed']:.2f} dB  warp error {r['warp_err']:.1f}e-3  TC-NCC {r['tc_ncc']:.3f}  "
+          f"over {r['frames']} frames")
     if args.json:
         Path(args.json).write_text(json.dumps(r, indent=2))
     return 0
 
 
 def cmd_bench_amodal(args) -> int:
-    from .eval.amodal import bench_amodal, format_table
+    from .eval.amodal import (
+        AMODAL_ROWS,
+        REAL_ROWS,
+        bench_amodal,
+        format_per_sequence,
+        format_table,
+        shared_data,
+    )
 
-    result = bench_amodal([Path(d) for d in args.data] if args.data else None)
+    if args.suite == "real" and not args.data and shared_data() is None:
+        print("hoi bench amodal --suite real: skipped: ../shared/data (or HOI_SHARED_DATA) is not here")
+        return 0
+    rows = REAL_ROWS if args.suite == "real" else AMODAL_ROWS
+    if args.row:
+        unknown = [r for r in args.row if r not in rows]
+        if unknown:
+            raise ValueError(f"--row: unknown {unknown}; rows of this suite: {list(rows)}")
+        rows = {r: rows[r] for r in args.row}
+    result = bench_amodal([Path(d) for d in args.data] if args.data else None, rows=rows, suite=args.suite,
+                          work=Path(args.work) if args.work else None)
     print(format_table(result))
+    print()
+    print(format_per_sequence(result))
     if args.json:
         write_json(args.json, result)
     return 0
 
 
 def cmd_bench_speed(args) -> int:
-    from .eval.speed import bench_speed
+    from .eval.speed import bench_speed, bench_speed_real
+
+    def show(r, what):
+        shares = ", ".join(f"{k} {v:.0%}" for k, v in r["stage_share"].items())
+        print(f"{what}: {r['size'][1]}x{r['size'][0]}, {r['frames']} frames, window {r['config']['window']}, flow "
+              f"{r['config']['flow']}: {r['fps']:.2f} frames/s on one core, peak RSS {r['peak_rss_mb']:.0f} MB\n"
+              f"  time: {shares}")
 
     r = bench_speed(size=args.size, frames=args.frames, data=Path(args.data) if args.data else None)
-    shares = ", ".join(f"{k} {v:.0%}" for k, v in r["stage_share"].items())
-    print(f"{r['size'][1]}x{r['size'][0]}, {r['frames']} frames, window {r['config']['window']}, flow "
-          f"{r['config']['flow']}: {r['fps']:.2f} frames/s on one core, peak RSS {r['peak_rss_mb']:.0f} MB\n  time: {shares}")
+    show(r, args.data or "procedural")
+    real = [] if args.data or args.no_real else bench_speed_real()
+    for row in real:
+        show(row, row["sequence"])
+    if not real and not args.data and not args.no_real:
+        print("real footage: skipped: ../shared/data (or HOI_SHARED_DATA) is not here")
     if args.json:
-        write_json(args.json, r)
+        write_json(args.json, {**r, "real": real})
     return 0
 
 
@@ -245,7 +276,7 @@ def cmd_segment(args) -> int:
 # Commands whose code lives in services/ (the core never imports it at module level): each module named here has
 # add_commands(sub, bench), which adds its subcommands to `hoi` (sub) and to `hoi bench` (bench), and keeps its own
 # imports light until one of them runs.
-SERVICE_COMMANDS: tuple[str, ...] = ("services.client", "services.auth", "services.faults", "services.view")
+SERVICE_COMMANDS: tuple[str, ...] = ("services.client", "services.auth", "services.view", "services.faults")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -263,7 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "raft-large:FILE")
     r.add_argument("--attention", choices=("per_position", "paper", "mean"), help="fusion attention form")
     r.add_argument("--motion", choices=("target", "flow"), help="target-layer motion (default) or raw flow")
-    r.add_argument("--completer", choices=("temporal", "spatial"), help="completion backend")
+    r.add_argument("--completer", choices=("temporal", "spatial", "spatial-target"),
+                   help="completion backend: temporal (default), or a per-frame Telea baseline from the whole frame "
+                   "(spatial) or from the target's own pixels (spatial-target)")
     r.add_argument("--config", help="JSON file of pipeline config fields (flags override it)")
     r.add_argument("--threads", action="store_true", help="limit OpenCV and BLAS to one thread")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -294,6 +327,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", type=_size, default=(240, 320), help="WxH of a procedural sequence (default 320x240)")
     s.add_argument("--from-video", nargs=2, metavar=("FRAMES", "MASKS"),
                    help="directories of real frames and target masks (0/255 PNG)")
+    s.add_argument("--target", choices=("object", "human"), default="object",
+                   help="procedural: the box is the target, carried by the figure (default), or the figure is the "
+                   "target, hidden by the box it holds (non-rigid; no camera.json or points/)")
+    s.add_argument("--points", choices=("estimated", "exact"), default="estimated",
+                   help="procedural object: points/ with an estimator's errors (scale, offset, noise, a missing part; "
+                   "the exact ones go to gt/points/) (default), or exact")
+    s.add_argument("--occluder", choices=("bars", "hand"), default="bars",
+                   help="with --from-video: 'bars', the articulated figure sweeping across the target (default), or "
+                   "'hand', a hand that grips the target, moves with it and slides slowly across it")
     s.set_defaults(func=cmd_synth)
 
     e = sub.add_parser("eval", help="score an output directory against the input's ground truth")
@@ -304,13 +346,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
     ba = b.add_parser("amodal", help="ablation table on the synthetic suite or given sequences")
-    ba.add_argument("--data", action="append", help="sequence directory with gt/ (repeatable; default: synthetic suite)")
+    ba.add_argument("--data", action="append", help="sequence directory with gt/ (repeatable; default: the suite's)")
+    ba.add_argument("--suite", choices=("synthetic", "real"), default="synthetic",
+                    help="synthetic: procedural sequences (default); real: the DAVIS sequences of ../shared/data with "
+                    "the bars and the hand occluder, no points (skipped when ../shared is not there)")
+    ba.add_argument("--row", action="append", help="run only this row (repeatable; default: every row of the suite)")
+    ba.add_argument("--work", help="where the suite's sequences are made and kept (default: a temporary directory)")
     ba.add_argument("--json", help="write the full results here")
     ba.set_defaults(func=cmd_bench_amodal)
     bs = b.add_parser("speed", help="frames/s and peak memory of the default pipeline on one core")
     bs.add_argument("--size", type=_size, default=(480, 854), help="WxH (default 854x480)")
     bs.add_argument("--frames", type=int, default=60)
     bs.add_argument("--data", help="use this sequence instead of synthesising one")
+    bs.add_argument("--no-real", action="store_true", help="skip the real 854x480 sequences of ../shared/data")
     bs.add_argument("--json", help="write the results here")
     bs.set_defaults(func=cmd_bench_speed)
     bv = b.add_parser("service", help="throughput, latency and S3 bytes through a local stack, W=1 and W=2",

@@ -22,25 +22,34 @@ from ..contract import load_sequence
 from ..threads import limit_threads
 from .metrics import SequenceScorer
 
-# One row per method: the structure of the paper's ablation tables, plus the baseline and the upper bound.
+ORACLE_FLOW = "oracle_flow"  # row keys, not config fields
+EXACT_POINTS = "exact_points"  # the sequence's exact points (gt/points/) in place of the estimated points/
+NOISY_MASKS = "noisy_masks"  # a copy of the sequence whose masks carry a segmenter's errors (synth.perturb)
+
+# One row per method: the structure of the paper's ablation tables, plus the baselines, the oracles and the upper
+# bound. The synthetic suite's points/ are an estimator's (synth.perturb), not the exact surface.
 AMODAL_ROWS: dict[str, dict] = {
     "ours": {},
+    "ours, exact points (oracle)": {EXACT_POINTS: True},
+    "ours, noisy masks": {NOISY_MASKS: True},
+    "ours, no shape memory (window only)": {"memory": False},
     "ours, no warping": {"warping": False},
     "ours, no attention (mean)": {"attention": "mean"},
     "ours, paper-form attention": {"attention": "paper"},
     "ours, raw flow (no target layer)": {"motion": "flow"},
     "ours, temporal M_projected (no points)": {"projection": "temporal"},
     "ours, inpaint whole occluder": {"completion_region": "occluder"},
-    "per-frame spatial (Telea)": {"completer": "spatial"},
+    "per-frame Telea, whole frame": {"completer": "spatial"},
+    "per-frame Telea, target's pixels": {"completer": "spatial-target"},
     "ours + GT masks (upper bound)": {"masks": "gt"},
 }
 
 # The real suite: ours against per-frame fills given the same masks, the best a per-frame fill can do (the true
 # shape), and the best pure propagation can do (dense flow computed on the occluder-free frames, the only row that
 # reads them; the masks are still the method's own).
-ORACLE_FLOW = "oracle_flow"  # a row key, not a config field
 REAL_ROWS: dict[str, dict] = {
     "ours": {},
+    "ours, no shape memory (window only)": {"memory": False},
     "per-frame Telea, target's pixels": {"completer": "spatial-target"},
     "per-frame Telea, whole frame": {"completer": "spatial"},
     "per-frame Telea, target's pixels, GT shape (best per-frame)": {"completer": "spatial-target", "masks": "gt"},
@@ -94,7 +103,10 @@ def _peak_rss_mb() -> float:
 def _score_child(seq_dir: str, config: dict, conn) -> None:
     try:
         limit_threads()
+        config = dict(config)
         seq = load_sequence(seq_dir)
+        if config.pop(EXACT_POINTS, False):
+            seq.points_files = sorted((Path(seq_dir) / "gt" / "points").glob("*.ply"))
         scorer = SequenceScorer(seq)
         scoring = [0.0]
 
@@ -109,7 +121,6 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
             scoring[0] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        config = dict(config)
         if config.pop(ORACLE_FLOW, False):  # the method's masks, then completion along the clean frames' flow
             cfg = PipelineConfig(**config)
             found = {}
@@ -147,15 +158,31 @@ def run_isolated(seq_dir: str, config: dict) -> dict:
 
 
 def synthetic_suite(root: Path, seeds=(0, 1, 2), frames: int = 48) -> list[Path]:
+    """The box carried by the figure (seeds 0, 1, 2; estimated points), and the figure as the target behind the box
+    it holds (seed 0; non-rigid, no points)."""
     from ..synth.scene import synth_sequence
 
     dirs = []
-    for s in seeds:
-        d = root / f"synth-{s}"
+    for target, s in [("object", s) for s in seeds] + [("human", seeds[0])]:
+        d = root / (f"synth-{s}" if target == "object" else f"synth-human-{s}")
         if not (d / "meta.json").is_file():
-            synth_sequence(d, frames=frames, seed=s)
+            synth_sequence(d, frames=frames, seed=s, target=target)
         dirs.append(d)
     return dirs
+
+
+def _variant(d: Path, cfg: dict) -> Path | None:
+    """The sequence directory a row runs on (None: the row does not apply to d)."""
+    if cfg.get(EXACT_POINTS):
+        return d if (d / "gt" / "points").is_dir() else None
+    if cfg.get(NOISY_MASKS):
+        from ..synth.perturb import noisy_masks
+
+        noisy = d.parent / f"{d.name}-noisy-masks"
+        if not (noisy / "meta.json").is_file():
+            noisy_masks(d, noisy)
+        return noisy
+    return d
 
 
 def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = None, progress: bool = True,
@@ -183,9 +210,12 @@ def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = 
         for name, cfg in rows.items():
             if cfg.get("projection") == "temporal" and seq.points_files is None:
                 continue  # the same as "ours" where there are no points
+            where = _variant(Path(d), cfg)
+            if where is None:
+                continue
             if progress:
                 print(f"  {seq.name}: {name} ...", flush=True)
-            results.setdefault(name, []).append({"sequence": seq.name, **run_isolated(str(d), cfg)})
+            results.setdefault(name, []).append({"sequence": seq.name, **run_isolated(str(where), cfg)})
     if tmp is not None:
         tmp.cleanup()
     return {"rows": {name: _pool(runs) for name, runs in results.items()}, "per_sequence": results,

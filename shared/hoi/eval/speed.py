@@ -21,7 +21,33 @@ def bench_speed(size: tuple[int, int] = (480, 854), frames: int = 60, config: di
     r = run_isolated(str(data), config or {})
     if tmp is not None:
         tmp.cleanup()
+    else:
+        from ..contract import load_sequence
+
+        seq = load_sequence(data, check_masks=False)
+        size = (seq.height, seq.width)
     total = sum(v for k, v in r["stages"].items() if k != "write")
-    return {"size": list(size), "frames": r["frames"], "fps": r["frames"] / total,
+    return {"size": list(size), "frames": r["frames"], "fps": r["frames"] / total, "data": str(data) if tmp is None
+            else "procedural",
             "stage_share": {k: v / total for k, v in sorted(r["stages"].items(), key=lambda kv: -kv[1]) if k != "write"},
             "peak_rss_mb": r["peak_rss_mb"], "config": {**asdict(PipelineConfig()), **(config or {})}}
+
+
+def bench_speed_real(sequences=("car-roundabout", "drift-chicane", "blackswan"), occluder: str = "hand",
+                     config: dict | None = None) -> list[dict]:
+    """The same on the real 854x480 sequences of ../shared/data with a composited occluder ([] when it is absent):
+    real footage costs more than the procedural scene (larger targets, more mask registration, the memory)."""
+    from ..synth.from_video import synth_from_video
+    from .amodal import shared_data
+
+    shared = shared_data()
+    if shared is None:
+        return []
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="hoi-speed-") as tmp:
+        for name in sequences:
+            src = shared / f"davis-{name}"
+            if src.is_dir():
+                d = synth_from_video(src / "frames", src / "masks", Path(tmp) / name, occluder=occluder)
+                rows.append({"sequence": f"{name}-{occluder}", **bench_speed(data=d, config=config)})
+    return rows

@@ -173,9 +173,23 @@ def sample_box_surface(size, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple[int, int] = (240, 320),
-                   prompt: str = "a box") -> Path:
-    """A procedural HOI sequence with exact ground truth; `size` is (height, width)."""
+                   prompt: str | None = None, target: str = "object", points: str = "estimated") -> Path:
+    """A procedural HOI sequence with exact ground truth; `size` is (height, width).
+
+    target "object": the box is the target, the figure carrying it the occluder; with camera.json, and points/ that
+    are an estimator's (perturb.estimated_points; the exact ones in gt/points/), or exact with points="exact".
+    target "human": the figure is the target (non-rigid), the box, held in front of it, the occluder; no camera.json
+    or points/ (the box's pose is not the target's)."""
     from trimesh import PointCloud
+
+    from .perturb import estimated_points
+
+    if target not in ("object", "human"):
+        raise ValueError(f"target {target!r}; expected object or human")
+    if points not in ("estimated", "exact"):
+        raise ValueError(f"points {points!r}; expected estimated or exact")
+    prompt = prompt or ("a box" if target == "object" else "a person")
+    human = target == "human"
 
     out = _fresh(out)
     H, W = size
@@ -187,14 +201,18 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
                 SHIRT: procedural_texture(rng, 128, base=rng.uniform(0.1, 0.9, 3), stripes=True),
                 SKIN: procedural_texture(rng, 64, base=(0.85, 0.65, 0.5), stripes=True),
                 PANTS: procedural_texture(rng, 128, base=rng.uniform(0.05, 0.4, 3), stripes=True)}
-    z_bg, z_obj, z_fig = 9.0, 3.2, 2.3
+    z_bg, z_obj, z_fig = (9.0, 2.3, 3.2) if human else (9.0, 3.2, 2.3)
+    if human:  # a smaller box, held in front of the figure: it hides part of the body, not all of it
+        box = box * 0.6
     bg_half = np.array([W / 2 / f, H / 2 / f]) * z_bg * 1.1
     bg = Part(np.array([[-bg_half[0], -bg_half[1], z_bg], [bg_half[0], -bg_half[1], z_bg],
                         [bg_half[0], bg_half[1], z_bg], [-bg_half[0], bg_half[1], z_bg]]),
               np.array([[0, 1, 2], [0, 2, 3]]), np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]]),
               np.zeros((2, 3)), BACKGROUND)
     ph = rng.uniform(0, 2 * np.pi, 6)
-    points = sample_box_surface(box, 3000, rng)
+    surface = sample_box_surface(box, 3000, rng)
+    # the estimator's errors from a generator of their own, so the frames do not depend on `points`
+    estimated = estimated_points(surface, np.random.default_rng([seed, 3]))
     poses, stats = [], []
     span = 0.5 * z_obj * W / (2 * f)
     for t in range(frames):
@@ -211,20 +229,27 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
         fig = figure_parts(np.array([fig_x, 0.1, z_fig]), 1.0, 2 * np.pi * 2.0 * s + ph[5],
                            reach=0.5 + 0.5 * np.sin(2 * np.pi * 0.9 * s + ph[4]))
         rgb, mat = render([bg, obj] + fig, textures, K, H, W)
-        gt_rgb, gt_mat = render([bg, obj], textures, K, H, W)
-        amodal, visible = gt_mat == OBJECT, mat == OBJECT
-        occluder = mat >= SHIRT
+        if human:
+            gt_rgb, gt_mat = render([bg] + fig, textures, K, H, W)
+            amodal, visible, occluder = gt_mat >= SHIRT, mat >= SHIRT, mat == OBJECT
+        else:
+            gt_rgb, gt_mat = render([bg, obj], textures, K, H, W)
+            amodal, visible, occluder = gt_mat == OBJECT, mat == OBJECT, mat >= SHIRT
         name = frame_name(t)
         _write_png(out / "frames" / name, (rgb * 255).round().astype(np.uint8))
         _write_png(out / "masks" / "target" / name, visible)
         _write_png(out / "masks" / "occluder" / name, occluder)
         _write_png(out / "gt" / "amodal" / name, amodal)
         _write_png(out / "gt" / "target_rgb" / name, (gt_rgb * 255).round().astype(np.uint8))
-        (out / "points").mkdir(exist_ok=True)
-        PointCloud(points).export(out / "points" / f"{t:05d}.ply")
+        if not human:
+            for d, pts in (("points", estimated if points == "estimated" else surface), ("gt/points", surface)):
+                (out / d).mkdir(parents=True, exist_ok=True)
+                PointCloud(pts).export(out / d / f"{t:05d}.ply")
         stats.append(1 - visible.sum() / max(amodal.sum(), 1))
-    (out / "camera.json").write_text(json.dumps({"K": K.tolist(), "poses": [p.tolist() for p in poses],
-                                                 "points_frame": "object"}))
-    (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": 15, "name": f"synth-{seed}",
+    if not human:
+        (out / "camera.json").write_text(json.dumps({"K": K.tolist(), "poses": [p.tolist() for p in poses],
+                                                     "points_frame": "object"}))
+    name = f"synth-{seed}" if not human else f"synth-human-{seed}"
+    (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": 15, "name": name,
                                                "occlusion_ratio": [round(float(r), 4) for r in stats]}))
     return out

@@ -1,0 +1,81 @@
+"""The synthetic inputs that do not hand the method the answer: estimated points, a segmenter's masks, the human as
+the target, and the hand occluder over real-looking footage."""
+import json
+
+import numpy as np
+from hoi.contract import encode_png, frame_name, load_sequence
+from hoi.synth.from_video import hand_mask, synth_from_video
+from hoi.synth.perturb import MISSING, estimated_points, noisy_masks
+from hoi.synth.scene import sample_box_surface, synth_sequence
+
+
+def test_estimated_points_have_an_estimators_errors_and_are_repeatable():
+    rng = np.random.default_rng(0)
+    exact = sample_box_surface((0.8, 0.6, 0.5), 3000, rng)
+    a = estimated_points(exact, np.random.default_rng(1))
+    b = estimated_points(exact, np.random.default_rng(1))
+    np.testing.assert_array_equal(a, b)
+    assert 0.75 * len(exact) < len(a) < len(exact)  # a part is missing
+    size = np.ptp(exact, 0).max()
+    assert MISSING * size > 0.05
+    # off the true surface: every point moved (noise), and not by a mere shuffle
+    assert np.abs(np.ptp(a, 0) / np.ptp(exact, 0) - 1).max() > 0.005
+
+
+def test_synthetic_sequence_points_are_estimated_by_default_and_exact_in_gt(tmp_path):
+    seq = load_sequence(synth_sequence(tmp_path / "s", frames=3, seed=0, size=(48, 64)))
+    est, exact = seq.points(0), None
+    import trimesh
+
+    exact = np.asarray(trimesh.load(tmp_path / "s" / "gt" / "points" / "00000.ply").vertices)
+    assert len(est) < len(exact)
+    exact_seq = synth_sequence(tmp_path / "e", frames=3, seed=0, size=(48, 64), points="exact")
+    # the frames do not depend on the points' kind
+    assert (tmp_path / "s" / "frames" / "00002.png").read_bytes() == (exact_seq / "frames" / "00002.png").read_bytes()
+
+
+def test_human_target_sequence_has_the_figure_as_target_and_the_box_as_occluder(tmp_path):
+    root = synth_sequence(tmp_path / "h", frames=6, seed=0, size=(96, 128), target="human")
+    seq = load_sequence(root)
+    assert seq.camera is None and seq.points_files is None
+    assert json.loads((root / "meta.json").read_text())["prompt"] == "a person"
+    hidden = [(seq.gt_amodal(t) & seq.occluder_mask(t)).sum() for t in range(6)]
+    assert max(hidden) > 50  # the box hides part of the figure
+    for t in range(6):
+        assert not (seq.target_mask(t) & seq.occluder_mask(t)).any()
+        assert (seq.target_mask(t) <= seq.gt_amodal(t)).all()
+
+
+def test_noisy_masks_differ_keep_the_layout_and_never_overlap(tiny_seq, tmp_path):
+    noisy = load_sequence(noisy_masks(tiny_seq, tmp_path / "n"))
+    exact = load_sequence(tiny_seq)
+    assert noisy.n_frames == exact.n_frames
+    changed = 0
+    for t in range(exact.n_frames):
+        v, o = noisy.target_mask(t), noisy.occluder_mask(t)
+        assert not (v & o).any()
+        changed += int((v != exact.target_mask(t)).sum())
+        np.testing.assert_array_equal(noisy.gt_amodal(t), exact.gt_amodal(t))
+    assert changed > 100
+
+
+def test_hand_occluder_grips_the_target_for_many_frames(tmp_path):
+    """A target drifting right; the hand follows it, so the same side stays hidden for most of the clip."""
+    H, W, T = 90, 160, 20
+    for t in range(T):
+        frame = np.full((H, W, 3), 90, np.uint8)
+        mask = np.zeros((H, W), bool)
+        mask[30:70, 30 + 2 * t:90 + 2 * t] = True
+        frame[mask] = (200, 60, 60)
+        for d, img in (("frames", frame), ("masks", mask)):
+            (tmp_path / "src" / d).mkdir(parents=True, exist_ok=True)
+            (tmp_path / "src" / d / frame_name(t)).write_bytes(encode_png(img))
+    out = synth_from_video(tmp_path / "src" / "frames", tmp_path / "src" / "masks", tmp_path / "out", occluder="hand")
+    seq = load_sequence(out)
+    ratios = json.loads((out / "meta.json").read_text())["occlusion_ratio"]
+    assert min(ratios) > 0.1 and len(ratios) == T
+    for t in range(T):
+        assert not (seq.target_mask(t) & seq.occluder_mask(t)).any()
+        np.testing.assert_array_equal(seq.gt_amodal(t), seq.target_mask(t) | (seq.gt_amodal(t) & seq.occluder_mask(t)))
+    m = hand_mask(80, 45, 30, 0.0, H, W)
+    assert m[45, 80] and not m[0, 0] and 0.05 < m.mean() < 0.3
