@@ -107,6 +107,7 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
         seq = load_sequence(seq_dir)
         if config.pop(EXACT_POINTS, False):
             seq.points_files = sorted((Path(seq_dir) / "gt" / "points").glob("*.ply"))
+        config.pop(NOISY_MASKS, None)  # the parent already chose the noisy copy
         scorer = SequenceScorer(seq)
         scoring = [0.0]
 
