@@ -281,6 +281,10 @@ def public_message(e: BaseException) -> str:
     m = re.sub(re.escape(str(cache_base())) + r"/[0-9a-f]+/input/", "input/", m)
     m = re.sub(r"(?:/[^\s'\"]*)?/hoi-cache-\d+/[0-9a-f]+/input/", "input/", m)
     m = re.sub(r"(?:/[^\s'\"]*)?/hoi-[a-z_]+-\d+-[^/\s'\"]+/", "", m)
+    s = settings()
+    if s.s3_endpoint_url:  # the object store's internal address, as the key's s3:// name
+        m = m.replace(f"{s.s3_endpoint_url.rstrip('/')}/{s.s3_bucket}/", f"s3://{s.s3_bucket}/")
+        m = m.replace(s.s3_endpoint_url.rstrip("/"), "S3")
     return m.replace(tempfile.gettempdir() + "/", "")
 
 

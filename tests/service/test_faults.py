@@ -76,6 +76,7 @@ def test_s3_cut_for_60_seconds_ends_the_job_cleanly(fs, seq):
         assert row["identical"] is True
     else:
         assert row["error"] and "storage unreachable" in row["error"], row
+        assert "127.0.0.1" not in row["error"], row  # the store's internal address is not the client's business
     assert row["manifest_status"] == row["outcome"] and row["left_in_work"] == [], row  # once S3 was back
     assert row["recover_s"] < faults.BOUND
 
