@@ -122,7 +122,6 @@ class Store:
             except ClientError as e2:  # another process made it meanwhile
                 if e2.response.get("Error", {}).get("Code") not in ("BucketAlreadyOwnedByYou", "BucketAlreadyExists"):
                     raise
-
         self.allow_browser_reads()
 
     def allow_browser_reads(self) -> None:
