@@ -290,7 +290,10 @@ def _follow(stack, tiny_seq, tmp_path, stdin):
     """Start `hoi submit --wait` on a job of many chunks and Ctrl-C it once it follows the job."""
     p = subprocess.Popen([sys.executable, "-m", "hoi.cli", "submit", str(tiny_seq), "--url", stack.gateway_url,
                           "--chunk-size", "1", "--no-reconstruction", "--wait", "--out", str(tmp_path / "out")],
-                         env=_env(), stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         env=_env(), stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         # a runner started in the background by a shell ignores SIGINT, and a child inherits that:
+                         # Python then installs no KeyboardInterrupt handler, so give the client the default back
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     line = p.stdout.readline()
     job_id = _job_id(line)
     time.sleep(0.5)  # inside wait()

@@ -162,8 +162,9 @@ def test_splat_files_come_through_their_urls(stack, tiny_seq, tmp_path):
 def test_json_body_with_s3_input(stack, tiny_seq, local_run):
     store = stack.store()
     for p in tiny_seq.rglob("*"):
-        if p.is_file():
-            store.put(f"uploads/{tiny_seq.name}/{p.relative_to(tiny_seq).as_posix()}", p.read_bytes())
+        rel = p.relative_to(tiny_seq).as_posix()
+        if p.is_file() and not rel.startswith("gt/"):  # ground truth is the benchmark's, not the job's input
+            store.put(f"uploads/{tiny_seq.name}/{rel}", p.read_bytes())
     r = httpx.post(stack.gateway_url + "/v1/jobs", json={"input": f"s3://hoi/uploads/{tiny_seq.name}/",
                                                          "chunk_size": 8, "reconstruction": False})
     assert r.status_code == 202, r.text
