@@ -4,6 +4,8 @@ One task per job. It reads every frame's masks and colours and every pair motion
 the memory (hoi.amodal.shape_memory) and hands each masking/inpainting chunk what its core frames need, one object
 per chunk, so a chunk reads a few KB a frame and not the whole clip's memory.
 """
+import time
+
 from hoi.amodal.pipeline import clip_memory
 
 from ..queue import app
@@ -11,14 +13,12 @@ from ..worker import Chunk, run_chunk, task_options
 
 
 def work(chunk: Chunk) -> tuple[int, dict]:
-    import time
-
     T = chunk.desc["n_frames"]
     seq = chunk.sequence(range(T))
     t0 = time.perf_counter()
     memory = clip_memory(seq, chunk.config, chunk.motions(range(T - 1)))
     steps = {"memory": time.perf_counter() - t0}
-    for i in range(len(chunk.chunks_of(range(T)))):
+    for i in range(chunk.job["n_chunks"]):
         part = memory.select(chunk.job_chunk(i)).pack() if memory is not None else {}
         chunk.hand_on("memory", part, index=i)
     chunk.progress(T)

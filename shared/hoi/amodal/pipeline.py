@@ -387,10 +387,10 @@ def _in_process(seq: Sequence, config: PipelineConfig, timer: StageTimer, motion
     if motions is not None or memory is not None or not config.memory or config.motion != "target":
         return motions, memory
     found: dict[int, tuple[PairMotion, PairMotion]] = {}
-    for k, stage in pair_motions(seq, config, range(seq.n_frames - 1),
-                                 lambda k, f, b: found.__setitem__(k, (f, b))).items():
-        timer.seconds[k] += stage
-    timer.seconds.pop("write", None)
+    for stage, seconds in pair_motions(seq, config, range(seq.n_frames - 1),
+                                       lambda k, f, b: found.__setitem__(k, (f, b))).items():
+        if stage != "write":  # handing a pair to `found` is not a stage of the method
+            timer.seconds[stage] += seconds
     t0 = time.perf_counter()
     memory = clip_memory(seq, config, found.__getitem__)
     timer.add("memory", t0)
