@@ -249,7 +249,7 @@ def test_submit_watch_result_and_3d(stack, browser, seq_archive, shots):
     assert sum(u.endswith(f"/v1/jobs/{job_id}/events") for u in urls) == 1
     assert not [u for u in urls if u.endswith(f"/v1/jobs/{job_id}")]
     stages = d.find_elements(By.CSS_SELECTOR, "#stages .stage")
-    assert [s.get_attribute("data-stage") for s in stages] == ["flow", "masking", "inpainting", "reconstruction"]
+    assert [s.get_attribute("data-stage") for s in stages] == ["flow", "memory", "masking", "inpainting", "reconstruction"]
     assert "15 / 15 frame pairs" in stages[0].text and all("16 / 16 frames" in s.text for s in stages[1:])
     assert not d.find_element(By.ID, "cancel").is_displayed()
 

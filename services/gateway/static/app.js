@@ -4,7 +4,7 @@
 "use strict";
 
 const $ = (sel) => document.querySelector(sel);
-const STAGES = ["flow", "masking", "inpainting", "reconstruction"];
+const STAGES = ["flow", "memory", "masking", "inpainting", "reconstruction"];  // the order of services/jobs.py
 const TERMINAL = ["succeeded", "failed", "cancelled"];
 
 // -- the API ---------------------------------------------------------------------------------------------------
@@ -205,7 +205,7 @@ function submit() {
 
 // -- Jobs ------------------------------------------------------------------------------------------------------
 function overall(job) {
-  // share of the work done: the four stages weigh the same
+  // share of the work done: the stages weigh the same
   if (job.state === "succeeded") return 1;
   const p = job.progress || {};
   let f = 0;
