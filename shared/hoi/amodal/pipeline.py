@@ -271,8 +271,8 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         gt_amodal = seq.gt_amodal(t)
     remembered = None
     if win.memory is not None and projected_full is None and gt_amodal is None:
-        # the memory's shape where the occluder is: the part of the target that no frame of the window may show
-        remembered = win.memory.project(t, (0, H, 0, W))[0] & dilate(win.occluder[t], config.occluder_dilation)
+        # the memory's shape, kept where the grown occluder is: the part of the target no frame of the window may show
+        remembered = win.memory.project(t, (0, H, 0, W))[0]
     timer.add("occlusion", t0)
     roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
                [bbox(m) for m in (projected_full, gt_amodal, remembered) if m is not None], H, W, config.roi_margin)

@@ -36,8 +36,9 @@ FORGET = 0.3  # share of the old evidence that a new observation of a point repl
 
 @dataclass
 class ShapeMemory:
-    """Per frame t: the box (y0, y1, x0, x1) over which the memory is kept, and, packed, the remembered shape (bool)
-    and colour (RGB, with whether any frame saw the target there) over that box."""
+    """Per frame t: the box (y0, y1, x0, x1) of the grown occluder over which the memory is kept, and, packed, the
+    remembered shape (bool, inside the grown occluder only) and colour (RGB, with whether any frame saw the target
+    there) over that box."""
 
     boxes: np.ndarray  # int64 [T, 4]; y0 == y1 where nothing is kept
     packed: list[bytes]  # zlib of [h, w, 5] uint8: shape, R, G, B, has_colour
@@ -82,7 +83,7 @@ class _Pass:
 
     def __init__(self, size: tuple[int, int], pad: tuple[int, int], with_colour: bool):
         (H, W), (py, px) = size, pad
-        self.pad, self.size = pad, size
+        self.pad = pad
         self.canvas = (W + 2 * px, H + 2 * py)
         self.target = np.zeros((H + 2 * py, W + 2 * px), np.float32)
         self.seen = np.zeros_like(self.target)
@@ -183,7 +184,8 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
         back = np.frombuffer(zlib.decompress(kept.pop(t)), np.float16).reshape(y1 - y0, x1 - x0, 5 if colours else 2)
         target, seen = target + back[..., 0], seen + back[..., 1]
         out = np.zeros((y1 - y0, x1 - x0, 5), np.uint8)
-        out[..., 0] = (seen > 1e-6) & (target >= MIN_SHARE * seen)
+        # the shape is read only where the grown occluder hides the target: kept there alone
+        out[..., 0] = (seen > 1e-6) & (target >= MIN_SHARE * seen) & (ok[y0:y1, x0:x1] == 0)
         if colours:
             colour = colour + back[..., 2:5]
             out[..., 1:4] = np.clip(np.rint(colour / np.maximum(target, 1e-6)[..., None] * 255), 0, 255)

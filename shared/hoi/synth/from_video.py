@@ -85,6 +85,7 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
     stats = []
     if occluder == "hand":  # skin with texture that moves with the hand, so flow can follow it
         skin = procedural_texture(rng, 256, base=rng.uniform((0.55, 0.35, 0.25), (0.9, 0.7, 0.55)), stripes=True)
+        yy, xx = np.mgrid[:H, :W].astype(np.float32)
         side = rng.choice((-1.0, 1.0))  # which way it slides
         grip = rng.uniform(-0.15, 0.15)  # where across the target's height it holds
     for t in range(T):
@@ -96,7 +97,6 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
             hx, hy = cx + side * (0.3 - 0.6 * s) * bw, cy + grip * bh
             angle = 0.35 * np.sin(2 * np.pi * s + ph[0]) + (0 if side > 0 else np.pi / 8)
             occ = hand_mask(hx, hy, size, angle, H, W)
-            yy, xx = np.mgrid[:H, :W].astype(np.float32)
             ca, sa = np.cos(angle), np.sin(angle)
             u = ((xx - hx) * ca + (yy - hy) * sa) / size  # the hand's own coordinates: the texture moves with it
             v = (-(xx - hx) * sa + (yy - hy) * ca) / size
