@@ -16,6 +16,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from conftest import video_clip
 from hoi.amodal.pipeline import run_sequence
 from hoi.contract import frame_name
 
@@ -158,17 +159,7 @@ def test_jobs_cancel(stack, tiny_seq, tmp_path):
 
 
 def test_video_with_masks(stack, tiny_seq, tmp_path):
-    clip = tmp_path / "clip"
-    for kind in ("target", "occluder"):  # the first 8 frames
-        (clip / "masks" / kind).mkdir(parents=True)
-        for t in range(8):
-            shutil.copy(tiny_seq / "masks" / kind / frame_name(t), clip / "masks" / kind)
-    first = cv2.imread(str(tiny_seq / "frames" / frame_name(0)))
-    vw = cv2.VideoWriter(str(clip / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, first.shape[1::-1])
-    for t in range(8):
-        vw.write(cv2.imread(str(tiny_seq / "frames" / frame_name(t))))
-    vw.release()
-    (clip / "meta.json").write_text(json.dumps({"prompt": "a box"}))
+    clip = video_clip(tiny_seq, tmp_path / "clip", 8)  # the first 8 frames
     run_sequence(clip, tmp_path / "local")
     r = _hoi("submit", clip / "video.mp4", "--masks", clip / "masks", "--url", stack.gateway_url, "--chunk-size", 4,
              "--wait", "--out", tmp_path / "out")  # the prompt from the meta.json beside the video

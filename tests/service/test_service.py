@@ -15,6 +15,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from conftest import video_clip
 from hoi.amodal.pipeline import run_sequence
 from hoi.contract import frame_name
 
@@ -174,16 +175,7 @@ def test_json_body_with_s3_input(stack, tiny_seq, local_run):
 
 
 def test_video_with_masks_archive(stack, tiny_seq, tmp_path):
-    seq = tmp_path / "clip"
-    (seq / "masks").mkdir(parents=True)
-    for kind in ("target", "occluder"):
-        shutil.copytree(tiny_seq / "masks" / kind, seq / "masks" / kind)
-    first = cv2.imread(str(tiny_seq / "frames" / frame_name(0)))
-    vw = cv2.VideoWriter(str(seq / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, first.shape[1::-1])
-    for t in range(16):
-        vw.write(cv2.imread(str(tiny_seq / "frames" / frame_name(t))))
-    vw.release()
-    (seq / "meta.json").write_text(json.dumps({"prompt": "a box"}))
+    seq = video_clip(tiny_seq, tmp_path / "clip", 16)
     run_sequence(seq, tmp_path / "out")
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as z:
