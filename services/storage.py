@@ -170,8 +170,10 @@ class Store:
         S3_BYTES.labels("in").inc(len(data))
         return data
 
-    def sha256(self, key: str) -> str | None:
-        return self.client.head_object(Bucket=self.bucket, Key=key).get("Metadata", {}).get("sha256")
+    def stat(self, key: str) -> tuple[int, str]:
+        """Size and SHA-256 of one version of the object (one HEAD, so the two agree even while it is rewritten)."""
+        head = self.client.head_object(Bucket=self.bucket, Key=key)
+        return head["ContentLength"], head.get("Metadata", {}).get("sha256", "")
 
     def exists(self, key: str) -> bool:
         try:

@@ -456,8 +456,18 @@ def finish_job(job_id: str) -> None:
             for k, v in c.get("steps", {}).items():
                 steps[f"{stage}.{k}"] = round(steps.get(f"{stage}.{k}", 0.0) + v, 4)
     cfg = PipelineConfig.from_dict(job["config"])
-    if jobs.set_state(job_id, "succeeded", backends=backends(cfg), versions=versions()):
-        settle(job_id, discard=False, stage_seconds=steps, finished=time.time())
+    fields, end = {"backends": backends(cfg), "versions": versions()}, {"stage_seconds": steps, "finished": time.time()}
+    # The final manifest is written before the job reads as succeeded: written after, a client that saw the state
+    # could list the submission's manifest and download the final one (a size that disagrees with its listing).
+    try:
+        write_manifest(job_id, status="succeeded", **fields, **end)
+        written = True
+    except Exception:  # S3 unreachable: settle below leaves it to the reaper
+        written = False
+    if jobs.set_state(job_id, "succeeded", **fields):
+        settle(job_id, discard=False, manifest=not written, **end)
+    else:  # ended meanwhile (a cancel): its manifest may have gone in before ours, so it is written again
+        settle(job_id, discard=True)
 
 
 def task_options() -> dict:

@@ -367,8 +367,9 @@ def artifacts(job_id: str, tenant: auth.Tenant = Depends(auth.authenticate)) -> 
     for o in objects:
         url, expires = store().presign(o["Key"])
         name = o["Key"][len(prefix):]
+        size, sha256 = store().stat(o["Key"])
         out.append(Artifact(name=name[len("output/"):] if name.startswith("output/") else name, key=o["Key"],
-                            size=o["Size"], sha256=store().sha256(o["Key"]) or "", url=url, expires_at=expires))
+                            size=size, sha256=sha256, url=url, expires_at=expires))
     return Artifacts(id=job_id, state=job["state"], artifacts=out)
 
 

@@ -101,7 +101,10 @@ def _run_and_fetch(stack, archive, **fields):
     assert r.status_code == 202, r.text
     job = _wait(stack, r.json()["id"])
     assert job["state"] == "succeeded", job.get("error")
-    return job, _artifacts(stack, job["id"])
+    arts = _artifacts(stack, job["id"])
+    # read as soon as the job reads succeeded: its manifest is already the final one
+    assert json.loads(arts["manifest.json"])["status"] == "succeeded"
+    return job, arts
 
 
 @pytest.fixture(scope="session")
