@@ -7,6 +7,7 @@ Input directory (see README, "Data contract"):
     meta.json                       {"prompt": "a chair", "fps": 30}
     camera.json                     optional: {"K": 3x3, "poses": [T x 4x4 camera-from-object], "points_frame": "object"|"camera"}
     points/00000.ply ...            optional: full-shape point cloud per frame
+    body/00000.ply ... | body.npz   optional: the human target's posed meshes, camera frame (hoi/body.py)
     gt/amodal/, gt/target_rgb/      optional ground truth, read only by the benchmark
 
 Output directory:
@@ -31,14 +32,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .errors import InputError  # defined apart, so that body.py raises it too
+
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 # OpenCV's DIS flow refuses smaller images ("width or height >= 12"); below this a run failed in its first flow call
 MIN_FRAME_SIDE = 12
 MAX_NAME_CHARS = 256
-
-
-class InputError(ValueError):
-    """Bad input: the message names the file or field and the problem."""
 
 
 @dataclass(frozen=True)
@@ -190,6 +189,7 @@ class Sequence:
     target_files: list[Path]
     occluder_files: list[Path]
     points_files: list[Path] | None = None
+    body: "Body | None" = None  # body/ or body.npz, validated (hoi/body.py)
     _video: "_VideoReader | None" = field(default=None, repr=False)
     # where decoded frames, masks and point clouds are kept, by (kind, t): a service worker reads the same frame in
     # several stages and chunks (halos overlap). Its arrays are read-only, so that no caller changes a shared one
@@ -448,10 +448,15 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
             for p in points_files:
                 _read_points(p)
 
+    from .body import find_body, load_body
+
+    body_path = find_body(root)
+    body = None if body_path is None else load_body(body_path, n, check_all=check_masks)
+
     return Sequence(
         root=root, name=name, n_frames=n, height=h, width=w, prompt=prompt.strip(),
         fps=fps, camera=camera, frame_files=frame_files, target_files=mask_lists[0],
-        occluder_files=mask_lists[1], points_files=points_files, _video=video_reader,
+        occluder_files=mask_lists[1], points_files=points_files, body=body, _video=video_reader,
     )
 
 
