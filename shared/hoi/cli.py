@@ -329,7 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="directories of real frames and target masks (0/255 PNG)")
     s.add_argument("--target", choices=("object", "human"), default="object",
                    help="procedural: the box is the target, carried by the figure (default), or the figure is the "
-                   "target, hidden by the box it holds (non-rigid; no camera.json or points/)")
+                   "target, hidden by the box it holds (non-rigid; its posed mesh per frame as body.npz, camera.json with "
+                   "identity poses, no points/)")
     s.add_argument("--points", choices=("estimated", "exact"), default="estimated",
                    help="procedural object: points/ with an estimator's errors (scale, offset, noise, a missing part; "
                    "the exact ones go to gt/points/) (default), or exact")

@@ -37,7 +37,14 @@ def test_synthetic_sequence_points_are_estimated_by_default_and_exact_in_gt(tmp_
 def test_human_target_sequence_has_the_figure_as_target_and_the_box_as_occluder(tmp_path):
     root = synth_sequence(tmp_path / "h", frames=6, seed=0, size=(96, 128), target="human")
     seq = load_sequence(root)
-    assert seq.camera is None and seq.points_files is None
+    assert seq.points_files is None and (seq.camera.poses == np.eye(4)).all()  # the body is in the camera frame
+    assert seq.body.n_frames == 6 and seq.body.n_vertices == 240 and len(seq.body.faces) == 120  # 10 box parts
+    # the body is the figure that was rendered: its vertices project onto the amodal mask
+    for t in (0, 5):
+        uv = seq.body.vertices(t) @ seq.camera.K.T
+        u, v = (uv[:, :2] / uv[:, 2:]).round().astype(int).T
+        inside = (u >= 0) & (u < 128) & (v >= 0) & (v < 96)
+        assert inside.mean() > 0.5 and seq.gt_amodal(t)[v[inside].clip(1, 94), u[inside].clip(1, 126)].mean() > 0.5
     assert json.loads((root / "meta.json").read_text())["prompt"] == "a person"
     hidden = [(seq.gt_amodal(t) & seq.occluder_mask(t)).sum() for t in range(6)]
     assert max(hidden) > 50  # the box hides part of the figure

@@ -178,8 +178,9 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
 
     target "object": the box is the target, the figure carrying it the occluder; with camera.json, and points/ that
     are an estimator's (perturb.estimated_points; the exact ones in gt/points/), or exact with points="exact".
-    target "human": the figure is the target (non-rigid), the box, held in front of it, the occluder; no camera.json
-    or points/ (the box's pose is not the target's)."""
+    target "human": the figure is the target (non-rigid), the box, held in front of it, the occluder; its posed mesh
+    of every frame goes to body.npz (camera frame, one topology: the figure's box parts), and camera.json has K with
+    identity poses (the body is in the camera frame); no points/."""
     from trimesh import PointCloud
 
     from .perturb import estimated_points
@@ -213,7 +214,7 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
     surface = sample_box_surface(box, 3000, rng)
     # the estimator's errors from a generator of their own, so the frames do not depend on `points`
     estimated = estimated_points(surface, np.random.default_rng([seed, 3]))
-    poses, stats = [], []
+    poses, stats, body = [], [], []
     span = 0.5 * z_obj * W / (2 * f)
     for t in range(frames):
         s = t / max(frames - 1, 1)
@@ -229,6 +230,7 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
         fig = figure_parts(np.array([fig_x, 0.1, z_fig]), 1.0, 2 * np.pi * 2.0 * s + ph[5],
                            reach=0.5 + 0.5 * np.sin(2 * np.pi * 0.9 * s + ph[4]))
         rgb, mat = render([bg, obj] + fig, textures, K, H, W)
+        body.append(np.concatenate([p.verts for p in fig]))
         if human:
             gt_rgb, gt_mat = render([bg] + fig, textures, K, H, W)
             amodal, visible, occluder = gt_mat >= SHIRT, mat >= SHIRT, mat == OBJECT
@@ -246,9 +248,12 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
                 (out / d).mkdir(parents=True, exist_ok=True)
                 PointCloud(pts).export(out / d / f"{t:05d}.ply")
         stats.append(1 - visible.sum() / max(amodal.sum(), 1))
-    if not human:
-        (out / "camera.json").write_text(json.dumps({"K": K.tolist(), "poses": [p.tolist() for p in poses],
-                                                     "points_frame": "object"}))
+    if human:
+        poses = [np.eye(4)] * frames
+        faces = np.concatenate([p.faces + 24 * i for i, p in enumerate(fig)])  # every part is a 24-vertex box
+        np.savez(out / "body.npz", vertices=np.array(body, np.float32), faces=faces.astype(np.int32))
+    (out / "camera.json").write_text(json.dumps({"K": K.tolist(), "poses": [p.tolist() for p in poses],
+                                                 "points_frame": "object"}))
     name = f"synth-{seed}" if not human else f"synth-human-{seed}"
     (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": 15, "name": name,
                                                "occlusion_ratio": [round(float(r), 4) for r in stats]}))
