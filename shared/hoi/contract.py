@@ -9,12 +9,15 @@ Input directory (see README, "Data contract"):
     points/00000.ply ...            optional: full-shape point cloud per frame
     body/00000.ply ... | body.npz   optional: the human target's posed meshes, camera frame (hoi/body.py)
     gt/amodal/, gt/target_rgb/      optional ground truth, read only by the benchmark
+  or, with several targets (meta.json {"targets": [{"name": "box", "prompt": "a box", "kind": "object"}, ...]}),
+    masks/<name>/target/, masks/<name>/occluder/, and optional camera/<name>.json, points/<name>/, gt/<name>/
 
 Output directory:
     completed/00000.png ...         RGBA; alpha is the predicted amodal mask
     masks/amodal/, masks/occlusion/ M_union and M_occlusion, 0/255
     completed.mp4                   preview
     manifest.json                   what ran, or that the run failed and why
+  with several targets: completed/<name>/, completed/<name>.mp4, masks/<name>/amodal/, masks/<name>/occlusion/
 """
 from __future__ import annotations
 
@@ -194,6 +197,9 @@ class Sequence:
     # where decoded frames, masks and point clouds are kept, by (kind, t): a service worker reads the same frame in
     # several stages and chunks (halos overlap). Its arrays are read-only, so that no caller changes a shared one
     decoded: MutableMapping | None = field(default=None, repr=False)
+    # the target's name where the input names several (masks/<target>/...), None in the single-target layout
+    target: str | None = None
+    kind: str = "object"  # "object" | "human"
 
     # -- frames and masks -------------------------------------------------------------------------
     def frame(self, t: int) -> np.ndarray:
@@ -211,6 +217,8 @@ class Sequence:
     def _keep(self, kind: str, t: int, read) -> np.ndarray:
         if self.decoded is None:
             return read()
+        if kind != "frames" and self.target is not None:  # the targets of a job share one store; frames are shared
+            kind = f"{kind}/{self.target}"
         a = self.decoded.get((kind, t))
         if a is None:
             a = read()
@@ -239,14 +247,18 @@ class Sequence:
         return pts
 
     # -- ground truth (benchmark only) ------------------------------------------------------------
+    @property
+    def gt_root(self) -> Path:
+        return self.root / "gt" if self.target is None else self.root / "gt" / self.target
+
     def has_ground_truth(self) -> bool:
-        return (self.root / "gt" / "amodal").is_dir() and (self.root / "gt" / "target_rgb").is_dir()
+        return (self.gt_root / "amodal").is_dir() and (self.gt_root / "target_rgb").is_dir()
 
     def gt_amodal(self, t: int) -> np.ndarray:
-        return read_mask(self.root / "gt" / "amodal" / frame_name(t), self.height, self.width)
+        return read_mask(self.gt_root / "amodal" / frame_name(t), self.height, self.width)
 
     def gt_target_rgb(self, t: int) -> np.ndarray:
-        return _read_image(self.root / "gt" / "target_rgb" / frame_name(t), self.height, self.width)
+        return _read_image(self.gt_root / "target_rgb" / frame_name(t), self.height, self.width)
 
 
 def _read_points(path: Path) -> np.ndarray:
@@ -364,12 +376,136 @@ def _check_fps(fps, where: Path) -> float:
     return float(fps)
 
 
+# -- several targets in one input -----------------------------------------------------------------
+TARGET_KINDS = ("object", "human")
+MAX_TARGETS = 16
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+_LAYOUT_NAMES = ("target", "occluder")  # masks/target and masks/occluder are the single-target layout's folders
+
+
+@dataclass(frozen=True)
+class Target:
+    """One target of an input. name None: the single-target layout's one target (masks/target, masks/occluder)."""
+
+    name: str | None
+    prompt: str
+    kind: str = "object"
+
+
+def _prompt_field(value, field_name: str, meta_path: Path, limits: Limits) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(f"{meta_path}: field '{field_name}' is missing or empty")
+    if limits.max_prompt_chars is not None and len(value) > limits.max_prompt_chars:
+        raise limits.refuse(f"{meta_path}: field '{field_name}' of", len(value), "max_prompt_chars", " characters")
+    return value.strip()
+
+
+def _kind_field(value, field_name: str, meta_path: Path) -> str:
+    if not isinstance(value, str) or value not in TARGET_KINDS:
+        raise InputError(f"{meta_path}: field '{field_name}' = {value!r}; expected 'object' or 'human'")
+    return value
+
+
+def targets_of(meta, meta_path: Path, limits: Limits = DEFAULT_LIMITS) -> list[Target]:
+    """The targets meta.json names: its "targets" list, or, without one, the single-target layout's one target
+    (its "prompt", and "kind", default "object")."""
+    if not isinstance(meta, dict):
+        raise InputError(f"{meta_path}: expected a JSON object holding at least {{\"prompt\": \"...\"}}")
+    if "targets" not in meta:
+        return [Target(None, _prompt_field(meta.get("prompt"), "prompt", meta_path, limits),
+                       _kind_field(meta.get("kind", "object"), "kind", meta_path))]
+    listed = meta["targets"]
+    if not isinstance(listed, list) or not listed:
+        raise InputError(f"{meta_path}: field 'targets' must be a non-empty list of "
+                         "{\"name\": ..., \"prompt\": ..., \"kind\": \"object\"|\"human\"}")
+    if len(listed) > MAX_TARGETS:
+        raise InputError(f"{meta_path}: field 'targets' lists {len(listed)} targets, over the limit of {MAX_TARGETS}")
+    out, seen = [], {}
+    for i, entry in enumerate(listed):
+        where = f"targets[{i}]"
+        if not isinstance(entry, dict):
+            raise InputError(f"{meta_path}: field '{where}' must be an object with 'name', 'prompt' and 'kind'")
+        unknown = sorted(set(entry) - {"name", "prompt", "kind"})
+        if unknown:
+            raise InputError(f"{meta_path}: field '{where}' has unknown field(s) {unknown}; expected name, prompt, kind")
+        name = entry.get("name")
+        if not isinstance(name, str) or not _SAFE_NAME.match(name) or name in _LAYOUT_NAMES:
+            raise InputError(f"{meta_path}: field '{where}.name' = {name!r}; expected 1-64 letters, digits, '_', '-' "
+                             "or '.', starting with a letter or digit (a folder name), and not 'target' or 'occluder'")
+        if name.lower() in seen:  # names that differ only in case are one folder on some file systems
+            raise InputError(f"{meta_path}: field '{where}.name' = {name!r} repeats the name of "
+                             f"targets[{seen[name.lower()]}]")
+        seen[name.lower()] = i
+        if "kind" not in entry:
+            raise InputError(f"{meta_path}: field '{where}.kind' is missing; expected 'object' or 'human'")
+        out.append(Target(name, _prompt_field(entry.get("prompt"), f"{where}.prompt", meta_path, limits),
+                          _kind_field(entry["kind"], f"{where}.kind", meta_path)))
+    return out
+
+
+def list_targets(root: str | os.PathLike, limits: Limits = DEFAULT_LIMITS) -> list[Target]:
+    """The targets of an input directory, from its meta.json; load_sequence(root, target=t.name) opens each."""
+    meta_path = Path(root) / "meta.json"
+    if not meta_path.is_file():
+        raise InputError(f"{meta_path}: missing (it must hold at least {{\"prompt\": \"...\"}})")
+    return targets_of(read_json_file(meta_path, limits), meta_path, limits)
+
+
+def _choose_target(targets: list[Target], name: str | None, meta_path: Path, masks: bool) -> Target:
+    if name is None and (targets[0].name is None or not masks):
+        return targets[0]
+    for t in targets:
+        if name is not None and t.name == name:
+            return t
+    listed = ", ".join(str(t.name) for t in targets)
+    if name is None:
+        raise InputError(f"{meta_path}: lists {len(targets)} targets ({listed}); name the one to open")
+    raise InputError(f"{meta_path}: no target named {name!r} (it lists {listed})")
+
+
+def camera_file(target: str | None) -> str:
+    """Where a target's camera (intrinsics and the target's per-frame poses) is, relative to the input's root."""
+    return "camera.json" if target is None else f"camera/{target}.json"
+
+
+def _target_body(root: Path, target: str) -> Path | None:
+    d, z = root / "body" / target, root / "body" / f"{target}.npz"
+    if d.is_dir() and z.exists():
+        raise InputError(f"{root / 'body'}: both {target}/ and {target}.npz given; keep one")
+    return d if d.is_dir() else z if z.exists() else None
+
+
+def _check_target_folders(root: Path, targets: list[Target]) -> None:
+    """In the multi-target layout every per-target folder or file belongs to a listed target, and nothing of the
+    single-target layout is there to be taken for one target's."""
+    listed = {t.name for t in targets}
+    names = ", ".join(sorted(listed))
+    for rel, instead in (("camera.json", "camera/<name>.json"), ("masks/target", "masks/<name>/target"),
+                         ("masks/occluder", "masks/<name>/occluder"), ("body.npz", "body/<name>.npz")):
+        if (root / rel).exists():
+            raise InputError(f"{root / rel}: the single-target layout's, but meta.json lists targets ({names}); "
+                             f"each target's goes in {instead}")
+    for sub, key in (("masks", lambda p: p.name if p.is_dir() else None),
+                     ("points", lambda p: p.name if p.is_dir() else None),
+                     ("camera", lambda p: p.stem if p.suffix == ".json" and p.is_file() else None),
+                     ("body", lambda p: p.name if p.is_dir() else p.stem if p.suffix == ".npz" else None)):
+        d = root / sub
+        if not d.is_dir():
+            continue
+        for p in sorted(d.iterdir()):
+            if not p.name.startswith(".") and key(p) not in listed:
+                raise InputError(f"{p}: belongs to no target meta.json lists ({names}); expected "
+                                 f"{sub}/<name>{'.json' if sub == 'camera' else '/'} for a listed name")
+
+
+
 def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool = True,
-                  limits: Limits = DEFAULT_LIMITS) -> Sequence:
+                  limits: Limits = DEFAULT_LIMITS, target: str | None = None) -> Sequence:
     """Open and validate an input directory; every problem is an InputError naming the file. masks=False: the
     frames and meta.json only (what `hoi segment` reads to make the masks). check_masks: also decode every mask and
     parse every point cloud (what a job's submission does, so that no worker meets bad input late). Every frame's
-    size is read from its header, before anything is decoded."""
+    size is read from its header, before anything is decoded. `target`: which of the targets meta.json lists
+    (list_targets) to open; None in the single-target layout."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: input directory does not exist")
@@ -378,11 +514,9 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
     if not meta_path.is_file():
         raise InputError(f"{meta_path}: missing (it must hold at least {{\"prompt\": \"...\"}})")
     meta = read_json_file(meta_path, limits)
-    prompt = meta.get("prompt") if isinstance(meta, dict) else None
-    if not isinstance(prompt, str) or not prompt.strip():
-        raise InputError(f"{meta_path}: field 'prompt' is missing or empty")
-    if limits.max_prompt_chars is not None and len(prompt) > limits.max_prompt_chars:
-        raise limits.refuse(f"{meta_path}: field 'prompt' of", len(prompt), "max_prompt_chars", " characters")
+    targets = targets_of(meta, meta_path, limits)
+    chosen = _choose_target(targets, target, meta_path, masks)
+    multi, prompt = chosen.name is not None, chosen.prompt
     name = meta.get("name", root.name)
     if not isinstance(name, str) or len(name) > MAX_NAME_CHARS:
         raise InputError(f"{meta_path}: field 'name' must be a string of at most {MAX_NAME_CHARS} characters")
@@ -412,19 +546,23 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
         raise InputError(f"{frame_files[0] if frame_files else video}: frames are {w}x{h}; the pipeline needs at "
                          f"least {MIN_FRAME_SIDE} pixels on each side")
 
+    if targets[0].name is not None:
+        _check_target_folders(root, targets)
     mask_lists = [[], []]
-    for kind in ("target", "occluder") if masks else ():
-        d = root / "masks" / kind
-        if not d.is_dir():
-            raise InputError(f"{d}: missing mask directory")
-        files = _list_images(d)
-        if len(files) != n:
-            raise InputError(f"{d}: {len(files)} masks for {n} frames; frames and masks must pair up")
-        if frame_files is not None:
-            for f, m in zip(frame_files, files):
-                if f.stem != m.stem:
-                    raise InputError(f"{m}: does not pair with frame {f.name} (names must match)")
-        mask_lists[kind == "occluder"] = files
+    for t in targets if masks else ():  # every target's folders are checked, the chosen one's files kept
+        for kind in ("target", "occluder"):
+            d = root / "masks" / kind if t.name is None else root / "masks" / t.name / kind
+            if not d.is_dir():
+                raise InputError(f"{d}: missing mask directory")
+            files = _list_images(d)
+            if len(files) != n:
+                raise InputError(f"{d}: {len(files)} masks for {n} frames; frames and masks must pair up")
+            if frame_files is not None:
+                for f, m in zip(frame_files, files):
+                    if f.stem != m.stem:
+                        raise InputError(f"{m}: does not pair with frame {f.name} (names must match)")
+            if t is chosen:
+                mask_lists[kind == "occluder"] = files
     if check_masks:
         for files in mask_lists:
             for f in files:
@@ -433,30 +571,31 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
                 read_mask(f, h, w)
 
     camera = None
-    cam_path = root / "camera.json"
+    cam_path = root / camera_file(chosen.name)
     if cam_path.is_file():
         camera = read_camera(cam_path, n, limits)
     points_files = None
-    pdir = root / "points"
+    pdir = root / "points" if not multi else root / "points" / chosen.name
     if pdir.is_dir():
         points_files = sorted(pdir.glob("*.ply"))
         if len(points_files) != n:
             raise InputError(f"{pdir}: {len(points_files)} point clouds for {n} frames")
         if camera is None:
-            raise InputError(f"{pdir}: point clouds given without camera.json to project them")
+            raise InputError(f"{pdir}: point clouds given without {camera_file(chosen.name)} to project them")
         if check_masks:
             for p in points_files:
                 _read_points(p)
 
     from .body import find_body, load_body
 
-    body_path = find_body(root)
+    body_path = find_body(root) if not multi else _target_body(root, chosen.name)
     body = None if body_path is None else load_body(body_path, n, check_all=check_masks)
 
     return Sequence(
-        root=root, name=name, n_frames=n, height=h, width=w, prompt=prompt.strip(),
-        fps=fps, camera=camera, frame_files=frame_files, target_files=mask_lists[0],
+        root=root, name=name if not multi else f"{name}/{chosen.name}", n_frames=n, height=h, width=w,
+        prompt=prompt, fps=fps, camera=camera, frame_files=frame_files, target_files=mask_lists[0],
         occluder_files=mask_lists[1], points_files=points_files, body=body, _video=video_reader,
+        target=chosen.name, kind=chosen.kind,
     )
 
 
@@ -469,17 +608,18 @@ def describe_sequence(seq: Sequence) -> dict:
     return {"name": seq.name, "n_frames": seq.n_frames, "height": seq.height, "width": seq.width,
             "prompt": seq.prompt, "fps": seq.fps, "camera": seq.camera is not None,
             "frames": rel(seq.frame_files), "target": rel(seq.target_files), "occluder": rel(seq.occluder_files),
-            "points": rel(seq.points_files)}
+            "points": rel(seq.points_files), "target_name": seq.target, "kind": seq.kind}
 
 
 def open_described(root: str | os.PathLike, desc: dict, decoded: MutableMapping | None = None) -> Sequence:
     root = Path(root)
     paths = lambda names: None if names is None else [root / n for n in names]
-    camera = read_camera(root / "camera.json", desc["n_frames"]) if desc["camera"] else None
+    camera = read_camera(root / camera_file(desc.get("target_name")), desc["n_frames"]) if desc["camera"] else None
     return Sequence(root=root, name=desc["name"], n_frames=desc["n_frames"], height=desc["height"],
                     width=desc["width"], prompt=desc["prompt"], fps=desc["fps"], camera=camera,
                     frame_files=paths(desc["frames"]), target_files=paths(desc["target"]),
-                    occluder_files=paths(desc["occluder"]), points_files=paths(desc["points"]), decoded=decoded)
+                    occluder_files=paths(desc["occluder"]), points_files=paths(desc["points"]), decoded=decoded,
+                    target=desc.get("target_name"), kind=desc.get("kind", "object"))
 
 
 def frames_from_video(seq: Sequence) -> None:
