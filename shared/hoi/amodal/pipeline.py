@@ -12,7 +12,7 @@ from __future__ import annotations
 import platform
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Callable, Iterable
@@ -380,12 +380,30 @@ def clip_memory(seq: Sequence, config: PipelineConfig, motions: MotionSource) ->
                               config.occluder_dilation)
 
 
+class KeptInputs(dict):
+    """Decoded inputs kept for one in-process run, up to a byte budget; past it nothing more is kept. Not least
+    recently used out: the run reads the clip end to end four times (flow, the memory's two passes, completion), and
+    such scans would leave an LRU cache nothing the next one reads; kept this way, the first frames always hit."""
+
+    def __init__(self, budget_bytes: int = 512 << 20):
+        super().__init__()
+        self.room = budget_bytes
+
+    def __setitem__(self, key, value: np.ndarray) -> None:
+        if value.nbytes <= self.room:
+            self.room -= value.nbytes
+            super().__setitem__(key, value)
+
+
 def _in_process(seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None,
-                memory: ShapeMemory | None) -> tuple[MotionSource | None, ShapeMemory | None]:
+                memory: ShapeMemory | None) -> tuple[Sequence, MotionSource | None, ShapeMemory | None]:
     """In-process (no motions handed in: the whole clip is ours), the pair motions of the whole clip first, then its
-    shape memory; a chunk of a job gets both from the job's flow and memory stages."""
+    shape memory; a chunk of a job gets both from the job's flow and memory stages. The sequence comes back reading
+    through a KeptInputs when it kept nothing itself (each frame would be decoded four times)."""
     if motions is not None or memory is not None or not config.memory or config.motion != "target":
-        return motions, memory
+        return seq, motions, memory
+    if seq.decoded is None:
+        seq = replace(seq, decoded=KeptInputs())
     found: dict[int, tuple[PairMotion, PairMotion]] = {}
     for stage, seconds in pair_motions(seq, config, range(seq.n_frames - 1),
                                        lambda k, f, b: found.__setitem__(k, (f, b))).items():
@@ -394,7 +412,7 @@ def _in_process(seq: Sequence, config: PipelineConfig, timer: StageTimer, motion
     t0 = time.perf_counter()
     memory = clip_memory(seq, config, found.__getitem__)
     timer.add("memory", t0)
-    return found.__getitem__, memory
+    return seq, found.__getitem__, memory
 
 
 def identify_frames(seq: Sequence, config: PipelineConfig, core: range, on_frame: Callable[[FrameMasks], None],
@@ -403,7 +421,7 @@ def identify_frames(seq: Sequence, config: PipelineConfig, core: range, on_frame
     """The masking stage: occlusion identification of core frames, handed to on_frame. Per-stage seconds."""
     _check(seq, config)
     timer = StageTimer()
-    motions, memory = _in_process(seq, config, timer, motions, memory)
+    seq, motions, memory = _in_process(seq, config, timer, motions, memory)
     win = _Window(seq, config, timer, motions, memory)
     for t in _each(core, should_stop):
         masks, _ = _frame_masks(win, t, features=False)
@@ -425,7 +443,7 @@ def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = 
     """
     _check(seq, config)
     timer = StageTimer()
-    motions, memory = _in_process(seq, config, timer, motions, memory)
+    seq, motions, memory = _in_process(seq, config, timer, motions, memory)
     win = _Window(seq, config, timer, motions, memory)
     from ..models.backends import make_completer
 

@@ -4,8 +4,9 @@ looked then.
 The window of ±n frames sees a hidden part only if the occluder moves off it within n frames. A hand that holds an
 object moves with it, so the part under the hand stays hidden for dozens of frames and no neighbour in the window
 ever saw it. The memory looks further, in two passes over the clip, one forwards and one backwards. Each pass carries
-a map of the target, in the current frame's own coordinates (on a canvas padded around the frame, so parts that
-leave the frame are kept), from frame to frame along the target layer's pair motion, and updates it with what the
+a map of the target, in the current frame's own coordinates (over a box around the target and the occluder, which may
+reach past the frame's edges so that parts leaving the frame are kept), from frame to frame along the target layer's
+pair motion, and updates it with what the
 frame sees: at a point the frame observes (not under its occluder), the old evidence fades (by `forget` a frame) and
 the new counts in; at a point under the occluder the old evidence is kept as it was. So a visible part follows the
 target as it moves and deforms, and a hidden part keeps the shape and colour it had when it was last in view, however
@@ -79,36 +80,61 @@ class ShapeMemory:
 
 
 class _Pass:
-    """One direction's map of the target on the padded canvas, in the current frame's coordinates."""
+    """One direction's map of the target, in the current frame's coordinates, over a box around the target and its
+    occluder (where the target is, and all the memory is ever read). Past the frame's edges the box may reach out by
+    `pad`, so that parts of the target leaving the frame are kept. Points outside the box are forgotten: what is
+    there is background, and keeping it would cost a full-frame warp of five channels at every frame."""
 
-    def __init__(self, size: tuple[int, int], pad: tuple[int, int], with_colour: bool):
-        (H, W), (py, px) = size, pad
-        self.pad = pad
-        self.canvas = (W + 2 * px, H + 2 * py)
-        self.target = np.zeros((H + 2 * py, W + 2 * px), np.float32)
-        self.seen = np.zeros_like(self.target)
-        self.colour = np.zeros(self.target.shape + (3,), np.float32) if with_colour else None
-        self.frame = np.s_[py:py + H, px:px + W]
+    def __init__(self, size: tuple[int, int], pad: tuple[int, int], margin: int, with_colour: bool):
+        self.size, self.pad, self.margin, self.with_colour = size, pad, margin, with_colour
+        self.box: tuple[int, int, int, int] | None = None  # (y0, y1, x0, x1), frame coordinates
 
-    def move(self, H_back: np.ndarray) -> None:
-        """Carry the map into the next frame: H_back maps the next frame's pixels to the current frame's."""
-        py, px = self.pad
-        S = np.array([[1, 0, px], [0, 1, py], [0, 0, 1.0]])
-        M = S @ H_back @ np.linalg.inv(S)
+    def region(self, seen_now: np.ndarray) -> tuple[int, int, int, int] | None:
+        """The box for a frame whose target and occluder are seen_now (bool [H, W]): their box grown by the margin,
+        and on to the padded canvas's edge where it meets the frame's (the target may go on past it)."""
+        b = bbox(seen_now)
+        if b is None:
+            return self.box
+        (H, W), (py, px), m = self.size, self.pad, self.margin
+        y0, y1, x0, x1 = b[0] - m, b[1] + m, b[2] - m, b[3] + m
+        return (-py if y0 <= 0 else y0, H + py if y1 >= H else y1, -px if x0 <= 0 else x0, W + px if x1 >= W else x1)
+
+    def move(self, H_back: np.ndarray | None, box: tuple[int, int, int, int]) -> None:
+        """Carry the map into the next frame, over its box: H_back maps the next frame's pixels to the current
+        frame's (None: the first frame, an empty map)."""
+        shape = (box[1] - box[0], box[3] - box[2])
+        if H_back is None or self.box is None or 0 in shape or 0 in self.target.shape:
+            self.target = np.zeros(shape, np.float32)
+            self.seen = np.zeros_like(self.target)
+            self.colour = np.zeros(shape + (3,), np.float32) if self.with_colour else None
+            self.box = box
+            return
+        o, n = self.box, box
+        M = (np.array([[1, 0, -o[2]], [0, 1, -o[0]], [0, 0, 1.0]]) @ H_back
+             @ np.array([[1, 0, n[2]], [0, 1, n[0]], [0, 0, 1.0]]))
+        dsize = (shape[1], shape[0])
 
         def warp(img):
             if np.array_equal(M[2], (0, 0, 1)):  # the target layer's similarities: an affine lookup
-                return cv2.warpAffine(img, M[:2], self.canvas, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-            return cv2.warpPerspective(img, M, self.canvas, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+                return cv2.warpAffine(img, M[:2], dsize, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+            return cv2.warpPerspective(img, M, dsize, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
 
         self.target, self.seen = warp(self.target), warp(self.seen)
         if self.colour is not None:
-            self.colour = warp(self.colour)
+            self.colour = warp(self.colour).reshape(shape + (3,))
+        self.box = box
+
+    def _in_frame(self):
+        """(slice of the map, slice of the frame) where the box is inside the frame."""
+        (H, W), (y0, y1, x0, x1) = self.size, self.box
+        fy0, fy1, fx0, fx1 = max(y0, 0), min(y1, H), max(x0, 0), min(x1, W)
+        return np.s_[fy0 - y0:fy1 - y0, fx0 - x0:fx1 - x0], np.s_[fy0:fy1, fx0:fx1]
 
     def observe(self, visible: np.ndarray, ok: np.ndarray, rgb: np.ndarray | None) -> None:
         """Frame's evidence: visible (target seen), ok (point observed: not under the occluder), float32 [H, W]."""
-        f = self.frame
-        target, seen = self.target[f], self.seen[f]
+        m, f = self._in_frame()
+        visible, ok = visible[f], ok[f]
+        target, seen = self.target[m], self.seen[m]
         shape = (seen > 1e-6) & (target >= MIN_SHARE * seen)
         both = ok * (seen > 1e-6)
         inter = float((visible * shape * both).sum())
@@ -120,14 +146,15 @@ class _Pass:
         seen *= keep
         seen += w * ok
         if self.colour is not None:
-            colour = self.colour[f]
+            colour = self.colour[m]
             colour *= keep[..., None]
-            colour += (w * visible * ok)[..., None] * rgb
+            colour += (w * visible * ok)[..., None] * rgb[f]
 
     def at(self, box: tuple[int, int, int, int]):
-        py, px = self.pad
+        """The map over box (frame coordinates, inside this frame's box)."""
         y0, y1, x0, x1 = box
-        sl = np.s_[py + y0:py + y1, px + x0:px + x1]
+        by, bx = self.box[0], self.box[2]
+        sl = np.s_[y0 - by:y1 - by, x0 - bx:x1 - bx]
         return self.target[sl], self.seen[sl], (self.colour[sl] if self.colour is not None else None)
 
 
@@ -138,7 +165,7 @@ def _matrix(m: PairMotion) -> np.ndarray:
 def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[int], tuple[np.ndarray, np.ndarray]],
                        frame: Callable[[int], np.ndarray] | None,
                        motions: Callable[[int], tuple[PairMotion, PairMotion]], occluder_dilation: int = 3,
-                       pad: float = 0.25) -> ShapeMemory:
+                       pad: float = 0.25, margin: float = 0.05) -> ShapeMemory:
     """The memory of a clip of n_frames of size (H, W): masks(t) -> (visible, occluder) bool [H, W], frame(t) -> RGB
     uint8 (None: shape only), motions(k) -> the target layer's pair motions k -> k+1 and k+1 -> k.
 
@@ -148,20 +175,21 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
     reader's cache."""
     H, W = size
     padding = (int(round(pad * H)), int(round(pad * W)))
+    margin = max(8, int(round(margin * max(H, W))))
     boxes = np.zeros((n_frames, 4), np.int64)
     colours = frame is not None
 
     def evidence(t):
         visible, occluder = masks(t)
         occ = dilate(occluder, occluder_dilation)
-        return visible.astype(np.float32), (~occ).astype(np.float32), occ
+        return visible.astype(np.float32), (~occ).astype(np.float32), occ, visible | occ
 
-    backward = _Pass(size, padding, colours)
+    backward = _Pass(size, padding, margin, colours)
     kept: dict[int, bytes] = {}
     for t in range(n_frames - 1, -1, -1):
-        if t < n_frames - 1:
-            backward.move(_matrix(motions(t)[0]))  # the map of t+1, looked up through t -> t+1
-        visible, ok, occ = evidence(t)
+        visible, ok, occ, seen_now = evidence(t)
+        # the map of t+1, looked up through t -> t+1
+        backward.move(_matrix(motions(t)[0]) if t < n_frames - 1 else None, backward.region(seen_now) or _EMPTY)
         backward.observe(visible, ok, _rgb(frame, t))
         box = bbox(occ)
         if box is not None:
@@ -169,12 +197,12 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
             target, seen, colour = backward.at(box)
             kept[t] = zlib.compress(np.dstack([target, seen] + ([colour] if colours else [])).astype(np.float16)
                                     .tobytes(), 1)
-    forward = _Pass(size, padding, colours)
+    forward = _Pass(size, padding, margin, colours)
     packed = []
     for t in range(n_frames):
-        if t > 0:
-            forward.move(_matrix(motions(t - 1)[1]))  # the map of t-1, looked up through t -> t-1
-        visible, ok, _ = evidence(t)
+        visible, ok, _, seen_now = evidence(t)
+        # the map of t-1, looked up through t -> t-1
+        forward.move(_matrix(motions(t - 1)[1]) if t > 0 else None, forward.region(seen_now) or _EMPTY)
         forward.observe(visible, ok, _rgb(frame, t))
         if t not in kept:
             packed.append(b"")
@@ -192,6 +220,9 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
             out[..., 4] = target > 1e-3
         packed.append(zlib.compress(out.tobytes(), 1))
     return ShapeMemory(boxes, packed)
+
+
+_EMPTY = (0, 0, 0, 0)  # no target or occluder seen yet: a map of nothing
 
 
 def _rgb(frame, t):
