@@ -675,25 +675,40 @@ def encode_png(img: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def output_dirs(target: str | None) -> tuple[str, str, str]:
+    """Where a target's completed frames, M_union and M_occlusion go in an output directory; its preview is the
+    completed folder's name + .mp4 (completed.mp4, or completed/<name>.mp4 with several targets)."""
+    if target is None:
+        return "completed", "masks/amodal", "masks/occlusion"
+    return f"completed/{target}", f"masks/{target}/amodal", f"masks/{target}/occlusion"
+
+
 class OutputWriter:
     """Writes an output directory atomically: everything goes to a staging directory that replaces `out`
     only when the run finished. A failed run leaves `out/manifest.json` saying why, and nothing else."""
 
-    def __init__(self, out: str | os.PathLike):
+    def __init__(self, out: str | os.PathLike, targets: list[str] | None = None):
+        """targets: the names of an input's several targets, each written under its own name; None: one target."""
         self.out = Path(out)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=self.out.parent))
-        for d in ("completed", "masks/amodal", "masks/occlusion"):
-            (self.stage / d).mkdir(parents=True)
+        self.targets = [None] if targets is None else list(targets)
+        for target in self.targets:
+            for d in output_dirs(target):
+                (self.stage / d).mkdir(parents=True)
 
-    def write_frame(self, t: int, completed_rgba: np.ndarray, amodal: np.ndarray, occlusion: np.ndarray) -> None:
+    def write_frame(self, t: int, completed_rgba: np.ndarray, amodal: np.ndarray, occlusion: np.ndarray,
+                    target: str | None = None) -> None:
         name = frame_name(t)
-        (self.stage / "completed" / name).write_bytes(encode_png(completed_rgba))
-        (self.stage / "masks" / "amodal" / name).write_bytes(encode_png(amodal))
-        (self.stage / "masks" / "occlusion" / name).write_bytes(encode_png(occlusion))
+        completed, amodal_dir, occlusion_dir = output_dirs(target)
+        (self.stage / completed / name).write_bytes(encode_png(completed_rgba))
+        (self.stage / amodal_dir / name).write_bytes(encode_png(amodal))
+        (self.stage / occlusion_dir / name).write_bytes(encode_png(occlusion))
 
     def finish(self, manifest: dict, fps: float) -> Path:
-        write_preview(sorted((self.stage / "completed").glob("*.png")), self.stage / "completed.mp4", fps)
+        for target in self.targets:
+            completed = self.stage / output_dirs(target)[0]
+            write_preview(sorted(completed.glob("*.png")), completed.with_suffix(".mp4"), fps)
         (self.stage / "manifest.json").write_text(json.dumps(manifest, indent=2))
         if self.out.exists():
             shutil.rmtree(self.out)

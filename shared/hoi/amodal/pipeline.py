@@ -134,7 +134,12 @@ class FrameMasks:
 
 def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
     """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1."""
-    f, b_ = flow(a[0], b[0]), flow(b[0], a[0])
+    return fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b)
+
+
+def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
+    """The same from the two flows already computed: several targets of one clip share the flows (amodal/targets.py)."""
+    f, b_ = flows
     if config.motion == "target":
         return fit_target_motion(f, a[1], a[2], b[1], b[2]), fit_target_motion(b_, b[1], b[2], a[1], a[2])
     return PairMotion(f), PairMotion(b_)

@@ -1,0 +1,214 @@
+"""Several targets in one job (the object hidden by the person and the person hidden by the object): the one place
+that loops over an input's targets in-process.
+
+Each target is a Sequence of its own (contract.load_sequence(root, target=NAME)), so every step of the method runs
+on it unchanged. What the targets share is the flow: it depends on the frames only, so each frame pair's flow is
+computed once and each target's motion fitted to it (the target layer is fitted to that target's own masks).
+A service job does the same across its stages (services/flow/tasks.py and the stage tasks loop over the targets).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Iterable
+
+from ..contract import OutputWriter, Sequence, camera_file, list_targets, load_sequence
+from .btf_warping import PairMotion
+from .pipeline import (
+    FrameResult,
+    KeptInputs,
+    PipelineConfig,
+    StageTimer,
+    _check,
+    _each,
+    backends,
+    clip_memory,
+    complete_frames,
+    fit_pair_motion,
+    run_sequence,
+    versions,
+)
+
+
+def target_sequences(root: str | Path, **kw) -> list[Sequence]:
+    """One Sequence per target of the input (one, for the single-target layout)."""
+    return [load_sequence(root, target=t.name, **kw) for t in list_targets(root)]
+
+
+def is_multi_target(root: str | Path) -> bool:
+    return list_targets(root)[0].name is not None
+
+
+def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Iterable[int],
+                        on_pair: Callable[[int, list[tuple[PairMotion, PairMotion]]], None],
+                        should_stop: Callable[[], bool] | None = None) -> dict:
+    """The flow stage for the targets of one clip: each pair's two flows once, then each target's motions k -> k+1
+    and back from them, handed to on_pair(k, [(forward, backward) of each target]). Per-stage seconds."""
+    for seq in seqs:
+        _check(seq, config)
+    from ..models.backends import make_flow
+
+    timer, flow, frames, masks = StageTimer(), None, {}, {}
+    first = seqs[0]  # the targets' frames are the same files
+
+    def read(k: int) -> None:
+        t0 = time.perf_counter()
+        if k not in frames:
+            frames[k] = first.frame(k)
+            masks[k] = [(s.target_mask(k), s.occluder_mask(k)) for s in seqs]
+        timer.add("read", t0)
+
+    for k in _each(pairs, should_stop):
+        for old in [i for i in frames if i < k]:
+            del frames[old], masks[old]
+        read(k), read(k + 1)
+        t0 = time.perf_counter()
+        flow = flow or make_flow(config.flow)
+        flows = flow(frames[k], frames[k + 1]), flow(frames[k + 1], frames[k])
+        found = [fit_pair_motion(config, flows, (frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j]))
+                 for j in range(len(seqs))]
+        timer.add("flow", t0)
+        t0 = time.perf_counter()
+        on_pair(k, found)
+        timer.add("write", t0)
+    return dict(timer.seconds)
+
+
+def prepass(seqs: list[Sequence], config: PipelineConfig, timer: StageTimer) -> list[tuple]:
+    """In-process, the job-level steps before masking for every target: the pair motions of the whole clip (one flow
+    per pair for all targets) and each target's shape memory. Returns (motions, memory) per target, what
+    complete_frames takes from a job's flow and memory stages. With raw flow as the motion (an ablation) nothing is
+    kept: a dense field per pair of the whole clip does not fit in memory, so each target's window computes its own."""
+    if config.motion != "target" or seqs[0].n_frames < 2:
+        return [(None, None)] * len(seqs)
+    found = [dict() for _ in seqs]
+
+    def keep(k, motions):
+        for j, m in enumerate(motions):
+            found[j][k] = m
+
+    for stage, seconds in shared_pair_motions(seqs, config, range(seqs[0].n_frames - 1), keep).items():
+        if stage != "write":
+            timer.seconds[stage] += seconds
+    out = []
+    for seq, motions in zip(seqs, found):
+        t0 = time.perf_counter()
+        memory = clip_memory(seq, config, motions.__getitem__)
+        timer.add("memory", t0)
+        out.append((motions.__getitem__, memory))
+    return out
+
+
+def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | None = None,
+              progress: bool = False) -> dict:
+    """`hoi run`: the single-target layout exactly as run_sequence writes it; several targets each under its name
+    (completed/<name>/, masks/<name>/amodal, masks/<name>/occlusion, completed/<name>.mp4), one manifest."""
+    config = config or PipelineConfig()
+    try:
+        multi = is_multi_target(input_dir)
+    except Exception:
+        multi = False  # run_sequence fails on the same input and writes the failed manifest
+    if not multi:
+        return run_sequence(input_dir, out, config, progress)
+    from ..eval.consistency import SelfConsistency
+
+    started = time.time()
+    targets = list_targets(input_dir)
+    writer = OutputWriter(out, targets=[t.name for t in targets])
+    manifest = {"status": "running", "input": str(input_dir), "config": asdict(config), "versions": versions(),
+                "backends": backends(config)}
+    try:
+        seqs = [load_sequence(input_dir, target=t.name) for t in targets]
+        kept = KeptInputs()  # one store for all: frames are decoded once for every target (masks are keyed by target)
+        for seq in seqs:
+            seq.decoded = kept
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=seqs[0].n_frames * len(seqs), unit="frame", desc="completing")
+        timer = StageTimer()
+        entries = []
+        for seq, (motions, memory) in zip(seqs, prepass(seqs, config, timer)):
+            consistency = SelfConsistency()
+
+            def on_frame(r: FrameResult, target=seq.target, consistency=consistency):
+                writer.write_frame(r.t, r.completed, r.amodal, r.occlusion, target=target)
+                consistency.add(r.completed)
+                if bar is not None:
+                    bar.update(1)
+
+            for stage, seconds in complete_frames(seq, config, on_frame=on_frame, motions=motions,
+                                                  memory=memory).items():
+                timer.seconds[stage] += seconds
+            entries.append({"name": seq.target, "prompt": seq.prompt, "kind": seq.kind,
+                            "self_consistency": consistency.result()})
+        if bar is not None:
+            bar.close()
+        first = seqs[0]
+        manifest.update(status="succeeded", sequence=first.name.rsplit("/", 1)[0], frames=first.n_frames,
+                        size=[first.height, first.width], targets=entries,
+                        stage_seconds={k: round(v, 4) for k, v in timer.seconds.items()},
+                        wall_seconds=round(time.time() - started, 3))
+        writer.finish(manifest, first.fps)
+    except Exception as e:
+        manifest.update(status="failed", error=f"{type(e).__name__}: {e}", wall_seconds=round(time.time() - started, 3))
+        writer.fail(manifest)
+        raise
+    return manifest
+
+
+def target_view(root: Path, seq: Sequence, dest: Path) -> Path:
+    """One target of a multi-target input as a single-target input directory of links (frames, its masks, camera,
+    points, body, gt), for the steps that read a whole input directory (the 3D reconstruction, hoi/splat)."""
+    dest.mkdir(parents=True)
+    name = seq.target
+    links = {"frames": root / "frames", "masks/target": root / "masks" / name / "target",
+             "masks/occluder": root / "masks" / name / "occluder", "camera.json": root / camera_file(name),
+             "points": root / "points" / name, "body": root / "body" / name, "body.npz": root / "body" / f"{name}.npz",
+             "gt": root / "gt" / name, "video.mp4": root / "video.mp4"}
+    for rel, src in links.items():
+        if src.exists():
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            os.symlink(src.resolve(), dest / rel)
+    (dest / "meta.json").write_text(json.dumps({"name": seq.name, "prompt": seq.prompt, "kind": seq.kind,
+                                                "fps": seq.fps}))
+    return dest
+
+
+def reconstruct_targets(input_dir: str | Path, out: str | Path, recon, reconstruct_one: Callable,
+                        progress: bool = False) -> list[dict]:
+    """`hoi run --reconstruct` of a multi-target output: each target with a camera (camera/<name>.json) is
+    reconstructed by reconstruct_one(input_dir, out_dir, recon, progress=...) (the one-target function: the object
+    splat, or the avatar of a human target with body/) from a one-target view of the input, its files landing in
+    OUT/splat/<name>/ and its manifest section in that target's entry of OUT/manifest.json."""
+    input_dir, out = Path(input_dir), Path(out)
+    done = []
+    manifest = json.loads((out / "manifest.json").read_text())
+    for entry in manifest["targets"]:
+        seq = load_sequence(input_dir, target=entry["name"], check_masks=False)
+        if seq.camera is None:
+            continue
+        with tempfile.TemporaryDirectory(prefix="hoi-recon-") as tmp:
+            view = target_view(input_dir, seq, Path(tmp) / "input")
+            part = Path(tmp) / "out"
+            part.mkdir()
+            os.symlink((out / "completed" / seq.target).resolve(), part / "completed")
+            (part / "manifest.json").write_text(json.dumps({"status": "succeeded"}))
+            stats = reconstruct_one(view, part, recon, progress=progress)
+            entry["reconstruction"] = json.loads((part / "manifest.json").read_text()).get("reconstruction")
+            dest = out / "splat" / seq.target
+            if dest.exists():
+                shutil.rmtree(dest)
+            dest.mkdir(parents=True)
+            for p in part.iterdir():
+                if p.name not in ("completed", "manifest.json"):
+                    shutil.move(str(p), dest / p.name)
+        done.append({"target": seq.target, "dir": str(dest), **stats})
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return done
