@@ -50,33 +50,60 @@ def cmd_run(args) -> int:
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
     if recon is not None:
+        from .splat.avatar import reconstruct_avatar_output, wants_avatar
         from .splat.reconstruction import reconstruct_output
 
-        st = reconstruct_output(args.input, args.out, recon, progress=not args.quiet)
+        avatar = wants_avatar(args.input)  # a human target with body/: an avatar, not a rigid splat
+        st = (reconstruct_avatar_output if avatar else reconstruct_output)(args.input, args.out, recon,
+                                                                           progress=not args.quiet)
         h = st["held_out"]
         score = f"; held-out PSNR-M {h['psnr_m']:.2f} dB vs {st['reference']}" if h.get("frames") else ""
-        print(f"splat: {st['gaussians']} Gaussians, {st['iterations']} iterations in {st['train_seconds']:.0f}s "
-              f"({st['rasterizer']} rasterizer){score} -> {args.out}/object.ply, object.splat, turntable.mp4")
+        files = "avatar.npz, avatar.ply, avatar.splat, avatar.mp4" if avatar else "object.ply, object.splat, turntable.mp4"
+        print(f"{'avatar' if avatar else 'splat'}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
+              f"{st['train_seconds']:.0f}s ({st['rasterizer']} rasterizer){score} -> {args.out}/{files}")
     return 0
 
 
-def cmd_render(args) -> int:
+def _camera_file(path):
     from .contract import read_camera
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such camera file")
+    try:
+        n = len(json.loads(path.read_text())["poses"])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise InputError(f"{path}: expected {{\"K\": 3x3, \"poses\": [T x 4x4]}} ({e!r})") from None
+    return read_camera(path, n)
+
+
+def _read_splat_file(path: Path):
     from .splat.files import read_ply, read_splat
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such splat file")
+    return read_splat(path) if path.suffix == ".splat" else read_ply(path)
+
+
+def cmd_render(args) -> int:
     from .splat.reconstruction import render_trajectory
 
     path = Path(args.splat)
-    if not path.is_file():
-        raise InputError(f"{path}: no such splat file")
-    g = read_splat(path) if path.suffix == ".splat" else read_ply(path)
-    poses_path = Path(args.poses)
-    if not poses_path.is_file():
-        raise InputError(f"{poses_path}: no such camera file")
-    try:
-        n = len(json.loads(poses_path.read_text())["poses"])
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise InputError(f"{poses_path}: expected {{\"K\": 3x3, \"poses\": [T x 4x4]}} ({e!r})") from None
-    cam = read_camera(poses_path, n)
+    if path.suffix == ".npz":
+        from .splat.avatar import render_avatar_command
+
+        k_file = args.camera or args.poses
+        obj = (_read_splat_file(Path(args.object)), _camera_file(args.poses)) if args.object else None
+        print(render_avatar_command(path, args.body, _camera_file(k_file) if k_file else None, obj, Path(args.out),
+                                    args.size, args.fps, args.frame, progress=not args.quiet))
+        return 0
+    if args.body or args.object or args.camera:
+        raise ValueError("--body, --camera and --object go with an avatar (avatar.npz); a splat takes --poses")
+    if not args.poses:
+        raise ValueError("rendering a splat needs --poses camera.json")
+    g = _read_splat_file(path)
+    cam = _camera_file(args.poses)
+    n = len(cam.poses)
     h, w = args.size or (int(round(2 * cam.K[1, 2] + 1)), int(round(2 * cam.K[0, 2] + 1)))
     render_trajectory(g, cam.K, cam.poses, (h, w), Path(args.out), args.fps, progress=not args.quiet)
     print(f"{n} frames of {path.name} -> {args.out}")
@@ -307,12 +334,23 @@ def build_parser() -> argparse.ArgumentParser:
                    "sh_degree, ...)")
     r.set_defaults(func=cmd_run)
 
-    rd = sub.add_parser("render", help="render a splat along a pose trajectory (re-animation)",
+    rd = sub.add_parser("render", help="render a splat along a pose trajectory, or re-animate an avatar",
                         description="Render SPLAT (.ply or .splat) with the intrinsics and each camera-from-object "
-                        "pose of a camera.json, to a video.")
-    rd.add_argument("splat", help="object.ply or object.splat")
-    rd.add_argument("--poses", required=True, help="camera.json with K and poses")
-    rd.add_argument("--out", required=True, help="video file (.mp4)")
+                        "pose of a camera.json, to a video. Or re-animate an AVATAR (avatar.npz of `hoi run "
+                        "--reconstruct` on a human target): posed on each mesh of --body, with the K of --camera, "
+                        "optionally with an --object splat moved by --poses in the same scene; --out X.ply / X.splat "
+                        "writes the avatar posed on mesh --frame instead of a video.")
+    rd.add_argument("splat", metavar="SPLAT_OR_AVATAR", help="object.ply / object.splat, or avatar.npz")
+    rd.add_argument("--poses", help="camera.json with K and camera-from-object poses: the splat's trajectory; with "
+                    "an avatar and --object, the object's poses (one per body mesh)")
+    rd.add_argument("--body", help="avatar: body/ (00000.ply ...) or body.npz, the meshes to pose it on, one per "
+                    "output frame (camera frame, the avatar's topology)")
+    rd.add_argument("--camera", help="avatar: camera.json whose K renders it (its poses are not used; default: "
+                    "the K of --poses)")
+    rd.add_argument("--object", help="avatar: an object splat (.ply or .splat) in the same scene, moved by --poses")
+    rd.add_argument("--frame", type=int, default=0, help="avatar with --out X.ply or X.splat: the body mesh whose "
+                    "pose is written (default 0)")
+    rd.add_argument("--out", required=True, help="video file (.mp4); for an avatar also a posed splat (.ply, .splat)")
     rd.add_argument("--size", type=_size, help="WxH (default: twice the principal point)")
     rd.add_argument("--fps", type=float, default=15.0)
     rd.add_argument("--quiet", action="store_true")

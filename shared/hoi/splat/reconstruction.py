@@ -102,6 +102,11 @@ def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))).mean()
 
 
+def rgba_loss(pred: torch.Tensor, target: torch.Tensor, lambda_ssim: float) -> torch.Tensor:
+    """The training loss of a view: L1 + lambda (1 - SSIM) of the RGBA (alpha supervises coverage)."""
+    return (pred - target).abs().mean() + lambda_ssim * (1 - ssim(pred, target))
+
+
 def visual_hull(views: list[View], n: int, generator: torch.Generator) -> np.ndarray:
     """Points inside every view's silhouette, sampled in a box around the object origin sized from the crops."""
     depth = np.median([float(v.cam.pose[2, 3]) for v in views])
@@ -160,7 +165,7 @@ def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray 
         cur = Gaussians(**params, degree=config.sh_degree)
         rgb, alpha, proj = cur.render(view.cam, rasterize, degree)
         pred = torch.cat([rgb, alpha[..., None]], -1)
-        loss = (pred - view.rgba).abs().mean() + config.lambda_ssim * (1 - ssim(pred, view.rgba))
+        loss = rgba_loss(pred, view.rgba, config.lambda_ssim)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         density.observe(len(cur), proj, view.cam.width)
