@@ -35,8 +35,17 @@ def _config(args):
     return PipelineConfig.from_dict(fields)
 
 
+def _reconstruct_one(input_dir, out, recon, progress: bool = False) -> dict:
+    """One target's reconstruction: the avatar of a human target with body/, else the object splat."""
+    from .splat.avatar import reconstruct_avatar_output, wants_avatar
+    from .splat.reconstruction import reconstruct_output
+
+    return (reconstruct_avatar_output if wants_avatar(input_dir) else reconstruct_output)(input_dir, out, recon,
+                                                                                         progress=progress)
+
+
 def cmd_run(args) -> int:
-    from .amodal.pipeline import run_sequence
+    from .amodal.targets import reconstruct_targets, run_input
     from .threads import limit_threads
 
     if args.threads:
@@ -46,9 +55,14 @@ def cmd_run(args) -> int:
         from .splat.reconstruction import recon_config
 
         recon = recon_config(json.loads(Path(args.recon_config).read_text()) if args.recon_config else {})
-    manifest = run_sequence(args.input, args.out, _config(args), progress=not args.quiet)
+    manifest = run_input(args.input, args.out, _config(args), progress=not args.quiet)
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
+    if recon is not None and "targets" in manifest:  # several targets: each its own, in OUT/splat/<name>/
+        for st in reconstruct_targets(args.input, args.out, recon, _reconstruct_one, progress=not args.quiet):
+            print(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
+                  f"{st['train_seconds']:.0f}s -> {st['dir']}")
+        return 0
     if recon is not None:
         from .splat.avatar import reconstruct_avatar_output, wants_avatar
         from .splat.reconstruction import reconstruct_output
@@ -113,7 +127,17 @@ def cmd_render(args) -> int:
 def cmd_bench_recon(args) -> int:
     from .eval.recon import bench_recon, format_recon
 
-    r = bench_recon(frames=args.frames, views=args.views, iterations=args.iterations, seeds=args.seeds)
+    if args.target == "human":
+        from .eval.recon_human import bench_recon_human, format_recon_human
+
+        r = bench_recon_human(frames=args.frames or 64, views=args.views or 16, iterations=args.iterations or 600,
+                              seed=args.seeds[0], crop=args.crop)
+        print(format_recon_human(r))
+        if args.json:
+            write_json(args.json, r)
+        return 0
+    r = bench_recon(frames=args.frames or 90, views=args.views or 30, iterations=args.iterations or 1000,
+                    seeds=args.seeds)
     print(format_recon(r))
     if args.json:
         write_json(args.json, r)
@@ -128,13 +152,19 @@ def cmd_synth(args) -> int:
         frames, masks = args.from_video
         out = synth_from_video(frames, masks, args.out, seed=args.seed, max_frames=args.frames,
                                occluder=args.occluder)
+    elif args.targets:
+        from .synth.multi import synth_targets
+
+        out = synth_targets(args.out, kinds=args.targets.split(","), frames=args.frames or 48, seed=args.seed,
+                            size=args.size, points=args.points)
     else:
         out = synth_sequence(args.out, frames=args.frames or 48, seed=args.seed, size=args.size, target=args.target,
                              points=args.points)
     meta = json.loads((Path(out) / "meta.json").read_text())
-    r = meta["occlusion_ratio"]
-    print(f"wrote {len(r)} frames to {out}; occlusion ratio of the target {min(r):.0%}..{max(r):.0%}, "
-          f"mean {sum(r) / len(r):.0%}")
+    ratios = meta["occlusion_ratio"] if "targets" in meta else {"the target": meta["occlusion_ratio"]}
+    for name, r in ratios.items():
+        print(f"wrote {len(r)} frames to {out}; occlusion ratio of {name} {min(r):.0%}..{max(r):.0%}, "
+              f"mean {sum(r) / len(r):.0%}")
     return 0
 
 
@@ -142,25 +172,30 @@ def cmd_eval(args) -> int:
     """Score an output directory against its input's ground truth."""
     import cv2
 
-    from .contract import frame_name, load_sequence
+    from .amodal.targets import target_sequences
+    from .contract import frame_name, output_dirs
     from .eval.metrics import SequenceScorer
 
-    seq = load_sequence(args.input)
-    if not seq.has_ground_truth():
+    results = {}
+    for seq in target_sequences(args.input):  # each target against its own gt/ (gt/<name>/ with several)
+        if not seq.has_ground_truth():
+            print(f"{seq.target}: no {seq.gt_root.relative_to(seq.root)}/amodal and target_rgb to score against")
+            continue
+        scorer = SequenceScorer(seq)
+        for t in range(seq.n_frames):
+            path = Path(args.output) / output_dirs(seq.target)[0] / frame_name(t)
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if img is None or img.ndim != 3 or img.shape[2] != 4:
+                raise InputError(f"{path}: missing or not an RGBA image")
+            scorer.add(t, cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA))
+        r = results[seq.target] = scorer.result()
+        print(f"{seq.target + ': ' if seq.target else ''}IoU {r['iou']:.1f}%  coverage {r['coverage']:.1f}%  "
+              f"PSNR(hidden) {r['psnr_hidden']:.2f} dB  PSNR(claimed) {r['psnr_claimed']:.2f} dB  warp error "
+              f"{r['warp_err']:.1f}e-3  TC-NCC {r['tc_ncc']:.3f}  over {r['frames']} frames")
+    if not results:
         raise InputError(f"{args.input}: no gt/amodal and gt/target_rgb to score against")
-    scorer = SequenceScorer(seq)
-    for t in range(seq.n_frames):
-        path = Path(args.output) / "completed" / frame_name(t)
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None or img.ndim != 3 or img.shape[2] != 4:
-            raise InputError(f"{path}: missing or not an RGBA image")
-        scorer.add(t, cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA))
-    r = scorer.result()
-    print(f"IoU {r['iou']:.1f}%  coverage {r['coverage']:.1f}%  PSNR(hidden) {r['psnr_hidden']:.2f} dB  "
-          f"PSNR(claimed) {r['psnr_claimed']:.2f} dB  warp error {r['warp_err']:.1f}e-3  TC-NCC {r['tc_ncc']:.3f}  "
-          f"over {r['frames']} frames")
-    if args.json:
-        Path(args.json).write_text(json.dumps(r, indent=2))
+    if args.json:  # one target: its scores, as before; several: by name
+        Path(args.json).write_text(json.dumps(results[None] if None in results else results, indent=2))
     return 0
 
 
@@ -369,6 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="procedural: the box is the target, carried by the figure (default), or the figure is the "
                    "target, hidden by the box it holds (non-rigid; its posed mesh per frame as body.npz, camera.json with "
                    "identity poses, no points/)")
+    s.add_argument("--targets", metavar="object,human",
+                   help="procedural: several targets in one sequence, the multi-target layout: the box (hidden by "
+                   "the forearms that carry it) and the figure (hidden by the box), each with its own masks/NAME/, "
+                   "gt/NAME/ and camera/NAME.json (box: points/box/; person: body/person.npz)")
     s.add_argument("--points", choices=("estimated", "exact"), default="estimated",
                    help="procedural object: points/ with an estimator's errors (scale, offset, noise, a missing part; "
                    "the exact ones go to gt/points/) (default), or exact")
@@ -413,11 +452,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     br = b.add_parser("recon", help="3D reconstruction: no completion vs per-frame inpainting vs ours",
                       description="Trains a splat on the synthetic suite from raw frames, per-frame Telea "
-                      "completions and our completions; scores held-out frames against ground truth.")
-    br.add_argument("--frames", type=int, default=90)
-    br.add_argument("--views", type=int, default=30, help="training views per sequence (default 30)")
-    br.add_argument("--iterations", type=int, default=1000)
-    br.add_argument("--seeds", type=int, nargs="+", default=[0])
+                      "completions and our completions; scores held-out frames against ground truth. --target "
+                      "human: the avatar of the synthetic human (body.npz), also on the ground-truth completed "
+                      "frames (upper bound), scored on held-out frames and on held-out poses (the clip's last "
+                      "quarter, never trained on, by re-posing the avatar).")
+    br.add_argument("--target", choices=("object", "human"), default="object",
+                    help="object: the rigid splat of the box (default); human: the avatar of the figure")
+    br.add_argument("--frames", type=int, help="frames of the sequence (default 90; human 64)")
+    br.add_argument("--views", type=int, help="training views per sequence (default 30; human 16)")
+    br.add_argument("--iterations", type=int, help="training iterations (default 1000; human 600)")
+    br.add_argument("--crop", type=int, default=128, help="human: side of the training crops (default 128)")
+    br.add_argument("--seeds", type=int, nargs="+", default=[0], help="sequence seeds (human: the first)")
     br.add_argument("--json", help="write the results here")
     br.set_defaults(func=cmd_bench_recon)
 
