@@ -23,10 +23,11 @@ import numpy as np
 from .btf_warping import WarpedSupport
 
 MODES = ("per_position", "paper", "mean")
+LOCAL_WINDOW = 21  # side of the window whose visible pixels give a hidden point its query
 
 
 def fuse(mode: str, z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarray, t: int,
-         window: int = 21, distance_penalty: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+         window: int = LOCAL_WINDOW, distance_penalty: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     if mode not in MODES:
         raise ValueError(f"attention must be one of {MODES}, not {mode!r}")
     if len(support.taus) == 0:
@@ -81,7 +82,7 @@ def paper_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarr
 
 
 def per_position_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarray, t: int,
-                           window: int = 21, distance_penalty: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+                           window: int = LOCAL_WINDOW, distance_penalty: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     vis_t = visible_t.astype(np.float32)
     K = len(support.taus)
     residual = squared_distance(support.features, z_t)  # [K, h, w]

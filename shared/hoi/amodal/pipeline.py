@@ -33,8 +33,8 @@ from .btf_warping import (
     warp_support,
 )
 from .completion import CompletionRequest, frame_seed
+from .fusion_attention import LOCAL_WINDOW, fuse
 from .fusion_attention import MODES as ATTENTION_MODES
-from .fusion_attention import fuse
 from .occlusion import (
     alpha_shape_mask,
     identify_occlusion,
@@ -256,6 +256,19 @@ def _roi(boxes: Iterable, extra: Iterable, h: int, w: int, margin: int) -> tuple
     return max(0, y0 - margin), min(h, y1 + margin), max(0, x0 - margin), min(w, x1 + margin)
 
 
+def _support_box(occluder: np.ndarray, roi: tuple[int, int, int, int], config: PipelineConfig):
+    """Where frame t needs its warped window, inside roi: around the grown occluder (occluder: frame t's, [H, W]),
+    with room for the attention's local window, so every hidden point's neighbourhood is as it would be over the
+    whole roi. The rest of the roi is the visible target or background: nothing there is filled, and warping 14
+    neighbours over it cost more than half the time on real footage. None when no occluder is in roi."""
+    y0, y1, x0, x1 = roi
+    b = bbox(occluder[y0:y1, x0:x1])
+    if b is None:
+        return None
+    m = config.occluder_dilation + LOCAL_WINDOW // 2 + 1
+    return max(y0, y0 + b[0] - m), min(y1, y0 + b[1] + m), max(x0, x0 + b[2] - m), min(x1, x0 + b[3] + m)
+
+
 def _check(seq: Sequence, config: PipelineConfig) -> None:
     config.validate()
     if config.masks == "gt" and not seq.has_ground_truth():
@@ -286,9 +299,10 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
     amodal, occlusion = np.zeros((H, W), bool), np.zeros((H, W), bool)
     if roi is None:
         return FrameMasks(t, None, amodal, occlusion), None
+    box = _support_box(win.occluder[t], roi, config)
     support = None
-    if gt_amodal is None and projected_full is None and config.completion_region == "occlusion":
-        support = win.support(t, roi, features)
+    if box is not None and gt_amodal is None and projected_full is None and config.completion_region == "occlusion":
+        support = win.support(t, box, features)
     t0 = time.perf_counter()
     sl = np.s_[roi[0]:roi[1], roi[2]:roi[3]]
     vis_r, occ_r = win.visible[t][sl], win.occluder[t][sl]
@@ -303,13 +317,16 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         if projected_full is not None:
             projected = projected_full[sl]
         else:
-            # where no neighbour of the window observed a point: the clip's memory, and the silhouette closed across
-            # the occluder for what no frame showed
-            unobserved = silhouette_closure(vis_r, occ_dilated)
-            if remembered is not None:
-                unobserved |= remembered[sl]
-            projected = temporal_projected_mask(support, vis_r, occ_r, occluder_dilation=config.occluder_dilation,
-                                                unobserved=unobserved)
+            projected = np.zeros_like(vis_r)
+            if box is not None:  # None: no occluder in the roi, nothing hidden
+                b = np.s_[box[0] - roi[0]:box[1] - roi[0], box[2] - roi[2]:box[3] - roi[2]]
+                # where no neighbour of the window observed a point: the clip's memory, and the silhouette closed
+                # across the occluder for what no frame showed (closed over the roi: it bridges from up to 2 x 40 px)
+                unobserved = silhouette_closure(vis_r, occ_dilated)[b]
+                if remembered is not None:
+                    unobserved |= remembered[box[0]:box[1], box[2]:box[3]]
+                projected[b] = temporal_projected_mask(support, vis_r[b], occ_r[b],
+                                                       occluder_dilation=config.occluder_dilation, unobserved=unobserved)
         union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
     amodal[sl], occlusion[sl] = union, occl
     timer.add("occlusion", t0)
@@ -323,9 +340,10 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
     if masks.roi is None:
         return FrameResult(t, completed, masks.amodal, masks.occlusion)
     win.around(t)
-    if support is None:
-        support = win.support(t, masks.roi)
     y0, y1, x0, x1 = masks.roi
+    box = _support_box(win.occluder[t], masks.roi, config)
+    if support is None and box is not None:
+        support = win.support(t, box)
     sl = np.s_[y0:y1, x0:x1]
     frame, visible = win.frames[t], win.visible[t]
     union, occl = masks.amodal[sl], masks.occlusion[sl]
@@ -335,7 +353,11 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
     else:  # features at another resolution (a VAE latent): read at the ROI's pixels, as the neighbours were
         gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
         z_t = sample_at(win.feature(t), gx, gy, win.encoder.scale)
-    fused, fused_valid = fuse(config.attention, z_t, support, visible[sl], t)
+    # fused over the support's box; elsewhere the target is visible (or absent), and its own features are the fused
+    fused, fused_valid = z_t.astype(np.float32), np.zeros(union.shape, bool)
+    if box is not None:
+        b = np.s_[box[0] - y0:box[1] - y0, box[2] - x0:box[3] - x0]
+        fused[b], fused_valid[b] = fuse(config.attention, z_t[b], support, visible[box[0]:box[1], box[2]:box[3]], t)
     t0 = timer.add("fusion_attention", t0)
     memory_rgb = memory_valid = None
     if win.memory is not None:

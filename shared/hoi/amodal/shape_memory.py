@@ -131,7 +131,8 @@ class _Pass:
         return np.s_[fy0 - y0:fy1 - y0, fx0 - x0:fx1 - x0], np.s_[fy0:fy1, fx0:fx1]
 
     def observe(self, visible: np.ndarray, ok: np.ndarray, rgb: np.ndarray | None) -> None:
-        """Frame's evidence: visible (target seen), ok (point observed: not under the occluder), float32 [H, W]."""
+        """Frame's evidence: visible (target seen), ok (point observed: not under the occluder), float32 [H, W]; rgb
+        the frame, uint8 (made float over the box alone)."""
         m, f = self._in_frame()
         visible, ok = visible[f], ok[f]
         target, seen = self.target[m], self.seen[m]
@@ -148,7 +149,7 @@ class _Pass:
         if self.colour is not None:
             colour = self.colour[m]
             colour *= keep[..., None]
-            colour += (w * visible * ok)[..., None] * rgb[f]
+            colour += (w * visible * ok)[..., None] * (rgb[f].astype(np.float32) / 255.0)
 
     def at(self, box: tuple[int, int, int, int]):
         """The map over box (frame coordinates, inside this frame's box)."""
@@ -190,7 +191,7 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
         visible, ok, occ, seen_now = evidence(t)
         # the map of t+1, looked up through t -> t+1
         backward.move(_matrix(motions(t)[0]) if t < n_frames - 1 else None, backward.region(seen_now) or _EMPTY)
-        backward.observe(visible, ok, _rgb(frame, t))
+        backward.observe(visible, ok, frame(t) if colours else None)
         box = bbox(occ)
         if box is not None:
             boxes[t] = box
@@ -203,7 +204,7 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
         visible, ok, _, seen_now = evidence(t)
         # the map of t-1, looked up through t -> t-1
         forward.move(_matrix(motions(t - 1)[1]) if t > 0 else None, forward.region(seen_now) or _EMPTY)
-        forward.observe(visible, ok, _rgb(frame, t))
+        forward.observe(visible, ok, frame(t) if colours else None)
         if t not in kept:
             packed.append(b"")
             continue
@@ -223,7 +224,3 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
 
 
 _EMPTY = (0, 0, 0, 0)  # no target or occluder seen yet: a map of nothing
-
-
-def _rgb(frame, t):
-    return frame(t).astype(np.float32) / 255.0 if frame is not None else None
