@@ -46,13 +46,15 @@ from .storage import (
     unavailable,
     untar_files,
 )
+from .targets import job_files, keyed, target_descs
 
 log = logging.getLogger("hoi.worker")
 
 
 def handoff_key(job_id: str, kind: str, chunk: int) -> str:
     """What stage chunk `chunk` hands on: kind 'motion' (flow), 'memory' (the memory stage, for chunk `chunk` of the
-    stages after it), 'masks' (masking), 'completed' (inpainting)."""
+    stages after it), 'masks' (masking), 'completed' (inpainting); with several targets each target's own,
+    'masks/<name>' (targets.keyed)."""
     return f"{job_prefix(job_id)}work/{kind}/{chunk:04d}.npz"
 
 
@@ -92,18 +94,18 @@ class Chunk:
         n, T = self.config.window, self.desc["n_frames"]
         return range(max(0, self.core.start - n), min(T, self.core.stop + n))
 
-    def sequence(self, frames: range) -> Sequence:
-        """The input, with only the packs holding `frames` (and the job-wide files) on local disk. Packs this
-        worker fetched for an earlier chunk of the job are not fetched again."""
-        d, prefix = self.desc, job_prefix(self.job_id) + "input/"
+    def sequences(self, frames: range) -> list[Sequence]:
+        """The input's targets, each as the Sequence `hoi run` makes of it (one, in the single-target layout), with
+        only the packs holding `frames` (and the job-wide files) on local disk. Packs this worker fetched for an
+        earlier chunk of the job are not fetched again; the targets share one store of decoded frames."""
+        prefix = job_prefix(self.job_id) + "input/"
         root = input_cache(self.job_id)
-        names = ["meta.json"] + (["camera.json"] if d["camera"] else [])
-        self.store.download({prefix + n: root / n for n in names if not (root / n).exists()})
+        self.store.download({prefix + n: root / n for n in job_files(self.desc) if not (root / n).exists()})
         missing = [g for g in pack_groups(frames) if not (root / f".pack-{g}").exists()]
         for g, data in zip(missing, self.store.get_many([pack_key(self.job_id, g) for g in missing]).values()):
             untar_files(data, root)
             (root / f".pack-{g}").touch()  # after the files: a pack is there whole or not at all
-        return open_described(root, d, decoded=DECODED.of_job(self.job_id))
+        return [open_described(root, d, decoded=DECODED.of_job(self.job_id)) for d in target_descs(self.desc)]
 
     def job_chunk(self, i: int) -> range:
         """Core frames of chunk i of this job."""
@@ -127,20 +129,20 @@ class Chunk:
         """Store what this chunk hands on (a job-level stage hands each chunk of the next stage its own `index`)."""
         self.store.put(handoff_key(self.job_id, kind, self.index if index is None else index), encode_npz(arrays))
 
-    def memory(self) -> ShapeMemory | None:
-        """The clip's shape memory over this chunk's core frames, as the memory stage handed it on (None when the
+    def memory(self, target: str | None = None) -> ShapeMemory | None:
+        """A target's shape memory over this chunk's core frames, as the memory stage handed it on (None when the
         job's config has none)."""
-        arrays = decode_npz(self.store.get(handoff_key(self.job_id, "memory", self.index)))
+        arrays = decode_npz(self.store.get(handoff_key(self.job_id, keyed("memory", target), self.index)))
         return ShapeMemory.unpack(arrays) if arrays else None
 
-    def motions(self, pairs: range) -> Callable:
-        """A MotionSource reading the flow stage's pair motions; fetched on first use (with points, the masking
-        stage never asks)."""
+    def motions(self, pairs: range, target: str | None = None) -> Callable:
+        """A MotionSource reading the flow stage's pair motions of a target; fetched on first use (with points, the
+        masking stage never asks)."""
         cache: dict[int, tuple] = {}
 
         def source(k: int):
             if not cache:
-                for arrays in self.handed_each("motion", pairs):
+                for arrays in self.handed_each(keyed("motion", target), pairs):
                     cache.update(unpack_motions(arrays))
             return cache[k]
 
@@ -430,7 +432,7 @@ def settle(job_id: str, discard: bool, manifest: bool = True, **extra) -> bool:
 
 def write_manifest(job_id: str, **extra) -> dict:
     job = jobs.get(job_id) or {}
-    manifest = {k: job[k] for k in ("id", "name", "state", "stage", "frames", "height", "width", "prompt",
+    manifest = {k: job[k] for k in ("id", "name", "state", "stage", "frames", "height", "width", "prompt", "targets",
                                     "chunk_size", "n_chunks", "config", "recon", "backends", "versions", "created",
                                     "updated", "error", "tenant", "self_consistency") if k in job}
     manifest["status"] = manifest.pop("state", None)
@@ -466,8 +468,9 @@ def finish_job(job_id: str) -> None:
         written = False
     if jobs.set_state(job_id, "succeeded", **fields):
         settle(job_id, discard=False, manifest=not written, **end)
-    else:  # ended meanwhile (a cancel): its manifest may have gone in before ours, so it is written again
-        settle(job_id, discard=True)
+    elif jobs.state(job_id) != "succeeded":  # ended meanwhile (a cancel): its manifest may have gone in before ours,
+        settle(job_id, discard=True)  # so it is written again
+    # else another finish_job (the reaper's, racing the last chunk's) won: the job succeeded, its outputs stay
 
 
 def task_options() -> dict:

@@ -150,6 +150,8 @@ class JobStatus(BaseModel):
     created: float | None = None
     updated: float | None = None
     config: dict[str, Any] | None = None
+    targets: list[dict[str, Any]] | None = Field(None, description="with several targets: each one's name, prompt "
+                                                 "and kind (and, once done, its self_consistency)")
     progress: dict[str, StageProgress] = Field(default_factory=dict)
     error: JobError | None = None
 

@@ -18,12 +18,13 @@ from pathlib import Path, PurePosixPath
 
 from hoi.models import hub as model_hub
 from hoi.amodal.pipeline import PipelineConfig
-from hoi.contract import InputError, describe_sequence, frames_from_video, load_sequence
+from hoi.contract import InputError, frames_from_video, list_targets, load_sequence
 
 from .. import auth, jobs
 from ..queue import send
 from ..settings import settings
 from ..storage import PACK_FRAMES, Store, job_prefix, pack_groups, pack_key, tar_files
+from ..targets import describe_job, frame_files, job_files, job_targets
 from . import schema
 
 
@@ -132,29 +133,36 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
         raise InputError(f"field 'chunk_size' = {chunk_size!r}; expected an integer >= 1")
     try:
-        seq = load_sequence(root, limits=settings().input_limits())
-        if seq.frame_files is None:
-            frames_from_video(seq)
+        limits = settings().input_limits()
+        targets = list_targets(root, limits)
+        seqs = [load_sequence(root, limits=limits, target=t.name) for t in targets]
+        if seqs[0].frame_files is None:
+            frames_from_video(seqs[0])
+            seqs[1:] = [load_sequence(root, limits=limits, target=t.name, check_masks=False) for t in targets[1:]]
     except InputError as e:
         raise relabel(e, tmp, label) from None
-    desc = describe_sequence(seq)
+    name = None
+    if root == tmp:  # an archive without a top folder: the sequence is named after the upload
+        meta = json.loads((root / "meta.json").read_text())
+        name = str(meta.get("name", PurePosixPath(label).name.split(".")[0]))[:256]
+    desc = describe_job(seqs, name)
     if reconstruction not in (None, False) and not desc["camera"]:
         raise InputError(f"field 'reconstruction': {label} has no camera.json, which 3D reconstruction needs")
     if not desc["camera"]:
         recon = None
-    if root == tmp:  # an archive without a top folder: the sequence is named after the upload
-        meta = json.loads((root / "meta.json").read_text())
-        desc["name"] = str(meta.get("name", PurePosixPath(label).name.split(".")[0]))[:256]
 
     job_id = uuid.uuid4().hex
     prefix = job_prefix(job_id) + "input/"
-    objects = {prefix + n: (root / n).read_bytes() for n in ["meta.json"] + (["camera.json"] if desc["camera"] else [])}
+    objects = {prefix + n: (root / n).read_bytes() for n in job_files(desc)}
     objects[prefix + "sequence.json"] = json.dumps(desc).encode()
     chunks = jobs.chunk_ranges(desc["n_frames"], chunk_size)
     record = {"name": desc["name"], "frames": desc["n_frames"], "height": desc["height"], "width": desc["width"],
               "prompt": desc["prompt"], "chunk_size": chunk_size, "n_chunks": len(chunks), "config": asdict(cfg),
               "recon": recon, "tenant": tenant.name}
-    reserved = auth.reserve_frames(tenant, desc["n_frames"])  # 429 when over the tenant's frames per day
+    if job_targets(desc):
+        record["targets"] = job_targets(desc)
+    work = desc["n_frames"] * len(seqs)  # each target's frames are work of their own
+    reserved = auth.reserve_frames(tenant, work)  # 429 when over the tenant's frames per day
     try:
         store.put_many(objects)
         jobs.create(job_id, record)
@@ -163,7 +171,7 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
         write_manifest(job_id)
         store_packs_and_enqueue(store, job_id, root, desc, chunks)
     except Exception:
-        auth.release_frames(reserved, desc["n_frames"])
+        auth.release_frames(reserved, work)
         store.delete_prefix(job_prefix(job_id))
         jobs.db().delete(f"hoi:job:{job_id}")
         jobs.db().zrem("hoi:jobs", job_id)
@@ -184,8 +192,7 @@ def store_packs_and_enqueue(store: Store, job_id: str, root: Path, desc: dict, c
 
     def put(g: int) -> int:
         frames = range(g * PACK_FRAMES, min((g + 1) * PACK_FRAMES, T))
-        store.put(pack_key(job_id, g), tar_files(root, [desc[kind][t] for kind in ("frames", "target", "occluder",
-                                                                                "points") if desc[kind] for t in frames]))
+        store.put(pack_key(job_id, g), tar_files(root, [n for t in frames for n in frame_files(desc, t)]))
         return g
 
     with ThreadPoolExecutor(store.s.transfer_threads) as pool:

@@ -1,11 +1,13 @@
 """Inpainting worker (queue `inpainting`): BTF warping, temporal fusion attention and completion of the chunk's
-core frames, from the masking stage's masks and the flow stage's motions. Hands the completed frames (PNG) on."""
+core frames for each target, from the masking stage's masks and the flow stage's motions. Hands the completed
+frames (PNG) on, one object per target."""
 import cv2
 import numpy as np
 from hoi.amodal.pipeline import FrameMasks, complete_frames
 from hoi.contract import frame_name
 
 from ..queue import app
+from ..targets import keyed
 from ..worker import Chunk, png_array, run_chunk, task_options
 
 
@@ -13,8 +15,8 @@ def _mask(png: np.ndarray) -> np.ndarray:
     return cv2.imdecode(png, cv2.IMREAD_GRAYSCALE) > 0
 
 
-def stored_masks(chunk: Chunk) -> dict[int, FrameMasks]:
-    a = chunk.handed("masks", chunk.core)
+def stored_masks(chunk: Chunk, target: str | None = None) -> dict[int, FrameMasks]:
+    a = chunk.handed(keyed("masks", target), chunk.core)
     out = {}
     for t in chunk.core:
         key = frame_name(t)
@@ -26,19 +28,24 @@ def stored_masks(chunk: Chunk) -> dict[int, FrameMasks]:
 
 def work(chunk: Chunk) -> tuple[int, dict]:
     halo = chunk.halo()
-    seq = chunk.sequence(halo)
-    masks = stored_masks(chunk)
-    pngs = {}
+    seqs = chunk.sequences(halo)
+    steps, done = {}, 0
+    for seq in seqs:
+        masks = stored_masks(chunk, seq.target)
+        pngs = {}
 
-    def on_frame(r):
-        pngs[f"completed/{frame_name(r.t)}"] = png_array(r.completed)
-        chunk.progress(len(pngs))
+        def on_frame(r):
+            pngs[f"completed/{frame_name(r.t)}"] = png_array(r.completed)
+            chunk.progress((done + len(pngs)) // len(seqs))
 
-    steps = complete_frames(seq, chunk.config, core=chunk.core, on_frame=on_frame, should_stop=chunk.should_stop,
-                            motions=chunk.motions(range(halo.start, halo.stop - 1)), masks=masks.__getitem__,
-                            memory=chunk.memory())
-    chunk.hand_on("completed", pngs)
-    return len(pngs), steps
+        for step, v in complete_frames(seq, chunk.config, core=chunk.core, on_frame=on_frame,
+                                       should_stop=chunk.should_stop,
+                                       motions=chunk.motions(range(halo.start, halo.stop - 1), seq.target),
+                                       masks=masks.__getitem__, memory=chunk.memory(seq.target)).items():
+            steps[step] = steps.get(step, 0.0) + v
+        chunk.hand_on(keyed("completed", seq.target), pngs)
+        done += len(pngs)
+    return done // len(seqs), steps
 
 
 @app.task(name="hoi.inpainting", **task_options())

@@ -1,26 +1,28 @@
 """Memory worker (queue `memory`): the clip's shape memory, a reduce over the whole job between flow and masking.
 
-One task per job. It reads every frame's masks and colours and every pair motion the flow chunks handed on, builds
-the memory (hoi.amodal.shape_memory) and hands each masking/inpainting chunk what its core frames need, one object
-per chunk, so a chunk reads a few KB a frame and not the whole clip's memory.
+One task per job. For each target it reads every frame's masks and colours and every pair motion the flow chunks
+handed on, builds the memory (hoi.amodal.shape_memory) and hands each masking/inpainting chunk what its core frames
+need, one object per chunk and target, so a chunk reads a few KB a frame and not the whole clip's memory.
 """
 import time
 
 from hoi.amodal.pipeline import clip_memory
 
 from ..queue import app
+from ..targets import keyed
 from ..worker import Chunk, run_chunk, task_options
 
 
 def work(chunk: Chunk) -> tuple[int, dict]:
     T = chunk.desc["n_frames"]
-    seq = chunk.sequence(range(T))
-    t0 = time.perf_counter()
-    memory = clip_memory(seq, chunk.config, chunk.motions(range(T - 1)))
-    steps = {"memory": time.perf_counter() - t0}
-    for i in range(chunk.job["n_chunks"]):
-        part = memory.select(chunk.job_chunk(i)).pack() if memory is not None else {}
-        chunk.hand_on("memory", part, index=i)
+    steps = {"memory": 0.0}
+    for seq in chunk.sequences(range(T)):
+        t0 = time.perf_counter()
+        memory = clip_memory(seq, chunk.config, chunk.motions(range(T - 1), seq.target))
+        steps["memory"] += time.perf_counter() - t0
+        for i in range(chunk.job["n_chunks"]):
+            part = memory.select(chunk.job_chunk(i)).pack() if memory is not None else {}
+            chunk.hand_on(keyed("memory", seq.target), part, index=i)
     chunk.progress(T)
     return T, steps
 

@@ -6,6 +6,11 @@ video, and, when the input has camera.json and the job asked for it (the default
 the completed target: object.ply, object.splat, turntable.mp4 and reconstruction.json (held-out scores against the
 completed frames). One writer at the end, a few large objects: the output does not depend on the chunking.
 
+With several targets, each target's the same under its name, as `hoi run` lays them out: completed/<name>.tar
+(completed/<name>/*.png), masks/<name>.tar (masks/<name>/amodal/, masks/<name>/occlusion/), completed/<name>.mp4, and
+the splat of each object target with a camera in splat/<name>/ (a human target's avatar is `hoi run --reconstruct`'s;
+the service trains no rigid splat of a person).
+
 A cancel stops it between two chunks' hand-offs while gathering and between two training iterations of the splat.
 """
 import io
@@ -14,11 +19,12 @@ import time
 
 import cv2
 
-from hoi.contract import frame_name, write_preview
+from hoi.contract import frame_name, output_dirs, write_preview
 from hoi.eval.consistency import SelfConsistency
 
 from .. import jobs
 from ..queue import app
+from ..targets import job_targets, keyed
 from ..worker import Cancelled, Chunk, output_key, run_chunk, task_options
 
 
@@ -29,36 +35,51 @@ def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
 
 
 def work(chunk: Chunk) -> tuple[int, dict]:
-    t0 = time.perf_counter()
     T, wd = chunk.desc["n_frames"], chunk.workdir
-    (wd / "completed").mkdir()
-    consistency = SelfConsistency()  # the manifest's no-ground-truth temporal score, the same as `hoi run`'s
-    with tarfile.open(wd / "completed.tar", "w") as ct, tarfile.open(wd / "masks.tar", "w") as mt:
-        for i in range(len(chunk.chunks_of(range(T)))):  # one chunk's hand-offs in memory at a time
-            if chunk.should_stop():
-                raise Cancelled(f"stopped while gathering chunk {i}")
-            frames = chunk.job_chunk(i)
-            completed, masks = chunk.handed("completed", frames), chunk.handed("masks", frames)
-            for t in frames:
-                name = frame_name(t)
-                png = completed[f"completed/{name}"].tobytes()
-                (wd / "completed" / name).write_bytes(png)
-                consistency.add(cv2.cvtColor(cv2.imdecode(completed[f"completed/{name}"], cv2.IMREAD_UNCHANGED),
-                                             cv2.COLOR_BGRA2RGBA))
-                _add(ct, f"completed/{name}", png)
-                for kind in ("amodal", "occlusion"):
-                    _add(mt, f"masks/{kind}/{name}", masks[f"{kind}/{name}"].tobytes())
-    jobs.update(chunk.job_id, self_consistency=consistency.result())  # into the manifest when the job ends
-    t1 = time.perf_counter()
-    write_preview([wd / "completed" / frame_name(t) for t in range(T)], wd / "completed.mp4", chunk.desc["fps"])
-    t2 = time.perf_counter()
-    outputs = [("completed.tar", "application/x-tar"), ("masks.tar", "application/x-tar"),
-               ("completed.mp4", "video/mp4")]
-    steps = {"gather": t1 - t0, "preview": t2 - t1}
-    if chunk.job.get("recon") is not None and chunk.desc["camera"]:
-        steps["splatting"] = splat(chunk, wd)
-        outputs += [("object.ply", "application/octet-stream"), ("object.splat", "application/octet-stream"),
-                    ("turntable.mp4", "video/mp4"), ("reconstruction.json", "application/json")]
+    steps, outputs, scores = {"gather": 0.0, "preview": 0.0}, [], []
+    for j, seq in enumerate(chunk.sequences(range(0))):  # the targets (job-wide files only: meta.json, cameras)
+        t0 = time.perf_counter()
+        completed_dir, amodal_dir, occlusion_dir = output_dirs(seq.target)
+        tars = ("completed.tar", "masks.tar") if seq.target is None else \
+            (f"completed/{seq.target}.tar", f"masks/{seq.target}.tar")
+        (wd / completed_dir).mkdir(parents=True)
+        (wd / tars[1]).parent.mkdir(parents=True, exist_ok=True)
+        consistency = SelfConsistency()  # the manifest's no-ground-truth temporal score, the same as `hoi run`'s
+        with tarfile.open(wd / tars[0], "w") as ct, tarfile.open(wd / tars[1], "w") as mt:
+            for i in range(len(chunk.chunks_of(range(T)))):  # one chunk's hand-offs in memory at a time
+                if chunk.should_stop():
+                    raise Cancelled(f"stopped while gathering chunk {i}")
+                frames = chunk.job_chunk(i)
+                completed = chunk.handed(keyed("completed", seq.target), frames)
+                masks = chunk.handed(keyed("masks", seq.target), frames)
+                for t in frames:
+                    name = frame_name(t)
+                    png = completed[f"completed/{name}"].tobytes()
+                    (wd / completed_dir / name).write_bytes(png)
+                    consistency.add(cv2.cvtColor(cv2.imdecode(completed[f"completed/{name}"], cv2.IMREAD_UNCHANGED),
+                                                 cv2.COLOR_BGRA2RGBA))
+                    _add(ct, f"{completed_dir}/{name}", png)
+                    for kind, d in (("amodal", amodal_dir), ("occlusion", occlusion_dir)):
+                        _add(mt, f"{d}/{name}", masks[f"{kind}/{name}"].tobytes())
+        scores.append(consistency.result())
+        t1 = time.perf_counter()
+        preview = f"{completed_dir}.mp4"
+        write_preview([wd / completed_dir / frame_name(t) for t in range(T)], wd / preview, chunk.desc["fps"])
+        steps["gather"] += t1 - t0
+        steps["preview"] += time.perf_counter() - t1
+        outputs += [(tars[0], "application/x-tar"), (tars[1], "application/x-tar"), (preview, "video/mp4")]
+        if chunk.job.get("recon") is not None and seq.camera is not None and seq.kind != "human":
+            prefix = "" if seq.target is None else f"splat/{seq.target}/"
+            (wd / prefix).mkdir(parents=True, exist_ok=True)
+            steps["splatting"] = steps.get("splatting", 0.0) + splat(chunk, j, wd / completed_dir, wd / prefix)
+            outputs += [(prefix + "object.ply", "application/octet-stream"),
+                        (prefix + "object.splat", "application/octet-stream"), (prefix + "turntable.mp4", "video/mp4"),
+                        (prefix + "reconstruction.json", "application/json")]
+    targets = job_targets(chunk.desc)
+    if targets is None:  # into the manifest when the job ends
+        jobs.update(chunk.job_id, self_consistency=scores[0])
+    else:
+        jobs.update(chunk.job_id, targets=[{**t, "self_consistency": s} for t, s in zip(targets, scores)])
     t3 = time.perf_counter()
     for name, ctype in outputs:
         chunk.store.upload_file(wd / name, output_key(chunk.job_id, name), ctype)
@@ -66,22 +87,24 @@ def work(chunk: Chunk) -> tuple[int, dict]:
     return T, steps
 
 
-def splat(chunk: Chunk, wd) -> float:
-    """Train the splat on the completed frames in wd/completed; its files land in wd."""
+def splat(chunk: Chunk, target: int, completed_dir, out_dir) -> float:
+    """Train the splat of the job's target number `target` on its completed frames in completed_dir; its files land
+    in out_dir."""
     import cv2
     from hoi.splat.reconstruction import recon_config, reconstruct, write_outputs
 
     t0 = time.perf_counter()
     d = chunk.desc
-    seq = chunk.sequence(range(d["n_frames"]))  # camera.json, and the point clouds to start from
-    frames = lambda t: cv2.cvtColor(cv2.imread(str(wd / "completed" / frame_name(t)), cv2.IMREAD_UNCHANGED),
+    seq = chunk.sequences(range(1))[target]  # its camera, and frame 0's point cloud to start from
+    frames = lambda t: cv2.cvtColor(cv2.imread(str(completed_dir / frame_name(t)), cv2.IMREAD_UNCHANGED),
                                     cv2.COLOR_BGRA2RGBA)
     cfg = recon_config(chunk.job["recon"])
-    g, stats = reconstruct(frames, d["n_frames"], seq.camera.K, seq.camera.poses, d["fps"], d["name"], cfg,
+    g, stats = reconstruct(frames, d["n_frames"], seq.camera.K, seq.camera.poses, d["fps"], seq.name, cfg,
                            seq.object_points(0), should_stop=chunk.should_stop)
     if chunk.should_stop():  # before the turntable's renders (seconds, not stoppable)
         raise Cancelled("stopped after training")
-    write_outputs(g, stats, wd, seq.camera.K, seq.camera.poses, (d["height"], d["width"]), d["fps"], cfg.rasterizer)
+    write_outputs(g, stats, out_dir, seq.camera.K, seq.camera.poses, (d["height"], d["width"]), d["fps"],
+                  cfg.rasterizer)
     return time.perf_counter() - t0
 
 

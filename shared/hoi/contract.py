@@ -409,8 +409,7 @@ def _kind_field(value, field_name: str, meta_path: Path) -> str:
 def targets_of(meta, meta_path: Path, limits: Limits = DEFAULT_LIMITS) -> list[Target]:
     """The targets meta.json names: its "targets" list, or, without one, the single-target layout's one target
     (its "prompt", and "kind", default "object")."""
-    if not isinstance(meta, dict):
-        raise InputError(f"{meta_path}: expected a JSON object holding at least {{\"prompt\": \"...\"}}")
+    meta = meta if isinstance(meta, dict) else {}  # not an object: no prompt, and the error says so
     if "targets" not in meta:
         return [Target(None, _prompt_field(meta.get("prompt"), "prompt", meta_path, limits),
                        _kind_field(meta.get("kind", "object"), "kind", meta_path))]
