@@ -410,7 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "gt/NAME/ and camera/NAME.json (box: points/box/; person: body/person.npz)")
     s.add_argument("--points", choices=("estimated", "exact"), default="estimated",
                    help="procedural object: points/ with an estimator's errors (scale, offset, noise, a missing part; "
-                   "the exact ones go to gt/points/) (default), or exact")
+                   "the exact ones go to gt/points/) (default), or exact; procedural human: body.npz likewise (scale, "
+                   "offset, per-frame jitter; the exact one in gt/body.npz)")
     s.add_argument("--occluder", choices=("bars", "hand"), default="bars",
                    help="with --from-video: 'bars', the articulated figure sweeping across the target (default), or "
                    "'hand', a hand that grips the target, moves with it and slides slowly across it")

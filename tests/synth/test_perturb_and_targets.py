@@ -5,7 +5,7 @@ import json
 import numpy as np
 from hoi.contract import encode_png, frame_name, load_sequence
 from hoi.synth.from_video import hand_mask, synth_from_video
-from hoi.synth.perturb import MISSING, estimated_points, noisy_masks
+from hoi.synth.perturb import BODY_SCALE_ERROR, MISSING, estimated_body, estimated_points, noisy_masks
 from hoi.synth.scene import sample_box_surface, synth_sequence
 
 
@@ -51,6 +51,21 @@ def test_human_target_sequence_has_the_figure_as_target_and_the_box_as_occluder(
     for t in range(6):
         assert not (seq.target_mask(t) & seq.occluder_mask(t)).any()
         assert (seq.target_mask(t) <= seq.gt_amodal(t)).all()
+
+
+def test_human_body_is_estimated_by_default_and_exact_in_gt(tmp_path):
+    est = synth_sequence(tmp_path / "h", frames=4, seed=0, size=(48, 64), target="human")
+    exact = synth_sequence(tmp_path / "e", frames=4, seed=0, size=(48, 64), target="human", points="exact")
+    given, truth = np.load(est / "body.npz"), np.load(est / "gt" / "body.npz")
+    np.testing.assert_array_equal(truth["vertices"], np.load(exact / "body.npz")["vertices"])
+    np.testing.assert_array_equal(given["faces"], truth["faces"])
+    size = np.ptp(truth["vertices"][0], 0).max()
+    err = np.linalg.norm(given["vertices"] - truth["vertices"], axis=-1)
+    assert 0.002 * size < err.mean() < 0.15 * size  # off, by an estimator's few %
+    assert (est / "frames" / "00003.png").read_bytes() == (exact / "frames" / "00003.png").read_bytes()
+    v = truth["vertices"].astype(np.float64)
+    np.testing.assert_array_equal(estimated_body(v, np.random.default_rng(3)), estimated_body(v, np.random.default_rng(3)))
+    assert BODY_SCALE_ERROR < 0.1
 
 
 def test_noisy_masks_differ_keep_the_layout_and_never_overlap(tiny_seq, tmp_path):

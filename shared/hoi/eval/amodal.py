@@ -23,21 +23,21 @@ from ..threads import limit_threads
 from .metrics import SequenceScorer
 
 ORACLE_FLOW = "oracle_flow"  # row keys, not config fields
-EXACT_POINTS = "exact_points"  # the sequence's exact points (gt/points/) in place of the estimated points/
+EXACT_POINTS = "exact_points"  # the exact points (gt/points/) in place of the estimated points/ (a human: gt/body.npz)
 NOISY_MASKS = "noisy_masks"  # a copy of the sequence whose masks carry a segmenter's errors (synth.perturb)
 
 # One row per method: the structure of the paper's ablation tables, plus the baselines, the oracles and the upper
-# bound. The synthetic suite's points/ are an estimator's (synth.perturb), not the exact surface.
+# bound. The synthetic suite's points/ and body.npz are an estimator's (synth.perturb), not the exact surface.
 AMODAL_ROWS: dict[str, dict] = {
     "ours": {},
-    "ours, exact points (oracle)": {EXACT_POINTS: True},
+    "ours, exact points / body (oracle)": {EXACT_POINTS: True},
     "ours, noisy masks": {NOISY_MASKS: True},
     "ours, no shape memory (window only)": {"memory": False},
     "ours, no warping": {"warping": False},
     "ours, no attention (mean)": {"attention": "mean"},
     "ours, paper-form attention": {"attention": "paper"},
     "ours, raw flow (no target layer)": {"motion": "flow"},
-    "ours, temporal M_projected (no points)": {"projection": "temporal"},
+    "ours, temporal M_projected (no points / body)": {"projection": "temporal"},
     "ours, inpaint whole occluder": {"completion_region": "occluder"},
     "per-frame Telea, whole frame": {"completer": "spatial"},
     "per-frame Telea, target's pixels": {"completer": "spatial-target"},
@@ -105,8 +105,13 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
         limit_threads()
         config = dict(config)
         seq = load_sequence(seq_dir)
-        if config.pop(EXACT_POINTS, False):
-            seq.points_files = sorted((Path(seq_dir) / "gt" / "points").glob("*.ply"))
+        if config.pop(EXACT_POINTS, False):  # the exact points, or the human target's exact body
+            if (Path(seq_dir) / "gt" / "points").is_dir():
+                seq.points_files = sorted((Path(seq_dir) / "gt" / "points").glob("*.ply"))
+            else:
+                from ..body import load_body
+
+                seq.body = load_body(Path(seq_dir) / "gt" / "body.npz", seq.n_frames)
         config.pop(NOISY_MASKS, None)  # the parent already chose the noisy copy
         scorer = SequenceScorer(seq)
         scoring = [0.0]
@@ -160,7 +165,7 @@ def run_isolated(seq_dir: str, config: dict) -> dict:
 
 def synthetic_suite(root: Path, seeds=(0, 1, 2), frames: int = 48) -> list[Path]:
     """The box carried by the figure (seeds 0, 1, 2; estimated points), and the figure as the target behind the box
-    it holds (seed 0; non-rigid, no points)."""
+    it holds (seed 0; non-rigid, with an estimated body.npz)."""
     from ..synth.scene import synth_sequence
 
     dirs = []
@@ -175,7 +180,7 @@ def synthetic_suite(root: Path, seeds=(0, 1, 2), frames: int = 48) -> list[Path]
 def _variant(d: Path, cfg: dict) -> Path | None:
     """The sequence directory a row runs on (None: the row does not apply to d)."""
     if cfg.get(EXACT_POINTS):
-        return d if (d / "gt" / "points").is_dir() else None
+        return d if (d / "gt" / "points").is_dir() or (d / "gt" / "body.npz").is_file() else None
     if cfg.get(NOISY_MASKS):
         from ..synth.perturb import noisy_masks
 

@@ -2,6 +2,8 @@
 
 - `estimated_points`: a full-shape point cloud as a template-free reconstructor would give it: a few % scale error,
   an offset, noise, and a part it missed.
+- `estimated_body`: the human target's posed meshes as a body estimator fits them from the video: a few % scale
+  error, an offset, and per-frame jitter of the whole body and of each vertex.
 - `noisy_masks`: visible and occluder masks as a video segmenter gives them: boundaries jittered by a few pixels,
   small holes and blobs, and, in some frames, a part of the target missed.
 """
@@ -19,6 +21,12 @@ OFFSET = 0.03  # a constant offset of up to 3%
 NOISE = 0.01  # Gaussian noise, sigma 1%
 MISSING = 0.15  # the points within 15% of the size around one surface point are missing
 
+# the body estimator's errors, as fractions of the body's size (its largest side in the first frame)
+BODY_SCALE_ERROR = 0.04  # one scale error for the clip, uniform in +-4%
+BODY_OFFSET = 0.03  # one offset for the clip, up to 3% per axis
+BODY_JITTER = 0.01  # a per-frame offset of the whole body, sigma 1% (fits are made frame by frame)
+BODY_NOISE = 0.005  # per-vertex noise, sigma 0.5%
+
 # the segmenter's errors
 JITTER_PX = 2.0  # boundary displacement, pixels (a smooth random field)
 BLOBS = 3  # holes and blobs per mask per frame, near the boundary
@@ -34,6 +42,17 @@ def estimated_points(points: np.ndarray, rng: np.random.Generator) -> np.ndarray
     out = (points - centre) * scale + centre + offset + rng.normal(0, NOISE * size, points.shape)
     hole = points[rng.integers(len(points))]
     return out[np.linalg.norm(points - hole, axis=1) > MISSING * size]
+
+
+def estimated_body(vertices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """vertices [T, V, 3] (camera frame) with a body estimator's errors; the same rng gives the same result."""
+    size = float(np.ptp(vertices[0], 0).max())
+    scale = 1 + rng.uniform(-BODY_SCALE_ERROR, BODY_SCALE_ERROR)
+    offset = rng.uniform(-BODY_OFFSET, BODY_OFFSET, 3) * size
+    centre = vertices.mean(1, keepdims=True)
+    jitter = rng.normal(0, BODY_JITTER * size, (len(vertices), 1, 3))
+    return ((vertices - centre) * scale + centre + offset + jitter
+            + rng.normal(0, BODY_NOISE * size, vertices.shape)).astype(vertices.dtype)
 
 
 def _jitter(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:

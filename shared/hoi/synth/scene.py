@@ -179,11 +179,12 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
     target "object": the box is the target, the figure carrying it the occluder; with camera.json, and points/ that
     are an estimator's (perturb.estimated_points; the exact ones in gt/points/), or exact with points="exact".
     target "human": the figure is the target (non-rigid), the box, held in front of it, the occluder; its posed mesh
-    of every frame goes to body.npz (camera frame, one topology: the figure's box parts), and camera.json has K with
-    identity poses (the body is in the camera frame); no points/."""
+    of every frame goes to body.npz (camera frame, one topology: the figure's box parts) as a body estimator would
+    give it (perturb.estimated_body; the exact one in gt/body.npz), or exact with points="exact"; camera.json has K
+    with identity poses (the body is in the camera frame); no points/."""
     from trimesh import PointCloud
 
-    from .perturb import estimated_points
+    from .perturb import estimated_body, estimated_points
 
     if target not in ("object", "human"):
         raise ValueError(f"target {target!r}; expected object or human")
@@ -251,7 +252,11 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
     if human:
         poses = [np.eye(4)] * frames
         faces = np.concatenate([p.faces + 24 * i for i, p in enumerate(fig)])  # every part is a 24-vertex box
-        np.savez(out / "body.npz", vertices=np.array(body, np.float32), faces=faces.astype(np.int32))
+        exact = np.array(body, np.float32)
+        given = estimated_body(exact, np.random.default_rng([seed, 5])) if points == "estimated" else exact
+        np.savez(out / "body.npz", vertices=given, faces=faces.astype(np.int32))
+        (out / "gt").mkdir(exist_ok=True)
+        np.savez(out / "gt" / "body.npz", vertices=exact, faces=faces.astype(np.int32))
     (out / "camera.json").write_text(json.dumps({"K": K.tolist(), "poses": [p.tolist() for p in poses],
                                                  "points_frame": "object"}))
     name = f"synth-{seed}" if not human else f"synth-human-{seed}"
