@@ -20,6 +20,9 @@ def test_both_targets_in_the_multi_target_layout(pair):
     assert person.body is not None and person.body.n_frames == 10 and person.points_files is None
     assert np.allclose(person.camera.poses, np.eye(4)) and np.allclose(person.camera.K, box.camera.K)
     assert box.has_ground_truth() and person.has_ground_truth()
+    exact = np.load(pair / "gt/person/body.npz")["vertices"]
+    given = person.body.all_vertices()
+    assert exact.shape == given.shape and 0 < np.abs(exact - given).mean() < 0.1  # an estimator's, a few cm off
 
 
 def test_ground_truth_is_exact_and_each_is_hidden_by_the_other(pair):

@@ -4,8 +4,9 @@ The figure holds the box in front of its body, its forearms over the box's front
 forearms (and wherever it swings behind the torso), the figure by the box. Each is a target with its own masks, the
 other being its occluder: masks/box/ and masks/person/, gt/box/ and gt/person/ (amodal, target_rgb), the box's
 camera (camera/box.json: its poses) and point clouds (points/box/, an estimator's; the exact ones in gt/box/points/),
-the figure's posed mesh of every frame as body/person.npz with camera/person.json (K, identity poses: the mesh is in
-the camera frame). Rendered by scene.py's z-buffer, so every mask and hidden pixel is exact.
+the figure's posed mesh of every frame as body/person.npz (a body estimator's; the exact one in gt/person/body.npz)
+with camera/person.json (K, identity poses: the mesh is in the camera frame). points="exact": the exact points and
+mesh as the input. Rendered by scene.py's z-buffer, so every mask and hidden pixel is exact.
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def synth_targets(out: str | Path, kinds=("object", "human"), frames: int = 48, 
     (height, width)."""
     from trimesh import PointCloud
 
-    from .perturb import estimated_points
+    from .perturb import estimated_body, estimated_points
 
     kinds = list(kinds)
     if not kinds or any(k not in TARGET_NAMES for k in kinds) or len(set(kinds)) != len(kinds):
@@ -117,7 +118,10 @@ def synth_targets(out: str | Path, kinds=("object", "human"), frames: int = 48, 
     if "human" in kinds:
         (out / "body").mkdir()
         faces = np.concatenate([p.faces + 24 * i for i, p in enumerate(fig)])  # every part is a 24-vertex box
-        np.savez(out / "body" / "person.npz", vertices=np.array(body, np.float32), faces=faces.astype(np.int32))
+        exact = np.array(body, np.float32)
+        given = estimated_body(exact, np.random.default_rng([seed, 18])) if points == "estimated" else exact
+        np.savez(out / "body" / "person.npz", vertices=given, faces=faces.astype(np.int32))
+        np.savez(out / "gt" / "person" / "body.npz", vertices=exact, faces=faces.astype(np.int32))
         (out / "camera" / "person.json").write_text(json.dumps({"K": K.tolist(), "poses": [np.eye(4).tolist()] * frames,
                                                                 "points_frame": "object"}))
     (out / "meta.json").write_text(json.dumps({
