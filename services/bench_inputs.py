@@ -219,6 +219,27 @@ def _meta(d: Path, **fields):
     (d / "meta.json").write_text(json.dumps(m))
 
 
+def _as_targets(d: Path, *targets: dict):
+    """The sequence in the multi-target layout: its masks, camera and points as the first target's (the box), the
+    masks swapped as the second's when two are listed."""
+    (d / "masks" / "box").mkdir()
+    for kind in ("target", "occluder"):
+        shutil.move(str(d / "masks" / kind), d / "masks" / "box" / kind)
+    (d / "camera").mkdir()
+    shutil.move(str(d / "camera.json"), d / "camera" / "box.json")
+    shutil.move(str(d / "points"), d / "points.tmp")
+    (d / "points").mkdir()
+    shutil.move(str(d / "points.tmp"), d / "points" / "box")
+    if len(targets) > 1:
+        for mine, theirs in (("target", "occluder"), ("occluder", "target")):
+            shutil.copytree(d / "masks" / "box" / theirs, d / "masks" / "person" / mine)
+    _meta(d, targets=list(targets))
+
+
+_BOX = {"name": "box", "prompt": "a box", "kind": "object"}
+_PERSON = {"name": "person", "prompt": "a person", "kind": "human"}
+
+
 def _meta_raw(d: Path, text: str):
     (d / "meta.json").write_text(text)
 
@@ -402,6 +423,24 @@ def cases(ctx: Ctx) -> list[Case]:
                                                       np.zeros((96, 128), np.uint8)]))))
     add("mask that does not pair with a frame", 422, "does not pair",
         lambda x: b(lambda d: sorted((d / "masks/target").iterdir())[4].rename(d / "masks/target/00099.png")))
+
+    # several targets (the multi-target layout)
+    add("target name with a slash", 422, "field 'targets[1].name'",
+        lambda x: b(lambda d: _as_targets(d, _BOX, {**_PERSON, "name": "a/b"})))
+    add("target name '..'", 422, "field 'targets[1].name'",
+        lambda x: b(lambda d: _as_targets(d, _BOX, {**_PERSON, "name": ".."})))
+    add("two targets of one name", 422, "repeats the name",
+        lambda x: b(lambda d: _as_targets(d, _BOX, {**_PERSON, "name": "BOX"})))
+    add("target kind unknown", 422, "field 'targets[1].kind'",
+        lambda x: b(lambda d: _as_targets(d, _BOX, {**_PERSON, "kind": "robot"})))
+    add("target without a prompt", 422, "field 'targets[1].prompt'",
+        lambda x: b(lambda d: _as_targets(d, _BOX, {**_PERSON, "prompt": ""})))
+    add("a listed target without masks", 422, "masks/person/target: missing mask directory",
+        lambda x: b(lambda d: _as_targets(d, _BOX, _PERSON) or shutil.rmtree(d / "masks/person/target")))
+    add("masks of a target not listed", 422, "masks/person: belongs to no target",
+        lambda x: b(lambda d: _as_targets(d, _BOX) or shutil.copytree(d / "masks/box", d / "masks/person")))
+    add("single-target camera.json beside a target list", 422, "camera.json: the single-target layout's",
+        lambda x: b(lambda d: _as_targets(d, _BOX, _PERSON) or shutil.copy(d / "camera/box.json", d / "camera.json")))
 
     # meta.json
     add("meta.json missing", 422, "no meta.json", lambda x: b(lambda d: (d / "meta.json").unlink()))

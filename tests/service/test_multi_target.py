@@ -97,9 +97,9 @@ def test_multi_target_job_equals_hoi_run(stack, pair, tmp_path, chunk_size):
         {"flow": n, "memory": 1, "masking": n, "inpainting": n, "reconstruction": 1}
 
 
-def test_the_flow_stage_hands_on_each_targets_motions_from_one_flow(stack, pair):
-    """The flow chunks' steps: one flow per pair for both targets (the flow stage's seconds hold no second pass),
-    and each target's motions handed on under its own name."""
+def test_one_flow_chunk_covers_both_targets(stack, pair):
+    """One flow chunk makes the pairs of both targets in one pass over the frames (shared_pair_motions, whose flow
+    calls per pair tests/amodal/test_targets.py counts): its pairs are the clip's 11, not 22."""
     seq, _ = pair
     from services.client import Client
 
