@@ -39,8 +39,9 @@ def keyed(kind: str, target: str | None) -> str:
 
 
 def job_files(desc: dict) -> list[str]:
-    """The job-wide input files (not packed by frame): meta.json and each target's camera."""
-    return ["meta.json"] + [camera_file(d.get("target_name")) for d in target_descs(desc) if d["camera"]]
+    """The job-wide input files (not packed by frame): meta.json, each target's camera and its body.npz."""
+    return (["meta.json"] + [camera_file(d.get("target_name")) for d in target_descs(desc) if d["camera"]]
+            + [d["body"] for d in target_descs(desc) if d.get("body")])
 
 
 def frame_files(desc: dict, t: int) -> list[str]:

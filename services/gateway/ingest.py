@@ -18,6 +18,7 @@ from pathlib import Path, PurePosixPath
 
 from hoi.models import hub as model_hub
 from hoi.amodal.pipeline import PipelineConfig
+from hoi.body import body_to_npz
 from hoi.contract import InputError, frames_from_video, list_targets, load_sequence
 
 from .. import auth, jobs
@@ -139,6 +140,11 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
         if seqs[0].frame_files is None:
             frames_from_video(seqs[0])
             seqs[1:] = [load_sequence(root, limits=limits, target=t.name, check_masks=False) for t in targets[1:]]
+        if any(s.body is not None and s.body.files is not None for s in seqs):  # body/ PLYs: one job-wide npz each
+            for s in seqs:
+                if s.body is not None:
+                    body_to_npz(s.body)
+            seqs = [load_sequence(root, limits=limits, target=t.name, check_masks=False) for t in targets]
     except InputError as e:
         raise relabel(e, tmp, label) from None
     name = None

@@ -130,3 +130,19 @@ def _same_topology(path: Path, v: np.ndarray, f: np.ndarray, n_vertices: int, fa
     if f.shape != faces.shape or not np.array_equal(f, faces):
         raise InputError(f"{path}: body mesh faces differ from the first frame's; the topology must be the same in "
                          f"every frame")
+
+
+def body_to_npz(body: Body) -> Path:
+    """body/ as PLYs rewritten as one body.npz beside it (body/<name>/ as body/<name>.npz), the PLYs removed: the
+    service keeps a target's meshes as one job-wide file. float32, as the pipeline reads either form."""
+    import shutil
+
+    if body.files is None:
+        return body.source
+    out = body.source.parent / f"{body.source.name}.npz"
+    part = out.with_name(f".{out.name}.part")
+    with part.open("wb") as f:
+        np.savez(f, vertices=body.all_vertices().astype(np.float32), faces=body.faces.astype(np.int32))
+    shutil.rmtree(body.source)
+    part.rename(out)
+    return out

@@ -603,22 +603,30 @@ def describe_sequence(seq: Sequence) -> dict:
     its halo) reopens it with `open_described` without validating, or reading, the rest again."""
     if seq.frame_files is None:
         raise ValueError("describe_sequence needs frames/, not video.mp4 (see frames_from_video)")
+    if seq.body is not None and seq.body.files is not None:
+        raise ValueError("describe_sequence needs body.npz, not body/ PLYs (see body.body_to_npz)")
     rel = lambda files: None if files is None else [p.relative_to(seq.root).as_posix() for p in files]
     return {"name": seq.name, "n_frames": seq.n_frames, "height": seq.height, "width": seq.width,
             "prompt": seq.prompt, "fps": seq.fps, "camera": seq.camera is not None,
             "frames": rel(seq.frame_files), "target": rel(seq.target_files), "occluder": rel(seq.occluder_files),
-            "points": rel(seq.points_files), "target_name": seq.target, "kind": seq.kind}
+            "points": rel(seq.points_files), "target_name": seq.target, "kind": seq.kind,
+            "body": None if seq.body is None else seq.body.source.relative_to(seq.root).as_posix()}
 
 
 def open_described(root: str | os.PathLike, desc: dict, decoded: MutableMapping | None = None) -> Sequence:
     root = Path(root)
     paths = lambda names: None if names is None else [root / n for n in names]
     camera = read_camera(root / camera_file(desc.get("target_name")), desc["n_frames"]) if desc["camera"] else None
+    body = None
+    if desc.get("body"):
+        from .body import load_body
+
+        body = load_body(root / desc["body"], desc["n_frames"], check_all=False)
     return Sequence(root=root, name=desc["name"], n_frames=desc["n_frames"], height=desc["height"],
                     width=desc["width"], prompt=desc["prompt"], fps=desc["fps"], camera=camera,
                     frame_files=paths(desc["frames"]), target_files=paths(desc["target"]),
                     occluder_files=paths(desc["occluder"]), points_files=paths(desc["points"]), decoded=decoded,
-                    target=desc.get("target_name"), kind=desc.get("kind", "object"))
+                    target=desc.get("target_name"), kind=desc.get("kind", "object"), body=body)
 
 
 def frames_from_video(seq: Sequence) -> None:

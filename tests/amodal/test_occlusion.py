@@ -3,6 +3,7 @@ from hoi.amodal.btf_warping import WarpedSupport
 from hoi.amodal.occlusion import (
     alpha_shape_mask,
     identify_occlusion,
+    mesh_mask,
     project_points,
     temporal_projected_mask,
 )
@@ -16,6 +17,19 @@ def test_alpha_shape_keeps_concavities():
     assert m[70, 30] and m[30, 30] and m[70, 70]  # inside the L
     assert not m[25, 75]  # the missing quadrant
     assert not m[5, 5] and not m[95, 95]
+
+
+def test_mesh_mask_fills_overlapping_triangles_and_drops_what_is_behind():
+    """A closed cube seen face-on: its front and back faces overlap in the image, and the silhouette is the whole
+    projected square (an even-odd fill would cancel them out)."""
+    from hoi.synth.scene import box_mesh
+
+    verts, faces = box_mesh((1.0, 1.0, 1.0))[:2]
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    m = mesh_mask(verts + [0, 0, 3.0], faces, K, 100, 100)
+    # the front face (z = 2.5) spans 50 +- 20 px, the back one (z = 3.5) 50 +- 14 px
+    assert m[31:70, 31:70].all() and not m[:28].any() and not m[73:].any()
+    assert not mesh_mask(verts - [0, 0, 3.0], faces, K, 100, 100).any()
 
 
 def test_project_points_pinhole():

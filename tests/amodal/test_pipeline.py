@@ -135,3 +135,22 @@ def test_the_flow_and_masking_stages_never_encode(tiny_seq, monkeypatch):
     assert calls == []
     complete_frames(seq, cfg, core=range(2), motions=stored.__getitem__)
     assert calls  # completion does encode
+
+
+def test_a_human_targets_body_is_its_projected_full_shape(tmp_path):
+    """body/ (an estimator's meshes) gives the hidden part of the person its shape, as points/ do for an object: the
+    amodal mask covers more of what the box hides than the temporal estimate from the masks alone."""
+    from hoi.synth.scene import synth_sequence
+
+    seq = load_sequence(synth_sequence(tmp_path / "h", frames=10, seed=0, size=(96, 128), target="human"))
+    assert seq.body is not None
+
+    def coverage(**cfg):
+        hidden = got = 0
+        for r in _run(seq, **cfg):
+            h = seq.gt_amodal(r.t) & ~seq.target_mask(r.t)
+            hidden, got = hidden + h.sum(), got + (h & r.amodal).sum()
+        return got / hidden
+
+    with_body, without = coverage(), coverage(projection="temporal")
+    assert with_body > without + 0.1 and with_body > 0.8, (with_body, without)

@@ -126,6 +126,24 @@ def test_single_target_job_is_unchanged(stack, tiny_seq, tmp_path):
     assert "targets" not in json.loads((tmp_path / "out/manifest.json").read_text()) and job.get("targets") is None
 
 
+def test_human_target_with_body_plys_equals_hoi_run(stack, tmp_path):
+    """body/ as one PLY per frame: the gateway keeps it as one job-wide body.npz for the workers, whose masks (the
+    body's silhouette is the person's projected full shape) are the ones `hoi run` makes from the PLYs."""
+    import numpy as np
+    import trimesh
+    from hoi.synth.scene import synth_sequence
+
+    seq = synth_sequence(tmp_path / "human", frames=8, seed=1, size=(96, 128), target="human")
+    z = np.load(seq / "body.npz")
+    (seq / "body").mkdir()
+    for t, v in enumerate(z["vertices"]):
+        trimesh.Trimesh(v, z["faces"], process=False).export(seq / "body" / f"{t:05d}.ply")
+    (seq / "body.npz").unlink()
+    run_input(seq, tmp_path / "local")
+    _submit_and_fetch(stack, seq, tmp_path / "out", 3)
+    _assert_same_output(tmp_path / "out", tmp_path / "local", pngs=3 * 8)
+
+
 @pytest.mark.parametrize("breakage, expected", [
     (lambda d: (d / "meta.json").write_text(json.dumps({"targets": [{"name": "../x", "prompt": "p", "kind": "object"}]})),
      r"meta.json: field 'targets[0].name' = '../x'"),

@@ -1,7 +1,7 @@
 """Step 4 of the method: template-free occlusion identification.
 
 M_projected: the concave hull (alpha shape) of the projected full-shape point cloud when points/ and camera.json
-exist; otherwise a temporal estimate from the window: the target's visible masks of the neighbours warped into t,
+exist; for a human target with body/ (and camera.json's K) the silhouette of its posed body mesh; otherwise a temporal estimate from the window: the target's visible masks of the neighbours warped into t,
 a point counting as target when most neighbours that saw it (target or background, not occluder) saw the target,
 each neighbour weighted by how well it lines up with frame t's own visible mask.
 
@@ -50,6 +50,23 @@ def alpha_shape_mask(uv: np.ndarray, height: int, width: int, alpha_factor: floa
     polys = list(np.stack([a, b, c], 1)[keep].astype(np.int32).reshape(-1, 3, 1, 2))
     cv2.fillPoly(mask, polys, 1)
     cv2.polylines(mask, polys, True, 1)  # fillPoly leaves slivers of thin triangles unfilled
+    return mask > 0
+
+
+def mesh_mask(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
+    """The silhouette of a mesh given in camera coordinates (body/: the human target's posed body): every triangle in
+    front of the camera filled, one at a time (cv2.fillPoly would fill overlapping triangles even-odd, leaving the
+    body's front and back to cancel out)."""
+    mask = np.zeros((height, width), np.uint8)
+    front = faces[(vertices[faces, 2] > 1e-6).all(1)]
+    if len(front) == 0:
+        return mask > 0
+    uv = vertices @ K.T
+    px = np.round(uv[:, :2] / np.maximum(uv[:, 2:3], 1e-6) * 16).astype(np.int64)  # 4 bits of sub-pixel precision
+    tri = px[front]
+    lim = 16 * 4 * max(height, width)  # far outside the frame: clipped, so OpenCV's int32 coordinates never overflow
+    for t in np.clip(tri, -lim, lim).astype(np.int32):
+        cv2.fillConvexPoly(mask, t, 1, cv2.LINE_8, 4)
     return mask > 0
 
 

@@ -38,6 +38,7 @@ from .fusion_attention import MODES as ATTENTION_MODES
 from .occlusion import (
     alpha_shape_mask,
     identify_occlusion,
+    mesh_mask,
     project_points,
     silhouette_closure,
     temporal_projected_mask,
@@ -55,7 +56,7 @@ class PipelineConfig:
     encoder: str = "identity"
     completer: str = "temporal"  # "temporal" | "spatial" (per-frame baseline)
     masks: str = "estimated"  # "estimated" | "gt" (upper bound, needs gt/amodal)
-    projection: str = "auto"  # "auto": points/ when present, else temporal estimate | "temporal"
+    projection: str = "auto"  # "auto": points/ (or body/) when present, else temporal estimate | "temporal"
     completion_region: str = "occlusion"  # "occlusion": M_occlusion | "occluder": the whole occluder (ablation)
     occluder_dilation: int = 3
     fb_check: bool = True
@@ -285,6 +286,9 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
     projected_full = gt_amodal = None
     if config.projection == "auto" and seq.points_files is not None:
         projected_full = alpha_shape_mask(project_points(seq.points(t), seq.camera.K), H, W)
+    elif config.projection == "auto" and seq.body is not None and seq.camera is not None:
+        # float32, as body.npz holds them (the service turns body/ PLYs into one): the same mask from either form
+        projected_full = mesh_mask(seq.body.vertices(t).astype(np.float32), seq.body.faces, seq.camera.K, H, W)
     if config.masks == "gt":
         gt_amodal = seq.gt_amodal(t)
     remembered = None
