@@ -131,7 +131,7 @@ def cmd_bench_recon(args) -> int:
         from .eval.recon_human import bench_recon_human, format_recon_human
 
         r = bench_recon_human(frames=args.frames or 64, views=args.views or 16, iterations=args.iterations or 600,
-                              seed=args.seeds[0], crop=args.crop)
+                              seed=args.seeds[0], crop=args.crop, points=args.points)
         print(format_recon_human(r))
         if args.json:
             write_json(args.json, r)
@@ -463,6 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--views", type=int, help="training views per sequence (default 30; human 16)")
     br.add_argument("--iterations", type=int, help="training iterations (default 1000; human 600)")
     br.add_argument("--crop", type=int, default=128, help="human: side of the training crops (default 128)")
+    br.add_argument("--points", choices=("estimated", "exact"), default="estimated",
+                    help="human: train on a body estimator's meshes, with their errors (default), or the exact ones")
     br.add_argument("--seeds", type=int, nargs="+", default=[0], help="sequence seeds (human: the first)")
     br.add_argument("--json", help="write the results here")
     br.set_defaults(func=cmd_bench_recon)

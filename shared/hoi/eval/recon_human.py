@@ -28,7 +28,10 @@ def _pose_distance(body, frames: list[int], train_t: list[int]) -> float:
 
 
 def bench_recon_human(frames: int = 64, views: int = 16, iterations: int = 500, seed: int = 0, crop: int = 128,
-                      size: tuple[int, int] = (240, 320), initial: int = 2000, max_gaussians: int = 6000) -> dict:
+                      size: tuple[int, int] = (240, 320), initial: int = 2000, max_gaussians: int = 6000,
+                      points: str = "estimated") -> dict:
+    """points: the body.npz the avatar is trained on, a body estimator's (scale, offset and per-frame errors; the
+    default) or the exact meshes ('exact'), as `hoi synth --points` makes them."""
     import torch
 
     from ..contract import load_sequence
@@ -42,7 +45,8 @@ def bench_recon_human(frames: int = 64, views: int = 16, iterations: int = 500, 
     torch.set_num_threads(1)
     runs = {}
     with tempfile.TemporaryDirectory(prefix="hoi-bench-recon-human-") as tmp:
-        seq = load_sequence(synth_sequence(Path(tmp) / "h", frames=frames, seed=seed, size=size, target="human"))
+        seq = load_sequence(synth_sequence(Path(tmp) / "h", frames=frames, seed=seed, size=size, target="human",
+                                           points=points))
         n_train = (3 * seq.n_frames) // 4
         cfg = ReconConfig(sample_fps=seq.fps * views / n_train, max_views=views, min_views=0, iterations=iterations,
                           crop=crop, hull_points=initial, max_gaussians=max_gaussians, rasterizer="torch")
@@ -73,7 +77,7 @@ def bench_recon_human(frames: int = 64, views: int = 16, iterations: int = 500, 
     for split in ("held_out_frames", "held_out_poses"):
         gains[split] = {"ours_minus_raw_db": ours[split]["psnr_m"] - raw[split]["psnr_m"],
                         "upper_minus_ours_db": upper[split]["psnr_m"] - ours[split]["psnr_m"]}
-    return {"frames": frames, "views": len(train_t), "iterations": iterations, "seed": seed, "crop": crop,
+    return {"frames": frames, "points": points, "views": len(train_t), "iterations": iterations, "seed": seed, "crop": crop,
             "size": list(size), "initial_gaussians": initial, "max_gaussians": max_gaussians, "train_frames": train_t,
             "held_out_frames": held, "held_out_poses": poses_t, "pose_distance": distance, "body_extent": extent,
             "rows": runs, "gains": gains,
