@@ -5,7 +5,7 @@ and for each core frame t: BTF warping of S(t) -> temporal fusion attention -> o
 completion. Every quantity of frame t depends only on frames t - n .. t + n and on the clip's shape memory (where
 each hidden point was last seen and how it looked, built once per clip from every frame's masks, colours and pair
 motions: shape_memory.py), so a job's output does not depend on how it was chunked. Memory holds one window and the
-shape memory (a canvas per pass and a few KB a frame), whatever the video's length.
+shape memory (a map over the target's box per pass and a few KB a frame), whatever the video's length.
 """
 from __future__ import annotations
 
