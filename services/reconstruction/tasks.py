@@ -8,8 +8,9 @@ completed frames). One writer at the end, a few large objects: the output does n
 
 With several targets, each target's the same under its name, as `hoi run` lays them out: completed/<name>.tar
 (completed/<name>/*.png), masks/<name>.tar (masks/<name>/amodal/, masks/<name>/occlusion/), completed/<name>.mp4, and
-the splat of each object target with a camera in splat/<name>/ (a human target's avatar is `hoi run --reconstruct`'s;
-the service trains no rigid splat of a person).
+the splat of each object target with a camera in splat/<name>/; a human target with body/ gets its animatable avatar
+there instead (avatar.npz, avatar.ply, avatar.splat, avatar.mp4, reconstruction.json), one without none (the service
+trains no rigid splat of a person).
 
 A cancel stops it between two chunks' hand-offs while gathering and between two training iterations of the splat.
 """
@@ -68,9 +69,15 @@ def work(chunk: Chunk) -> tuple[int, dict]:
         steps["gather"] += t1 - t0
         steps["preview"] += time.perf_counter() - t1
         outputs += [(tars[0], "application/x-tar"), (tars[1], "application/x-tar"), (preview, "video/mp4")]
-        if chunk.job.get("recon") is not None and seq.camera is not None and seq.kind != "human":
+        if chunk.job.get("recon") is not None and seq.camera is not None and (seq.kind != "human" or seq.body is not None):
             prefix = "" if seq.target is None else f"splat/{seq.target}/"
             (wd / prefix).mkdir(parents=True, exist_ok=True)
+            if seq.body is not None:  # a person with its body: the animatable avatar, as `hoi run --reconstruct`
+                from hoi.splat.avatar import AVATAR_FILES
+
+                steps["avatar"] = steps.get("avatar", 0.0) + avatar(chunk, j, wd / completed_dir, wd / prefix)
+                outputs += [(prefix + name, ctype) for name, ctype in AVATAR_FILES.items()]
+                continue
             steps["splatting"] = steps.get("splatting", 0.0) + splat(chunk, j, wd / completed_dir, wd / prefix)
             outputs += [(prefix + "object.ply", "application/octet-stream"),
                         (prefix + "object.splat", "application/octet-stream"), (prefix + "turntable.mp4", "video/mp4"),
@@ -105,6 +112,27 @@ def splat(chunk: Chunk, target: int, completed_dir, out_dir) -> float:
         raise Cancelled("stopped after training")
     write_outputs(g, stats, out_dir, seq.camera.K, seq.camera.poses, (d["height"], d["width"]), d["fps"],
                   cfg.rasterizer)
+    return time.perf_counter() - t0
+
+
+def avatar(chunk: Chunk, target: int, completed_dir, out_dir) -> float:
+    """Train the avatar of the job's human target number `target` (its body.npz came with the job's files) on its
+    completed frames in completed_dir, scored against them on the held-out frames; its files land in out_dir."""
+    from hoi.splat.avatar import reconstruct_avatar, write_avatar_outputs
+    from hoi.splat.reconstruction import recon_config
+
+    t0 = time.perf_counter()
+    d = chunk.desc
+    seq = chunk.sequences(range(0))[target]
+    frames = lambda t: cv2.cvtColor(cv2.imread(str(completed_dir / frame_name(t)), cv2.IMREAD_UNCHANGED),
+                                    cv2.COLOR_BGRA2RGBA)
+    cfg = recon_config(chunk.job["recon"])
+    size = (d["height"], d["width"])
+    g, stats = reconstruct_avatar(frames, seq.body, seq.camera.K, d["fps"], seq.name, cfg, size,
+                                  should_stop=chunk.should_stop)
+    if chunk.should_stop():  # before the video's renders (seconds, not stoppable)
+        raise Cancelled("stopped after training")
+    write_avatar_outputs(g, stats, seq.body, seq.camera.K, size, d["fps"], out_dir, cfg.rasterizer)
     return time.perf_counter() - t0
 
 

@@ -64,12 +64,10 @@ def cmd_run(args) -> int:
                   f"{st['train_seconds']:.0f}s -> {st['dir']}")
         return 0
     if recon is not None:
-        from .splat.avatar import reconstruct_avatar_output, wants_avatar
-        from .splat.reconstruction import reconstruct_output
+        from .splat.avatar import wants_avatar
 
-        avatar = wants_avatar(args.input)  # a human target with body/: an avatar, not a rigid splat
-        st = (reconstruct_avatar_output if avatar else reconstruct_output)(args.input, args.out, recon,
-                                                                           progress=not args.quiet)
+        avatar = wants_avatar(args.input)
+        st = _reconstruct_one(args.input, args.out, recon, progress=not args.quiet)
         h = st["held_out"]
         score = f"; held-out PSNR-M {h['psnr_m']:.2f} dB vs {st['reference']}" if h.get("frames") else ""
         files = "avatar.npz, avatar.ply, avatar.splat, avatar.mp4" if avatar else "object.ply, object.splat, turntable.mp4"

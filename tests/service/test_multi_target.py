@@ -114,8 +114,10 @@ def test_each_object_target_gets_its_splat(stack, pair, tmp_path):
     recon = {"iterations": 10, "crop": 32, "sample_fps": 7.5, "hull_points": 300}
     _submit_and_fetch(stack, seq, tmp_path / "out", 6, reconstruction=recon)
     got = sorted(p.relative_to(tmp_path / "out").as_posix() for p in (tmp_path / "out/splat").rglob("*"))
+    # the person is a human target with its body: its avatar, not a rigid splat
     assert got == ["splat/box", "splat/box/object.ply", "splat/box/object.splat", "splat/box/reconstruction.json",
-                   "splat/box/turntable.mp4"]  # the person is a human target: no rigid splat of it
+                   "splat/box/turntable.mp4", "splat/person", "splat/person/avatar.mp4", "splat/person/avatar.npz",
+                   "splat/person/avatar.ply", "splat/person/avatar.splat", "splat/person/reconstruction.json"]
     assert json.loads((tmp_path / "out/splat/box/reconstruction.json").read_text())["iterations"] == 10
 
 
@@ -124,6 +126,25 @@ def test_single_target_job_is_unchanged(stack, tiny_seq, tmp_path):
     job = _submit_and_fetch(stack, tiny_seq, tmp_path / "out", 5)
     _assert_same_output(tmp_path / "out", tmp_path / "local", pngs=3 * 16)
     assert "targets" not in json.loads((tmp_path / "out/manifest.json").read_text()) and job.get("targets") is None
+
+
+def test_a_human_target_with_its_body_gets_its_avatar(stack, tmp_path):
+    from hoi.splat.avatar import pose, read_avatar
+    from hoi.synth.scene import synth_sequence
+
+    seq = synth_sequence(tmp_path / "human", frames=8, seed=2, size=(96, 128), target="human")
+    _submit_and_fetch(stack, seq, tmp_path / "out", 4, reconstruction={"iterations": 10, "crop": 32,
+                                                                        "sample_fps": 7.5})
+    out = tmp_path / "out"
+    assert {"avatar.npz", "avatar.ply", "avatar.splat", "avatar.mp4", "reconstruction.json"} <= \
+        {p.name for p in out.iterdir()}
+    assert not (out / "object.ply").exists()
+    stats = json.loads((out / "reconstruction.json").read_text())
+    assert stats["iterations"] == 10
+    import numpy as np
+
+    body = np.load(seq / "body.npz")["vertices"]
+    assert np.isfinite(pose(read_avatar(out / "avatar.npz"), body[3]).means.detach().numpy()).all()
 
 
 def test_human_target_with_body_plys_equals_hoi_run(stack, tmp_path):

@@ -426,7 +426,6 @@ def reconstruct_avatar_output(input_dir: str | Path, out: str | Path, cfg: Recon
     import cv2
 
     from ..contract import frame_name, load_sequence
-    from .files import write_ply, write_splat
 
     seq = load_sequence(input_dir, check_masks=False)
     out = Path(out)
@@ -444,22 +443,36 @@ def reconstruct_avatar_output(input_dir: str | Path, out: str | Path, cfg: Recon
     size = (seq.height, seq.width)
     avatar, stats = reconstruct_avatar(completed, seq.body, seq.camera.K, seq.fps, seq.name, cfg, size, reference,
                                        progress=progress)
-    posed = pose(avatar, seq.body.vertices(stats["rest_frame"]))
-    files = {"avatar.npz": lambda p: write_avatar(avatar, p), "avatar.ply": lambda p: write_ply(posed, p),
-             "avatar.splat": lambda p: write_splat(posed, p),
-             "avatar.mp4": lambda p: render_avatar_video(avatar, seq.body, seq.camera.K, size, p, min(seq.fps, 12.0),
-                                                         rasterizer=cfg.rasterizer),
-             "reconstruction.json": lambda p: p.write_text(json.dumps(stats, indent=2))}
-    for name, write in files.items():
-        part = out / f".{name}.part{Path(name).suffix}"
-        write(part)
-        os.replace(part, out / name)
-    stats["outputs"] = list(files)
+    stats["outputs"] = write_avatar_outputs(avatar, stats, seq.body, seq.camera.K, size, seq.fps, out, cfg.rasterizer)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["reconstruction"] = {k: stats[k] for k in ("kind", "gaussians", "iterations", "train_seconds",
                                                         "rasterizer", "held_out", "reference", "rest_frame")}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return stats
+
+
+AVATAR_FILES = {"avatar.npz": "application/octet-stream", "avatar.ply": "application/octet-stream",
+                "avatar.splat": "application/octet-stream", "avatar.mp4": "video/mp4",
+                "reconstruction.json": "application/json"}
+
+
+def write_avatar_outputs(avatar: Avatar, stats: dict, body, K: np.ndarray, size: tuple[int, int], fps: float,
+                         out: Path, rasterizer: str) -> list[str]:
+    """AVATAR_FILES into `out`, each written whole then renamed: the avatar, its splat posed at the rest frame, the
+    avatar along the clip's own poses, and the stats."""
+    from .files import write_ply, write_splat
+
+    posed = pose(avatar, body.vertices(stats["rest_frame"]))
+    files = {"avatar.npz": lambda p: write_avatar(avatar, p), "avatar.ply": lambda p: write_ply(posed, p),
+             "avatar.splat": lambda p: write_splat(posed, p),
+             "avatar.mp4": lambda p: render_avatar_video(avatar, body, K, size, p, min(fps, 12.0),
+                                                         rasterizer=rasterizer),
+             "reconstruction.json": lambda p: p.write_text(json.dumps(stats, indent=2))}
+    for name, write in files.items():
+        part = out / f".{name}.part{Path(name).suffix}"
+        write(part)
+        os.replace(part, out / name)
+    return list(files)
 
 
 def render_avatar_command(path: Path, body_path, camera, obj, out: Path, size: tuple[int, int] | None, fps: float,
