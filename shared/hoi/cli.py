@@ -272,7 +272,7 @@ def cmd_stack_up(args) -> int:
     print("for a client of this stack:")
     for k in ("HOI_REDIS_URL", "HOI_S3_ENDPOINT_URL", "HOI_S3_BUCKET", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"):
         print(f"  export {k}={st.env[k]}")
-    print(f"  export HOI_GATEWAY_URL={st.gateway_url}")
+    print(f"  export HOI_URL={st.gateway_url}  # what hoi submit and hoi jobs read")
     return 0
 
 

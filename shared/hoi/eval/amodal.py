@@ -214,8 +214,8 @@ def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = 
         if not seq.has_ground_truth():
             raise ValueError(f"{d}: no gt/amodal and gt/target_rgb to score against")
         for name, cfg in rows.items():
-            if cfg.get("projection") == "temporal" and seq.points_files is None:
-                continue  # the same as "ours" where there are no points
+            if cfg.get("projection") == "temporal" and seq.points_files is None and seq.body is None:
+                continue  # the same as "ours" where there are neither points nor a body
             where = _variant(Path(d), cfg)
             if where is None:
                 continue
