@@ -469,3 +469,35 @@ def test_hoi_view_serves_a_run_output(stack, browser, local_run, shots):
     finally:
         os.killpg(view.pid, 15)
         view.wait(20)
+
+
+def test_a_multi_target_job_shows_each_target(stack, browser, shots, tmp_path):
+    """The object and the person of one job: the page lists both targets, shows the first's frames, and picking the
+    other shows its own completed frames (another picture from the same input frame) and its own 3D splat."""
+    from hoi.synth.multi import synth_targets
+    from services.client import Client
+
+    seq = synth_targets(tmp_path / "pair", frames=8, seed=5, size=(96, 128))
+    with Client(stack.gateway_url) as c:
+        job = c.wait(c.submit(seq, chunk_size=4, reconstruction=RECON)["id"])
+    assert job["state"] == "succeeded", job.get("error")
+    d = _fresh(browser)
+    d.get(f"{stack.gateway_url}/#/jobs/{job['id']}")
+    _wait(d, lambda d: d.find_element(By.ID, "frame-completed").get_attribute("data-frame") == "0", 60,
+          "the first target's first frame")
+    pick = Select(d.find_element(By.ID, "target"))
+    assert d.find_element(By.ID, "target-pick").is_displayed()
+    assert [o.get_attribute("value") for o in pick.options] == ["box", "person"]
+    time.sleep(0.5)
+    box = _readback(d, "#frame-completed")
+    _shot(d, shots, "12-multi-box")
+    pick.select_by_value("person")
+    time.sleep(1.5)
+    person = _readback(d, "#frame-completed")
+    assert person["changed"] > 0.02 * person["pixels"], (box, person)  # the person's completion, not the box's
+    assert d.find_element(By.ID, "frame-completed").get_attribute("data-frame") == "0"
+    _shot(d, shots, "13-multi-person")
+    pick.select_by_value("box")
+    d.find_element(By.ID, "tab-3d").click()
+    _check_3d(d, shots, "14-multi-box-3d")
+    assert _console_errors(d) == []

@@ -345,21 +345,43 @@ async function loadResult(c) {
   $("#downloads tbody").replaceChildren(...arts.artifacts.filter((a) => !/\/\d+\.png$/.test(a.name)).map((a) =>
     el("tr", {}, el("td", {}, el("a", { href: a.url, download: a.name.split("/").pop() }, a.name)),
       el("td", {}, fmtBytes(a.size)), el("td", {}, el("code", {}, a.sha256.slice(0, 16))))));
-  $("#tab-3d").hidden = !byName["object.splat"];
   let manifest = {};
   if (byName["manifest.json"]) {
     const r = await fetch(byName["manifest.json"].url);
     if (r.ok) manifest = await r.json(); else notice(`manifest.json: HTTP ${r.status} from storage`);
   }
-  let recon = null;
-  if (byName["reconstruction.json"]) {
-    const r = await fetch(byName["reconstruction.json"].url);
-    if (r.ok) recon = await r.json();
-  }
-  figures(c.job, manifest, recon);
-  const frames = await frameSources(c.id, byName, c.job.frames || manifest.frames || 0);
-  player(c, frames);
-  return { manifest, frames };
+  // several targets (the object and the person): one at a time, picked here; their outputs are under their names
+  const targets = (manifest.targets || c.job.targets || []).map((t) => t.name);
+  const pick = $("#target");
+  pick.replaceChildren(...targets.map((n) => el("option", { value: n }, n)));
+  $("#target-pick").hidden = targets.length === 0;
+  const show = async (target) => {
+    c.target = target;
+    const out = outputs(target);
+    c.splatName = [out.splat, out.avatar].find((n) => byName[n]);
+    $("#tab-3d").hidden = !c.splatName;
+    let recon = null;
+    if (byName[out.recon]) {
+      const r = await fetch(byName[out.recon].url);
+      if (r.ok) recon = await r.json();
+    }
+    const entry = (manifest.targets || []).find((t) => t.name === target);
+    figures(c.job, entry ? { ...manifest, self_consistency: entry.self_consistency, prompt: entry.prompt } : manifest, recon);
+    if (c.stopPlayer) c.stopPlayer();
+    player(c, await frameSources(c.id, byName, c.job.frames || manifest.frames || 0, out));
+  };
+  pick.onchange = () => show(pick.value);
+  await show(targets[0] || null);
+  return { manifest };
+}
+
+function outputs(target) {
+  // where a target's outputs are: hoi run's layout, per target under its name when there are several
+  if (!target) return { tars: ["completed.tar", "masks.tar"], completed: "completed", masks: "masks",
+    splat: "object.splat", avatar: "avatar.splat", recon: "reconstruction.json" };
+  return { tars: [`completed/${target}.tar`, `masks/${target}.tar`], completed: `completed/${target}`,
+    masks: `masks/${target}`, splat: `splat/${target}/object.splat`, avatar: `splat/${target}/avatar.splat`,
+    recon: `splat/${target}/reconstruction.json` };
 }
 
 function figures(job, m, recon) {
@@ -395,10 +417,10 @@ function untar(buffer) {
   return out;
 }
 
-async function frameSources(id, byName, T) {
+async function frameSources(id, byName, T, out) {
   // the outputs' frames: inside completed.tar and masks.tar (the service), or as files (`hoi view`)
   const blobs = {};
-  for (const tar of ["completed.tar", "masks.tar"]) {
+  for (const tar of out.tars) {
     if (!byName[tar]) continue;
     $("#frames-loaded").textContent = `fetching ${tar} (${fmtBytes(byName[tar].size)})…`;
     const r = await fetch(byName[tar].url);
@@ -409,8 +431,8 @@ async function frameSources(id, byName, T) {
   const src = (key) => (blobs[key] ? URL.createObjectURL(blobs[key]) : byName[key] ? byName[key].url : null);
   const frames = [];
   for (let t = 0; t < T; t++) {
-    frames.push({ completed: src(`completed/${name(t)}`), amodal: src(`masks/amodal/${name(t)}`),
-      occlusion: src(`masks/occlusion/${name(t)}`), input: `/v1/jobs/${id}/input/frames/${t}` });
+    frames.push({ completed: src(`${out.completed}/${name(t)}`), amodal: src(`${out.masks}/amodal/${name(t)}`),
+      occlusion: src(`${out.masks}/occlusion/${name(t)}`), input: `/v1/jobs/${id}/input/frames/${t}` });
   }
   return frames;
 }
@@ -477,6 +499,7 @@ function player(c, frames) {
     if (playing) timer = setInterval(() => { if (shown === t) go(t + 1); }, 1000 / fps);
   };
   c.abort.signal.addEventListener("abort", () => clearInterval(timer));
+  c.stopPlayer = () => { clearInterval(timer); playing = false; playBtn.textContent = "Play"; };
   $("#frames-loaded").textContent = `${T} frames`;
   if (T) go(0);
 }
@@ -509,17 +532,21 @@ async function show3d(c) {
   if (!c.result) return;
   await c.result;
   if (!c.artifacts) return; // the result failed to load (the notice says why)
-  if (c.viewer || !c.artifacts["object.splat"]) {
-    if (!c.artifacts["object.splat"]) $("#splat-info").textContent = "this job has no object.splat (3D reconstruction needs camera.json)";
+  if (c.viewer && c.viewer.shown === c.splatName) return;
+  if (!c.splatName) {
+    $("#splat-info").textContent = "this job has no splat of this target (3D reconstruction needs camera.json)";
     return;
   }
   const canvas = $("#splat-canvas");
-  try {
-    c.viewer = window.hoiViewer = new SplatViewer(canvas);
-  } catch (e) {
-    notice(e.message);
-    return;
+  if (!c.viewer) {
+    try {
+      c.viewer = window.hoiViewer = new SplatViewer(canvas);
+    } catch (e) {
+      notice(e.message);
+      return;
+    }
   }
+  c.viewer.shown = c.splatName;
   const turntable = $("#turntable");
   turntable.checked = true;
   turntable.onchange = () => c.viewer.setAutoplay(turntable.checked);
@@ -529,7 +556,7 @@ async function show3d(c) {
     $("#splat-info").textContent = `${n} splats` + (drawn < n ? `; drawing the ${drawn} most visible` : "")
       + (scale < 1 ? ` at ${Math.round(100 * scale)}% resolution` : "");
   };
-  const a = c.artifacts["object.splat"];
+  const a = c.artifacts[c.splatName];
   const b = $("#splat-bar");
   try {
     const n = await c.viewer.load(a.url, (f, text) => setBar(b, f, text), a.size);
