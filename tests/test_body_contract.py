@@ -132,3 +132,18 @@ def test_body_ply_count_unreadable_file_and_both_forms(seq_copy):
         load_sequence(seq_copy)
     with pytest.raises(InputError, match="no such body file"):
         load_body(seq_copy / "nothing.npz")
+
+
+@pytest.mark.parametrize("faces, vertices, message", [
+    # 40 million faces in a few hundred KB of zip: refused from the .npy header, before anything is decompressed
+    (np.zeros((40_000_000, 3), np.int8), None, "40000000 faces a frame; at most"),
+    (np.array([[0, 0, 1], [0, 1, 2]]), None, "face 0 repeats a vertex"),
+    (np.array([[0, 1, 2]]), np.zeros((T, 3, 3)), "has no area"),
+])
+def test_a_huge_or_degenerate_body_is_refused_naming_the_file(seq_copy, faces, vertices, message):
+    v = vertices if vertices is not None else np.stack([_mesh(t)[0] for t in range(T)])
+    np.savez_compressed(seq_copy / "body.npz", vertices=v, faces=faces)
+    assert (seq_copy / "body.npz").stat().st_size < 1_000_000
+    with pytest.raises(InputError) as e:
+        load_sequence(seq_copy)
+    assert str(seq_copy / "body.npz") in str(e.value) and message in str(e.value)

@@ -153,7 +153,8 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
         name = str(meta.get("name", PurePosixPath(label).name.split(".")[0]))[:256]
     desc = describe_job(seqs, name)
     if reconstruction not in (None, False) and not desc["camera"]:
-        raise InputError(f"field 'reconstruction': {label} has no camera.json, which 3D reconstruction needs")
+        where = "camera.json" if "targets" not in desc else "camera/<name>.json for any target"
+        raise InputError(f"field 'reconstruction': {label} has no {where}, which 3D reconstruction needs")
     if not desc["camera"]:
         recon = None
 

@@ -20,6 +20,9 @@ import numpy as np
 
 from .errors import InputError
 
+MAX_VERTICES = 200_000  # per frame; SMPL has 6,890, SMPL-X 10,475
+MAX_FACES = 400_000
+
 
 @dataclass
 class Body:
@@ -65,7 +68,9 @@ def load_body(path: str | Path, n_frames: int | None = None, check_all: bool = T
         if n_frames is not None and len(files) != n_frames:
             raise InputError(f"{path}: {len(files)} body meshes for {n_frames} frames; one mesh per frame")
         v0, faces = _read_mesh(files[0])
+        _check_sizes(files[0], len(v0), len(faces))
         _check_faces(files[0], faces, len(v0))
+        _check_area(files[0], v0, faces)
         for f in files[1:] if check_all else ():
             v, fc = _read_mesh(f)
             _same_topology(f, v, fc, len(v0), faces)
@@ -73,6 +78,11 @@ def load_body(path: str | Path, n_frames: int | None = None, check_all: bool = T
     if not path.is_file():
         raise InputError(f"{path}: no such body file or directory")
     try:
+        shapes = _npz_shapes(path)
+        v_shape, f_shape = shapes.get("vertices", (0,)), shapes.get("faces", ())
+        if n_frames is not None and v_shape[0] != n_frames:
+            raise InputError(f"{path}: 'vertices' has {v_shape[0]} frames for {n_frames} frames of the sequence")
+        _check_sizes(path, int(np.prod(v_shape[1:])) // 3, int(np.prod(f_shape)) // 3)
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in ("vertices", "faces") if k not in z.files]
             if missing:
@@ -95,6 +105,7 @@ def load_body(path: str | Path, n_frames: int | None = None, check_all: bool = T
         raise InputError(f"{path}: 'faces' has dtype {faces.dtype}; expected integer vertex indices")
     faces = faces.astype(np.int64)
     _check_faces(path, faces, verts.shape[1])
+    _check_area(path, verts[0], faces)
     return Body(path, faces, verts.shape[1], verts.shape[0], _vertices=verts.astype(np.float32))
 
 
@@ -121,6 +132,40 @@ def _check_faces(path: Path, faces: np.ndarray, n_vertices: int) -> None:
     if faces.min() < 0 or faces.max() >= n_vertices:
         raise InputError(f"{path}: face indices {int(faces.min())}..{int(faces.max())} out of range for "
                          f"{n_vertices} vertices")
+    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+    if repeated.any():
+        raise InputError(f"{path}: face {int(np.nonzero(repeated)[0][0])} repeats a vertex; every face must be a "
+                         f"triangle of three vertices")
+
+
+def _check_area(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """A mesh with no area (every vertex in one place, or on a line) gives the person no shape and the avatar
+    nowhere to put its Gaussians: refused now, not when the last stage of a job gets to it."""
+    a, b, c = (np.asarray(vertices, np.float64)[faces[:, i]] for i in range(3))
+    if not (np.linalg.norm(np.cross(b - a, c - a), axis=1) > 0).any():
+        raise InputError(f"{path}: the first frame's body mesh has no area (its vertices coincide or are collinear)")
+
+
+def _check_sizes(path: Path, n_vertices: int, n_faces: int) -> None:
+    """Bounds on the mesh read before its arrays are (an npz is a zip: a few KB can decompress to gigabytes)."""
+    if n_vertices > MAX_VERTICES or n_faces > MAX_FACES:
+        raise InputError(f"{path}: {n_vertices} vertices and {n_faces} faces a frame; at most {MAX_VERTICES} and "
+                         f"{MAX_FACES} (a body model's mesh has about 7,000-11,000 vertices)")
+
+
+def _npz_shapes(path: Path) -> dict[str, tuple]:
+    """The shapes of an npz's arrays from their .npy headers, without decompressing the data."""
+    shapes = {}
+    with zipfile.ZipFile(path) as z:
+        for info in z.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            with z.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                shape, _, _ = (np.lib.format.read_array_header_1_0(f) if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0(f))
+            shapes[info.filename[:-4]] = shape
+    return shapes
 
 
 def _same_topology(path: Path, v: np.ndarray, f: np.ndarray, n_vertices: int, faces: np.ndarray) -> None:

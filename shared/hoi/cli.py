@@ -35,13 +35,20 @@ def _config(args):
     return PipelineConfig.from_dict(fields)
 
 
-def _reconstruct_one(input_dir, out, recon, progress: bool = False) -> dict:
-    """One target's reconstruction: the avatar of a human target with body/, else the object splat."""
+def _reconstruct_one(input_dir, out, recon, progress: bool = False) -> dict | None:
+    """One target's reconstruction: the avatar of a human target with body/, else the object splat; None for a human
+    target without its body (a rigid splat of a person cannot be right; the service trains none either)."""
+    from .contract import load_sequence
     from .splat.avatar import reconstruct_avatar_output, wants_avatar
     from .splat.reconstruction import reconstruct_output
 
-    return (reconstruct_avatar_output if wants_avatar(input_dir) else reconstruct_output)(input_dir, out, recon,
-                                                                                         progress=progress)
+    if wants_avatar(input_dir):
+        return reconstruct_avatar_output(input_dir, out, recon, progress=progress)
+    seq = load_sequence(input_dir, check_masks=False)
+    if seq.kind == "human":
+        print(f"{seq.name}: a human target without body/: no 3D reconstruction (an avatar needs its body meshes)")
+        return None
+    return reconstruct_output(input_dir, out, recon, progress=progress)
 
 
 def cmd_run(args) -> int:
@@ -68,6 +75,8 @@ def cmd_run(args) -> int:
 
         avatar = wants_avatar(args.input)
         st = _reconstruct_one(args.input, args.out, recon, progress=not args.quiet)
+        if st is None:
+            return 0
         h = st["held_out"]
         score = f"; held-out PSNR-M {h['psnr_m']:.2f} dB vs {st['reference']}" if h.get("frames") else ""
         files = "avatar.npz, avatar.ply, avatar.splat, avatar.mp4" if avatar else "object.ply, object.splat, turntable.mp4"

@@ -715,7 +715,8 @@ class OutputWriter:
     def finish(self, manifest: dict, fps: float) -> Path:
         for target in self.targets:
             completed = self.stage / output_dirs(target)[0]
-            write_preview(sorted(completed.glob("*.png")), completed.with_suffix(".mp4"), fps)
+            # completed/<name>.mp4: not with_suffix, which would make box.1 and box.2 both box.mp4
+            write_preview(sorted(completed.glob("*.png")), completed.parent / f"{completed.name}.mp4", fps)
         (self.stage / "manifest.json").write_text(json.dumps(manifest, indent=2))
         if self.out.exists():
             shutil.rmtree(self.out)

@@ -79,3 +79,20 @@ def test_temporal_estimate_trusts_the_neighbours_that_line_up_with_frame_t():
                                   occluder_dilation=1)
     assert est[14:20, 5:8].all()  # the hidden half of the bar
     assert not est[14:20, 10:13].any()  # where the strays put it
+
+
+def test_mesh_mask_clips_a_triangle_that_reaches_the_camera():
+    """A corner 1 mm from the camera projects 100,000 px away: the triangle is clipped, not its corner clamped, so
+    what shows in the frame is the triangle's own part (checked against ray casting through every pixel)."""
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    v = np.array([[0, 0, 1.0], [1, 0.1, 0.001], [0, 0.2, 1.0]])
+    m = mesh_mask(v, np.array([[0, 1, 2]]), K, 100, 100)
+    ys, xs = np.mgrid[:100, :100]
+    rays = np.stack([(xs - 50) / 100, (ys - 50) / 100, np.ones((100, 100))], -1)
+    a, e1, e2 = v[0], v[1] - v[0], v[2] - v[0]
+    n = np.cross(e1, e2)
+    w = rays * ((a @ n) / (rays @ n))[..., None] - a
+    g = np.linalg.inv(np.array([[e1 @ e1, e1 @ e2], [e1 @ e2, e2 @ e2]]))
+    bary = np.stack([w @ e1, w @ e2], -1) @ g
+    exact = (bary >= 0).all(-1) & (bary.sum(-1) <= 1)
+    assert exact.sum() > 900 and (m ^ exact).sum() < 0.08 * exact.sum()

@@ -198,7 +198,8 @@ def test_run_reconstruct_makes_an_avatar_and_render_reanimates_it(human_seq, tmp
     r = _hoi("render", out / "avatar.npz", "--body", tmp_path / "nan.npz", "--camera", human_seq / "camera.json",
              "--out", tmp_path / "x.mp4", check=False)
     assert r.returncode == 2 and "nan.npz: 'vertices' holds NaN or infinity (frame 2)" in r.stderr
-    np.savez(tmp_path / "tetra.npz", vertices=np.zeros((3, 4, 3)), faces=np.array([[0, 1, 2], [0, 2, 3]]))
+    tetra = np.broadcast_to(np.array([[0, 0, 3.0], [0.2, 0, 3], [0, 0.2, 3], [0, 0, 3.2]]), (3, 4, 3))
+    np.savez(tmp_path / "tetra.npz", vertices=tetra, faces=np.array([[0, 1, 2], [0, 2, 3]]))
     r = _hoi("render", out / "avatar.npz", "--body", tmp_path / "tetra.npz", "--camera", human_seq / "camera.json",
              "--out", tmp_path / "x.mp4", check=False)
     assert r.returncode == 2 and "tetra.npz: its meshes (4 vertices, 2 faces) are not the avatar's topology" in r.stderr
@@ -208,3 +209,22 @@ def test_run_reconstruct_makes_an_avatar_and_render_reanimates_it(human_seq, tmp
     r = _hoi("render", tmp_path / "object.ply", "--body", tmp_path / "other.npz", "--out", tmp_path / "x.mp4",
              check=False)
     assert r.returncode == 2 and "go with an avatar" in r.stderr
+
+
+def test_a_person_without_a_body_gets_no_rigid_splat(tmp_path):
+    """`hoi run --reconstruct` of a human target without body/: nothing is reconstructed (as in the service), since
+    a rigid splat of a person cannot be right."""
+    import json
+    import shutil
+
+    from hoi.synth.scene import synth_sequence
+
+    seq = synth_sequence(tmp_path / "h", frames=6, seed=0, size=(64, 80), target="human")
+    (seq / "body.npz").unlink()
+    shutil.rmtree(seq / "gt")
+    meta = json.loads((seq / "meta.json").read_text())
+    (seq / "meta.json").write_text(json.dumps({**meta, "kind": "human"}))
+    r = _hoi("run", seq, "--out", tmp_path / "out", "--reconstruct", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "without body/: no 3D reconstruction" in r.stdout
+    assert not (tmp_path / "out" / "object.ply").exists() and (tmp_path / "out" / "completed").is_dir()

@@ -53,21 +53,50 @@ def alpha_shape_mask(uv: np.ndarray, height: int, width: int, alpha_factor: floa
     return mask > 0
 
 
+NEAR = 1e-3  # the near plane, in the mesh's units (metres for a body model): what is closer is not drawn
+
+
 def mesh_mask(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
     """The silhouette of a mesh given in camera coordinates (body/: the human target's posed body): every triangle in
     front of the camera filled, one at a time (cv2.fillPoly would fill overlapping triangles even-odd, leaving the
-    body's front and back to cancel out)."""
+    body's front and back to cancel out). A triangle that crosses the near plane, or whose corners project far
+    outside the frame, is clipped first (at the plane in 3D, then at a band around the frame in the image), so its
+    part inside the frame keeps its shape."""
     mask = np.zeros((height, width), np.uint8)
-    front = faces[(vertices[faces, 2] > 1e-6).all(1)]
-    if len(front) == 0:
-        return mask > 0
+    vertices = np.asarray(vertices, np.float64)
+    z = vertices[faces, 2]
     uv = vertices @ K.T
-    px = np.round(uv[:, :2] / np.maximum(uv[:, 2:3], 1e-6) * 16).astype(np.int64)  # 4 bits of sub-pixel precision
-    tri = px[front]
-    lim = 16 * 4 * max(height, width)  # far outside the frame: clipped, so OpenCV's int32 coordinates never overflow
-    for t in np.clip(tri, -lim, lim).astype(np.int32):
+    px = uv[:, :2] / np.maximum(uv[:, 2:3], NEAR)
+    lo, hi = -float(max(height, width)), 2.0 * max(height, width)
+    inside = (z > NEAR).all(1) & (px[faces] > lo).all((1, 2)) & (px[faces] < hi).all((1, 2))
+    for t in np.round(px[faces[inside]] * 16).astype(np.int32):  # 4 bits of sub-pixel precision
         cv2.fillConvexPoly(mask, t, 1, cv2.LINE_8, 4)
+    for f in faces[~inside & (z > NEAR).any(1)]:
+        poly = _clip(vertices[f], lambda p: p[2] - NEAR)  # in front of the near plane
+        if len(poly) < 3:
+            continue
+        q = poly @ K.T
+        poly = q[:, :2] / q[:, 2:3]
+        for axis, bound, sign in ((0, lo, 1), (0, hi, -1), (1, lo, 1), (1, hi, -1)):  # the band around the frame
+            poly = _clip(poly, lambda p, a=axis, b=bound, s=sign: s * (p[a] - b))
+            if len(poly) < 3:
+                break
+        else:
+            cv2.fillConvexPoly(mask, np.round(poly * 16).astype(np.int32), 1, cv2.LINE_8, 4)
     return mask > 0
+
+
+def _clip(poly: np.ndarray, side) -> np.ndarray:
+    """Sutherland-Hodgman: the part of a convex polygon [N, D] where side(point) >= 0."""
+    out = []
+    for i in range(len(poly)):
+        a, b = poly[i], poly[(i + 1) % len(poly)]
+        sa, sb = side(a), side(b)
+        if sa >= 0:
+            out.append(a)
+        if (sa >= 0) != (sb >= 0):
+            out.append(a + (b - a) * (sa / (sa - sb)))
+    return np.array(out).reshape(-1, poly.shape[1])
 
 
 def temporal_projected_mask(support: WarpedSupport, visible: np.ndarray, occluder: np.ndarray,

@@ -185,7 +185,8 @@ def reconstruct_targets(input_dir: str | Path, out: str | Path, recon, reconstru
                         progress: bool = False) -> list[dict]:
     """`hoi run --reconstruct` of a multi-target output: each target with a camera (camera/<name>.json) is
     reconstructed by reconstruct_one(input_dir, out_dir, recon, progress=...) (the one-target function: the object
-    splat, or the avatar of a human target with body/) from a one-target view of the input, its files landing in
+    splat, the avatar of a human target with body/, or None for a person without one) from a one-target view of the
+    input, its files landing in
     OUT/splat/<name>/ and its manifest section in that target's entry of OUT/manifest.json."""
     input_dir, out = Path(input_dir), Path(out)
     done = []
@@ -201,6 +202,8 @@ def reconstruct_targets(input_dir: str | Path, out: str | Path, recon, reconstru
             os.symlink((out / "completed" / seq.target).resolve(), part / "completed")
             (part / "manifest.json").write_text(json.dumps({"status": "succeeded"}))
             stats = reconstruct_one(view, part, recon, progress=progress)
+            if stats is None:  # nothing to reconstruct for this target (a person without its body)
+                continue
             entry["reconstruction"] = json.loads((part / "manifest.json").read_text()).get("reconstruction")
             dest = out / "splat" / seq.target
             if dest.exists():
