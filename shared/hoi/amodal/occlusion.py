@@ -1,9 +1,11 @@
 """Step 4 of the method: template-free occlusion identification.
 
-M_projected: the concave hull (alpha shape) of the projected full-shape point cloud when points/ and camera.json
-exist; for a human target with body/ (and camera.json's K) the silhouette of its posed body mesh; otherwise a temporal estimate from the window: the target's visible masks of the neighbours warped into t,
-a point counting as target when most neighbours that saw it (target or background, not occluder) saw the target,
-each neighbour weighted by how well it lines up with frame t's own visible mask.
+M_projected: a temporal estimate from the window (the target's visible masks of the neighbours warped into t, a point
+counting as target when most neighbours that saw it, target or background, not occluder, saw the target, each
+neighbour weighted by how well it lines up with frame t's own visible mask), united with the projected full shape
+where there is one: the concave hull (alpha shape) of the projected point cloud when points/ and camera.json exist,
+or the silhouette of the posed body mesh of a human target with body/ (and camera.json's K). An estimator's shape
+misses parts and is a few % off; the masks know where the target was seen.
 
 M_union = M_visible | (M_projected & dilate(M_occluder)); outside the occluder the target is observed directly, so
 the visible mask is the truth there. M_occlusion = M_union & dilate(M_occluder): the dilation keeps occluder pixels

@@ -292,7 +292,7 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
     if config.masks == "gt":
         gt_amodal = seq.gt_amodal(t)
     remembered = None
-    if win.memory is not None and projected_full is None and gt_amodal is None:
+    if win.memory is not None and gt_amodal is None:
         # the memory's shape, kept where the grown occluder is: the part of the target no frame of the window may show
         remembered = win.memory.project(t, (0, H, 0, W))[0]
     timer.add("occlusion", t0)
@@ -305,7 +305,7 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         return FrameMasks(t, None, amodal, occlusion), None
     box = _support_box(win.occluder[t], roi, config)
     support = None
-    if box is not None and gt_amodal is None and projected_full is None and config.completion_region == "occlusion":
+    if box is not None and gt_amodal is None and config.completion_region == "occlusion":
         support = win.support(t, box, features)
     t0 = time.perf_counter()
     sl = np.s_[roi[0]:roi[1], roi[2]:roi[3]]
@@ -318,19 +318,18 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         union = gt_amodal[sl] | vis_r
         occl = union & occ_dilated
     else:
-        if projected_full is not None:
-            projected = projected_full[sl]
-        else:
-            projected = np.zeros_like(vis_r)
-            if box is not None:  # None: no occluder in the roi, nothing hidden
-                b = np.s_[box[0] - roi[0]:box[1] - roi[0], box[2] - roi[2]:box[3] - roi[2]]
-                # where no neighbour of the window observed a point: the clip's memory, and the silhouette closed
-                # across the occluder for what no frame showed (closed over the roi: it bridges from up to 2 x 40 px)
-                unobserved = silhouette_closure(vis_r, occ_dilated)[b]
-                if remembered is not None:
-                    unobserved |= remembered[box[0]:box[1], box[2]:box[3]]
-                projected[b] = temporal_projected_mask(support, vis_r[b], occ_r[b],
-                                                       occluder_dilation=config.occluder_dilation, unobserved=unobserved)
+        # the projected full shape (points/ or body/, an estimator's: a part missing, a few % off) together with the
+        # window's and the memory's estimate from the masks, which know where the target was seen
+        projected = projected_full[sl].copy() if projected_full is not None else np.zeros_like(vis_r)
+        if box is not None:  # None: no occluder in the roi, nothing hidden
+            b = np.s_[box[0] - roi[0]:box[1] - roi[0], box[2] - roi[2]:box[3] - roi[2]]
+            # where no neighbour of the window observed a point: the clip's memory, and the silhouette closed
+            # across the occluder for what no frame showed (closed over the roi: it bridges from up to 2 x 40 px)
+            unobserved = silhouette_closure(vis_r, occ_dilated)[b]
+            if remembered is not None:
+                unobserved |= remembered[box[0]:box[1], box[2]:box[3]]
+            projected[b] |= temporal_projected_mask(support, vis_r[b], occ_r[b],
+                                                    occluder_dilation=config.occluder_dilation, unobserved=unobserved)
         union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
     amodal[sl], occlusion[sl] = union, occl
     timer.add("occlusion", t0)
