@@ -37,12 +37,13 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .gaussians import DensityControl, Gaussians, rgb_to_sh
-from .rasterizer import Camera, make_rasterizer, quat_to_rotmat
+from .gaussians import Gaussians
+from .rasterizer import make_rasterizer
 from .reconstruction import (
     ReconConfig,
     Stopped,
     _carry_optimizer,
+    optimization,
     _seed,
     full_frame_camera,
     make_view,
@@ -221,13 +222,8 @@ def train_avatar(views, vertices: list[np.ndarray], faces: np.ndarray, config: R
     avatar = init_avatar(faces, vertices[0], config.hull_points, gen, views[0])
     frames = [mesh_frame(v, avatar.faces) for v in vertices]
     rest = RestTriangles.of(frames[0])
-    pts = frames[0].vertices.numpy()
-    extent = float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
-    density = DensityControl(extent, config.grad_threshold, max_count=config.max_gaussians)
-    params = {k: v.clone().requires_grad_(True) for k, v in avatar.local.tensors().items()}
+    params, opt, density = optimization(avatar.local.tensors(), frames[0].vertices.numpy(), config)
     face_id = avatar.face_id
-    lrs = {**config.lr, "means": config.lr["means"] * max(extent, 1e-3)}
-    opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in params], eps=1e-15)
     until = int(config.densify_until * config.iterations)
     started, losses = time.perf_counter(), []
     for it in range(config.iterations):

@@ -149,11 +149,7 @@ def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray 
     elif len(points) > config.hull_points:
         points = points[rng.choice(len(points), config.hull_points, replace=False)]
     g = Gaussians.from_points(points, None, config.sh_degree)
-    extent = float(np.linalg.norm(points - points.mean(0), axis=1).max())
-    density = DensityControl(extent, config.grad_threshold, max_count=config.max_gaussians)
-    params = {k: v.clone().requires_grad_(True) for k, v in g.tensors().items()}
-    lrs = {**config.lr, "means": config.lr["means"] * max(extent, 1e-3)}
-    opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in params], eps=1e-15)
+    params, opt, density = optimization(g.tensors(), points, config)
     until = int(config.densify_until * config.iterations)
     started, losses = time.perf_counter(), []
     for it in range(config.iterations):
@@ -183,6 +179,17 @@ def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray 
              "iterations_per_second": round(config.iterations / seconds, 2), "final_loss": float(np.mean(losses[-50:])),
              "rasterizer": rast_name, "views": [v.t for v in views], "config": asdict(config)}
     return Gaussians(**{k: v.detach() for k, v in params.items()}, degree=config.sh_degree), stats
+
+
+def optimization(tensors: dict[str, torch.Tensor], points: np.ndarray, config: ReconConfig):
+    """(params, Adam, density control) of a training from `tensors`, scaled to the size of `points`: the means'
+    learning rate and the density control's thresholds follow the extent of the scene."""
+    extent = float(np.linalg.norm(points - points.mean(0), axis=1).max())
+    density = DensityControl(extent, config.grad_threshold, max_count=config.max_gaussians)
+    params = {k: v.clone().requires_grad_(True) for k, v in tensors.items()}
+    lrs = {**config.lr, "means": config.lr["means"] * max(extent, 1e-3)}
+    opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in params], eps=1e-15)
+    return params, opt, density
 
 
 def _carry_optimizer(opt, params: dict, new: Gaussians, origin: torch.Tensor) -> dict:

@@ -17,21 +17,18 @@ import numpy as np
 
 from ..contract import frame_name
 from .scene import (
-    BACKGROUND,
     OBJECT,
-    PANTS,
     SHIRT,
-    SKIN,
-    Part,
     _box_part,
     _fresh,
     _T,
     _write_png,
+    background_part,
     figure_parts,
-    procedural_texture,
     render,
     rotation,
     sample_box_surface,
+    scene_textures,
 )
 
 TARGET_NAMES = {"object": "box", "human": "person"}  # --targets kind -> the target's name in the layout
@@ -58,17 +55,10 @@ def synth_targets(out: str | Path, kinds=("object", "human"), frames: int = 48, 
     f = 1.1 * W
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
     box = rng.uniform([0.45, 0.34, 0.26], [0.55, 0.42, 0.32])
-    textures = {OBJECT: procedural_texture(rng), BACKGROUND: procedural_texture(rng, 512),
-                SHIRT: procedural_texture(rng, 128, base=rng.uniform(0.1, 0.9, 3), stripes=True),
-                SKIN: procedural_texture(rng, 64, base=(0.85, 0.65, 0.5), stripes=True),
-                PANTS: procedural_texture(rng, 128, base=rng.uniform(0.05, 0.4, 3), stripes=True)}
+    textures = scene_textures(rng)
     z_bg, z_fig = 9.0, 3.2
     z_obj = z_fig - 0.1 - box[2] / 2 - 0.05  # just in front of the torso
-    bg_half = np.array([W / 2 / f, H / 2 / f]) * z_bg * 1.1
-    bg = Part(np.array([[-bg_half[0], -bg_half[1], z_bg], [bg_half[0], -bg_half[1], z_bg],
-                        [bg_half[0], bg_half[1], z_bg], [-bg_half[0], bg_half[1], z_bg]]),
-              np.array([[0, 1, 2], [0, 2, 3]]), np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]]),
-              np.zeros((2, 3)), BACKGROUND)
+    bg = background_part(H, W, f, z_bg)
     ph = rng.uniform(0, 2 * np.pi, 6)
     surface = sample_box_surface(box, 3000, rng)
     estimated = estimated_points(surface, np.random.default_rng([seed, 17]))

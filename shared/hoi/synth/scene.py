@@ -91,6 +91,23 @@ def _box_part(size, transform: np.ndarray, material: int) -> Part:
     return Part(v, f, uv, n @ transform[:3, :3].T, material)
 
 
+def scene_textures(rng: np.random.Generator) -> dict[int, np.ndarray]:
+    """The box's, the background's and the figure's textures (drawn from rng in this order)."""
+    return {OBJECT: procedural_texture(rng), BACKGROUND: procedural_texture(rng, 512),
+            SHIRT: procedural_texture(rng, 128, base=rng.uniform(0.1, 0.9, 3), stripes=True),
+            SKIN: procedural_texture(rng, 64, base=(0.85, 0.65, 0.5), stripes=True),
+            PANTS: procedural_texture(rng, 128, base=rng.uniform(0.05, 0.4, 3), stripes=True)}
+
+
+def background_part(H: int, W: int, f: float, z: float) -> Part:
+    """A textured wall at depth z, a little larger than the view of a camera of focal length f."""
+    half = np.array([W / 2 / f, H / 2 / f]) * z * 1.1
+    return Part(np.array([[-half[0], -half[1], z], [half[0], -half[1], z], [half[0], half[1], z],
+                          [-half[0], half[1], z]]),
+                np.array([[0, 1, 2], [0, 2, 3]]), np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]]),
+                np.zeros((2, 3)), BACKGROUND)
+
+
 def _T(R=None, t=(0, 0, 0)) -> np.ndarray:
     M = np.eye(4)
     if R is not None:
@@ -199,18 +216,11 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
     f = 1.1 * W
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
     box = rng.uniform([0.7, 0.55, 0.4], [0.9, 0.7, 0.55])
-    textures = {OBJECT: procedural_texture(rng), BACKGROUND: procedural_texture(rng, 512),
-                SHIRT: procedural_texture(rng, 128, base=rng.uniform(0.1, 0.9, 3), stripes=True),
-                SKIN: procedural_texture(rng, 64, base=(0.85, 0.65, 0.5), stripes=True),
-                PANTS: procedural_texture(rng, 128, base=rng.uniform(0.05, 0.4, 3), stripes=True)}
+    textures = scene_textures(rng)
     z_bg, z_obj, z_fig = (9.0, 2.3, 3.2) if human else (9.0, 3.2, 2.3)
     if human:  # a smaller box, held in front of the figure: it hides part of the body, not all of it
         box = box * 0.6
-    bg_half = np.array([W / 2 / f, H / 2 / f]) * z_bg * 1.1
-    bg = Part(np.array([[-bg_half[0], -bg_half[1], z_bg], [bg_half[0], -bg_half[1], z_bg],
-                        [bg_half[0], bg_half[1], z_bg], [-bg_half[0], bg_half[1], z_bg]]),
-              np.array([[0, 1, 2], [0, 2, 3]]), np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]]),
-              np.zeros((2, 3)), BACKGROUND)
+    bg = background_part(H, W, f, z_bg)
     ph = rng.uniform(0, 2 * np.pi, 6)
     surface = sample_box_surface(box, 3000, rng)
     # the estimator's errors from a generator of their own, so the frames do not depend on `points`
