@@ -16,6 +16,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from local_stack import running_stack
 from conftest import video_clip
 from hoi.amodal.pipeline import run_sequence
 from hoi.contract import frame_name
@@ -49,16 +50,8 @@ def _redis_flush(db):
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    from services.stack import Stack
-
-    _redis_flush(REDIS_DB)
-    state = tmp_path_factory.mktemp("client-stack")
-    r = _hoi("stack", "up", "--state-dir", state, "--redis-db", REDIS_DB, env={"HOI_RETRY_BACKOFF": "0.2"})
-    assert r.returncode == 0, r.stdout + r.stderr
-    st = Stack.load(state)
-    yield st
-    r = _hoi("stack", "down", "--state-dir", state)
-    assert r.returncode == 0, r.stderr
+    with running_stack(tmp_path_factory, "client-stack", REDIS_DB) as st:
+        yield st
 
 
 @pytest.fixture(scope="module")

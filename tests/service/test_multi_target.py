@@ -10,6 +10,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+from local_stack import running_stack
 from hoi.amodal.targets import run_input
 from hoi.synth.multi import synth_targets
 
@@ -24,26 +25,8 @@ def _hoi(*args, env=None, timeout=240):
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    import redis
-
-    from services.stack import Stack
-
-    try:
-        redis.Redis(db=REDIS_DB, socket_connect_timeout=1).flushdb()
-    except redis.ConnectionError:
-        pass  # no Redis on 6379: `hoi stack up` starts its own
-    state = tmp_path_factory.mktemp("multi-stack")
-    r = _hoi("stack", "up", "--state-dir", state, "--redis-db", REDIS_DB, "--workers", "inpainting=2",
-             env={"HOI_RETRY_BACKOFF": "0.2"})
-    assert r.returncode == 0, r.stdout + r.stderr
-    st = Stack.load(state)
-    yield st
-    pids = [p["pid"] for p in st.processes]
-    r = _hoi("stack", "down", "--state-dir", state)
-    assert r.returncode == 0, r.stderr
-    for pid in pids:
-        with pytest.raises(ProcessLookupError):
-            os.killpg(pid, 0)
+    with running_stack(tmp_path_factory, "multi-stack", REDIS_DB, workers="inpainting=2") as st:
+        yield st
 
 
 @pytest.fixture(scope="module")

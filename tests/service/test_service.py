@@ -15,6 +15,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from local_stack import running_stack
 from conftest import video_clip
 from hoi.amodal.pipeline import run_sequence
 from hoi.contract import frame_name
@@ -29,32 +30,13 @@ def _hoi(*args, env=None, timeout=240):
 
 @pytest.fixture(scope="session")
 def stack(tmp_path_factory):
-    import redis
-
-    from services.stack import Stack
-
-    try:
-        redis.Redis(db=REDIS_DB, socket_connect_timeout=1).flushdb()
-    except redis.ConnectionError:
-        pass  # no Redis on 6379: `hoi stack up` starts its own
-    state = tmp_path_factory.mktemp("stack")
     models = tmp_path_factory.mktemp("models")  # the workers' weights: one diffusers layout, empty (never loaded)
     for name in ("unet", "vae", "text_encoder", "tokenizer", "scheduler"):
         (models / "sd" / name).mkdir(parents=True)
-    env = {"HOI_RETRY_BACKOFF": "0.2", "HOI_MAX_UPLOAD_MB": "2", "HOI_PRESIGN_SECONDS": "600",
-           "HOI_MODELS_DIR": str(models)}
-    r = _hoi("stack", "up", "--state-dir", str(state), "--redis-db", str(REDIS_DB), "--workers", "inpainting=2",
-             env=env)
-    assert r.returncode == 0, r.stdout + r.stderr
-    st = Stack.load(state)
-    st.models_dir = models
-    yield st
-    pids = [p["pid"] for p in st.processes]
-    r = _hoi("stack", "down", "--state-dir", str(state))
-    assert r.returncode == 0, r.stderr
-    for pid in pids:  # every process it started is gone
-        with pytest.raises(ProcessLookupError):
-            os.killpg(pid, 0)
+    env = {"HOI_MAX_UPLOAD_MB": "2", "HOI_PRESIGN_SECONDS": "600", "HOI_MODELS_DIR": str(models)}
+    with running_stack(tmp_path_factory, "stack", REDIS_DB, env, workers="inpainting=2") as st:
+        st.models_dir = models
+        yield st
 
 
 def _tar(d, arcname) -> bytes:

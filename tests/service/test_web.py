@@ -20,6 +20,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from local_stack import running_stack
 from hoi.eval.consistency import SelfConsistency
 
 REDIS_DB = 10  # this module's own database on a shared Redis (test_service uses 13, the benchmark 14)
@@ -76,20 +77,8 @@ def local_run(tiny_seq, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    import redis
-
-    from services.stack import Stack
-
-    try:
-        redis.Redis(db=REDIS_DB, socket_connect_timeout=1).flushdb()
-    except redis.ConnectionError:
-        pass  # no Redis on 6379: `hoi stack up` starts its own
-    state = tmp_path_factory.mktemp("web-stack")
-    r = _hoi("stack", "up", "--state-dir", str(state), "--redis-db", str(REDIS_DB),
-             env={"HOI_RETRY_BACKOFF": "0.2", "HOI_MAX_UPLOAD_MB": "20"})
-    assert r.returncode == 0, r.stdout + r.stderr
-    yield Stack.load(state)
-    assert _hoi("stack", "down", "--state-dir", str(state)).returncode == 0
+    with running_stack(tmp_path_factory, "web-stack", REDIS_DB, {"HOI_MAX_UPLOAD_MB": "20"}) as st:
+        yield st
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,44 @@
+"""`hoi stack up` for one test module: its own database of the machine's Redis (or the stack's own redis-server
+where there is none), moto's S3 over HTTP, the gateway and the workers as processes; stopped after the module,
+checking that every process it started is gone."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from contextlib import contextmanager
+
+import pytest
+
+# what a developer's shell may hold for a client of another stack: not this one's
+_CLIENT_ENV = ("HOI_URL", "HOI_API_KEY", "HOI_REDIS_URL", "REDIS_URL")
+
+
+def hoi(*args, env=None, timeout=240):
+    base = {k: v for k, v in os.environ.items() if k not in _CLIENT_ENV}
+    return subprocess.run([sys.executable, "-m", "hoi.cli", *map(str, args)], env={**base, **(env or {})},
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@contextmanager
+def running_stack(tmp_path_factory, name: str, redis_db: int, env: dict | None = None, workers: str | None = None):
+    import redis
+
+    from services.stack import Stack
+
+    try:
+        redis.Redis(db=redis_db, socket_connect_timeout=1).flushdb()
+    except redis.ConnectionError:
+        pass  # no Redis on 6379: `hoi stack up` starts its own
+    state = tmp_path_factory.mktemp(name)
+    r = hoi("stack", "up", "--state-dir", state, "--redis-db", redis_db, *(["--workers", workers] if workers else []),
+            env={"HOI_RETRY_BACKOFF": "0.2", **(env or {})})
+    assert r.returncode == 0, r.stdout + r.stderr
+    st = Stack.load(state)
+    yield st
+    pids = [p["pid"] for p in st.processes]
+    r = hoi("stack", "down", "--state-dir", state)
+    assert r.returncode == 0, r.stderr
+    for pid in pids:  # every process it started is gone
+        with pytest.raises(ProcessLookupError):
+            os.killpg(pid, 0)
