@@ -13,10 +13,14 @@ def test_real_suite_skips_cleanly_without_shared_data(monkeypatch, capsys):
 
 def test_real_rows_run_on_a_given_sequence(tiny_seq, tmp_path, capsys):
     out = tmp_path / "r.json"
-    assert main(["bench", "amodal", "--suite", "real", "--data", str(tiny_seq), "--json", str(out),
-                 "--row", "ours", "--row", "propagation, flow on occluder-free frames (oracle)"]) == 0
+    rows = ["ours", "propagation, flow on occluder-free frames (oracle)",
+            "ceiling: hidden shape from t±1's true masks, registered in-sample"]
+    assert main(["bench", "amodal", "--suite", "real", "--data", str(tiny_seq), "--json", str(out)]
+                + [a for row in rows for a in ("--row", row)]) == 0
     r = json.loads(out.read_text())
-    assert set(r["rows"]) == {"ours", "propagation, flow on occluder-free frames (oracle)"}
+    assert set(r["rows"]) == set(rows)
     for row in r["rows"].values():
         assert 0 <= row["coverage"] <= 100 and row["psnr_claimed"] > 0
+    # exact synthetic masks change from frame to frame only as the box moves: the ceiling is above the method there
+    assert r["rows"][rows[2]]["iou"] > max(r["rows"]["ours"]["iou"], 97.0)
     assert "| sequence | method |" in capsys.readouterr().out

@@ -3,7 +3,7 @@
 Two suites. "synthetic": procedural sequences with exact ground truth (the default). "real": the DAVIS sequences of
 ../shared/data, each with both composited occluders (bars, hand), without points/: what a user's footage gives.
 Every (method, sequence) pair runs in a fresh child process, so its peak memory is its own. Only this benchmark and
-`hoi eval` read gt/, apart from the rows named as upper bounds or oracles.
+`hoi eval` read gt/, apart from the rows named as upper bounds, oracles or ceilings.
 """
 from __future__ import annotations
 
@@ -15,9 +15,13 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 from ..amodal.btf_warping import PairMotion
 from ..amodal.flow import DISFlow
-from ..amodal.pipeline import PipelineConfig, complete_frames, identify_frames
+from ..amodal.occlusion import identify_occlusion
+from ..amodal.pipeline import FrameMasks, PipelineConfig, complete_frames, identify_frames
 from ..contract import load_sequence
 from ..threads import limit_threads
 from .metrics import SequenceScorer
@@ -25,6 +29,7 @@ from .metrics import SequenceScorer
 ORACLE_FLOW = "oracle_flow"  # row keys, not config fields
 EXACT_POINTS = "exact_points"  # the exact points (gt/points/) in place of the estimated points/ (a human: gt/body.npz)
 NOISY_MASKS = "noisy_masks"  # a copy of the sequence whose masks carry a segmenter's errors (synth.perturb)
+ADJACENT_TRUTH = "adjacent_truth"  # the hidden shape from the true masks of t - 1 and t + 1 (adjacent_truth_shape)
 
 # One row per method: the structure of the paper's ablation tables, plus the baselines, the oracles and the upper
 # bound. The synthetic suite's points/ and body.npz are an estimator's (synth.perturb), not the exact surface.
@@ -54,6 +59,7 @@ REAL_ROWS: dict[str, dict] = {
     "per-frame Telea, whole frame": {"completer": "spatial"},
     "per-frame Telea, target's pixels, GT shape (best per-frame)": {"completer": "spatial-target", "masks": "gt"},
     "propagation, flow on occluder-free frames (oracle)": {ORACLE_FLOW: True},
+    "ceiling: hidden shape from t±1's true masks, registered in-sample": {ADJACENT_TRUTH: True},
 }
 REAL_SEQUENCES = ("bmx-trees", "car-roundabout", "drift-chicane", "blackswan")
 OCCLUDERS = ("bars", "hand")
@@ -96,6 +102,46 @@ def _oracle_motions(seq):
     return motions
 
 
+def _register(dst: np.ndarray, src: np.ndarray) -> np.ndarray:
+    """src (a bool mask) brought onto dst by the homography that best lines the two up (ECC on the blurred masks,
+    from the identity; the identity where ECC fails)."""
+    a, b = (cv2.GaussianBlur(m.astype(np.float32), (0, 0), 1.5) for m in (dst, src))
+    W = np.eye(3, dtype=np.float32)
+    try:
+        _, W = cv2.findTransformECC(a, b, W, cv2.MOTION_HOMOGRAPHY,
+                                    (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-5), None, 1)
+    except cv2.error:
+        W = np.eye(3, dtype=np.float32)
+    h, w = dst.shape
+    return cv2.warpPerspective(src.astype(np.uint8), W, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
+
+
+def adjacent_truth_shape(seq, t: int) -> np.ndarray:
+    """Frame t's full shape as the true amodal masks of t - 1 and t + 1 give it: each registered onto t's own true mask
+    (a homography fitted in-sample, seeing the answer), kept where both say target (the one there is at either end).
+    Whole, exact shapes carried one frame, by a motion fitted to the answer: what stays wrong is how much the
+    annotation itself changes from frame to frame (thin parts, motion blur, real occluders the masks leave out), so
+    this is a ceiling for any method that carries shape from neighbouring frames. Reads gt/: the benchmark only."""
+    truth = seq.gt_amodal(t)
+    shapes = [_register(truth, seq.gt_amodal(k)) for k in (t - 1, t + 1) if 0 <= k < seq.n_frames]
+    return np.logical_and.reduce(shapes) if shapes else truth
+
+
+def _adjacent_truth_masks(seq, cfg: PipelineConfig) -> dict[int, FrameMasks]:
+    """The method's frame masks with M_projected replaced by adjacent_truth_shape (the same roi and occluder)."""
+    found: dict[int, FrameMasks] = {}
+    identify_frames(seq, cfg, range(seq.n_frames), lambda m: found.__setitem__(m.t, m))
+    for t, m in found.items():
+        if m.roi is None:
+            continue
+        amodal, occlusion = identify_occlusion(seq.target_mask(t), seq.occluder_mask(t), adjacent_truth_shape(seq, t),
+                                               cfg.occluder_dilation)
+        inside = np.zeros_like(amodal)
+        inside[m.roi[0]:m.roi[1], m.roi[2]:m.roi[3]] = True
+        found[t] = FrameMasks(t, m.roi, amodal & inside, occlusion & inside)
+    return found
+
+
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -127,7 +173,10 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
             scoring[0] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        if config.pop(ORACLE_FLOW, False):  # the method's masks, then completion along the clean frames' flow
+        if config.pop(ADJACENT_TRUTH, False):  # the ceiling's masks, completed by the method
+            found = _adjacent_truth_masks(seq, PipelineConfig(**config))
+            stages = complete_frames(seq, PipelineConfig(**config), on_frame=on_frame, masks=found.__getitem__)
+        elif config.pop(ORACLE_FLOW, False):  # the method's masks, then completion along the clean frames' flow
             cfg = PipelineConfig(**config)
             found = {}
             identify_frames(seq, cfg, range(seq.n_frames), lambda m: found.__setitem__(m.t, m))
