@@ -28,6 +28,7 @@ from typing import Callable
 
 import numpy as np
 from hoi.amodal.btf_warping import unpack_motions
+from hoi.amodal.deformable import body_motions
 from hoi.amodal.pipeline import PipelineConfig, backends, versions
 from hoi.amodal.shape_memory import ShapeMemory
 from hoi.contract import Sequence, encode_png, open_described
@@ -135,15 +136,15 @@ class Chunk:
         arrays = decode_npz(self.store.get(handoff_key(self.job_id, keyed("memory", target), self.index)))
         return ShapeMemory.unpack(arrays) if arrays else None
 
-    def motions(self, pairs: range, target: str | None = None) -> Callable:
-        """A MotionSource reading the flow stage's pair motions of a target; fetched on first use (with points, the
-        masking stage never asks)."""
+    def motions(self, pairs: range, seq) -> Callable:
+        """A MotionSource reading the flow stage's pair motions of a target (seq: its Sequence, whose body/ makes a
+        person's mesh motions again); fetched on first use (with points, the masking stage never asks)."""
         cache: dict[int, tuple] = {}
 
         def source(k: int):
             if not cache:
-                for arrays in self.handed_each(keyed("motion", target), pairs):
-                    cache.update(unpack_motions(arrays))
+                for arrays in self.handed_each(keyed("motion", seq.target), pairs):
+                    cache.update(unpack_motions(arrays, body_motions(seq)))
             return cache[k]
 
         return source

@@ -6,6 +6,22 @@ from hoi.synth.scene import synth_sequence
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
+@pytest.fixture
+def digest():
+    """sha256 over FrameResults' completed frames and masks, in order: whether two runs gave the same bytes."""
+    import hashlib
+
+    import numpy as np
+
+    def of(results) -> str:
+        h = hashlib.sha256()
+        for r in results:
+            for a in (r.completed, r.amodal, r.occlusion):
+                h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+    return of
+
+
 @pytest.fixture(scope="session")
 def tiny_seq(tmp_path_factory) -> Path:
     """A small procedural sequence with ground truth, made once per test session."""

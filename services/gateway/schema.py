@@ -50,7 +50,7 @@ class PipelineFields(BaseModel):
     window: Annotated[int, Field(ge=1), _at_most("max_window")] = Field(d("window"), description="n: frames on "
                                                                         "each side of t (HOI_MAX_WINDOW)")
     flow: Backend = d("flow")
-    motion: Literal["target", "flow"] = d("motion")
+    motion: Literal["target", "rigid", "flow"] = d("motion")
     warping: bool = d("warping")
     attention: Literal[tuple(ATTENTION_MODES)] = d("attention")
     encoder: Backend = d("encoder")

@@ -40,7 +40,7 @@ def work(chunk: Chunk) -> tuple[int, dict]:
 
         for step, v in complete_frames(seq, chunk.config, core=chunk.core, on_frame=on_frame,
                                        should_stop=chunk.should_stop,
-                                       motions=chunk.motions(range(halo.start, halo.stop - 1), seq.target),
+                                       motions=chunk.motions(range(halo.start, halo.stop - 1), seq),
                                        masks=masks.__getitem__, memory=chunk.memory(seq.target)).items():
             steps[step] = steps.get(step, 0.0) + v
         chunk.hand_on(keyed("completed", seq.target), pngs)

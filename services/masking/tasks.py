@@ -27,7 +27,7 @@ def work(chunk: Chunk) -> tuple[int, dict]:
             chunk.progress((done + len(handed) // 3) // len(seqs))
 
         for step, v in identify_frames(seq, chunk.config, chunk.core, on_frame,
-                                       motions=chunk.motions(range(halo.start, halo.stop - 1), seq.target),
+                                       motions=chunk.motions(range(halo.start, halo.stop - 1), seq),
                                        should_stop=chunk.should_stop, memory=chunk.memory(seq.target)).items():
             steps[step] = steps.get(step, 0.0) + v
         chunk.hand_on(keyed("masks", seq.target), handed)

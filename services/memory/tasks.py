@@ -18,7 +18,7 @@ def work(chunk: Chunk) -> tuple[int, dict]:
     steps = {"memory": 0.0}
     for seq in chunk.sequences(range(T)):
         t0 = time.perf_counter()
-        memory = clip_memory(seq, chunk.config, chunk.motions(range(T - 1), seq.target))
+        memory = clip_memory(seq, chunk.config, chunk.motions(range(T - 1), seq))
         steps["memory"] += time.perf_counter() - t0
         for i in range(chunk.job["n_chunks"]):
             part = memory.select(chunk.job_chunk(i)).pack() if memory is not None else {}

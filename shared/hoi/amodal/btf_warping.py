@@ -7,7 +7,8 @@ consecutive-frame flows (2 flows per frame instead of 2n), which is also what le
 Raw flow inside the occluded region follows the occluder, not the target. `fit_target_motion` therefore builds a
 target-layer motion per frame pair: a robust parametric fit (similarity, RANSAC) of the flow on the target's visible
 pixels away from the occluder, so that a hidden target point is carried along with the target; then the fit is
-refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not.
+refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not. A person
+with body/ is carried by its mesh instead, which deforms with it (deformable.py).
 """
 from __future__ import annotations
 
@@ -47,6 +48,11 @@ class PairMotion:
             moved = cv2.perspectiveTransform(grid.reshape(-1, 1, 2), self.H).reshape(h, w, 2)
             self._flow = (moved - grid).astype(np.float32)
         return self._flow
+
+    def forget(self) -> None:
+        """Drop a dense field that can be made again (a parametric motion's; deformable.BodyMotion's)."""
+        if self.H is not None:
+            self._flow = None
 
     def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Displacement at positions (x, y) [h, w] float32 (pixel coordinates of the source frame). A parametric
@@ -188,28 +194,47 @@ def pack_motions(motions: dict[int, tuple[PairMotion, PairMotion]]) -> dict[str,
     """Pair motions k -> (forward, backward) as a few arrays, for a worker downstream (one npz, read in one go).
 
     Parametric motions travel as their 3x3 matrices, all pairs in one [P, 2, 3, 3] array (a few hundred bytes per
-    pair); a dense one (raw-flow ablation, or a pair with no trusted target pixels) as its float32 flow, lossless,
-    so a chunked job gives the same bytes as an in-process run.
+    pair); a person's mesh motion (deformable.BodyMotion) as its mask registration's 2x3 map, in a [P, 2, 2, 3]
+    array with a flag (the worker downstream has the meshes); a dense one (raw-flow ablation) as its float32 flow,
+    lossless, so a chunked job gives the same bytes as an in-process run.
     """
     pairs = sorted(motions)
     H = np.full((len(pairs), 2, 3, 3), np.nan)
-    out = {"pairs": np.array(pairs, np.int64), "H": H,
+    W = np.full((len(pairs), 2, 2, 3), np.nan)
+    body = np.zeros((len(pairs), 2), bool)
+    out = {"pairs": np.array(pairs, np.int64), "H": H, "W": W, "body": body,
            "size": np.array(motions[pairs[0]][0].size if pairs else (0, 0), np.int64)}
     for i, k in enumerate(pairs):
         for j, m in enumerate(motions[k]):
             if m.H is not None:
                 H[i, j] = m.H
+            elif hasattr(m, "registration"):
+                body[i, j] = True
+                if m.registration is not None:
+                    W[i, j] = m.registration
             else:
                 out[f"flow/{k:05d}/{j}"] = m.flow
     return out
 
 
-def unpack_motions(arrays: dict[str, np.ndarray]) -> dict[int, tuple[PairMotion, PairMotion]]:
+def unpack_motions(arrays: dict[str, np.ndarray], body=None) -> dict[int, tuple[PairMotion, PairMotion]]:
+    """pack_motions' arrays back; body(k, j, W) makes a person's motion of pair k, direction j (0: k -> k+1) from
+    its map W (None when it had none) and the meshes (deformable.body_motions)."""
     size = tuple(int(v) for v in arrays["size"])
+    W, flagged = arrays.get("W"), arrays.get("body")
     out = {}
-    for k, Hs in zip(arrays["pairs"].tolist(), arrays["H"]):
-        out[k] = tuple(PairMotion.parametric(Hs[j], size) if np.isfinite(Hs[j]).all()
-                       else PairMotion(arrays[f"flow/{k:05d}/{j}"]) for j in range(2))
+    for i, (k, Hs) in enumerate(zip(arrays["pairs"].tolist(), arrays["H"])):
+        found = []
+        for j in range(2):
+            if np.isfinite(Hs[j]).all():
+                found.append(PairMotion.parametric(Hs[j], size))
+            elif flagged is not None and flagged[i, j]:
+                if body is None:
+                    raise ValueError(f"pair {k}: a person's mesh motion, and no body to make it from")
+                found.append(body(k, j, W[i, j] if np.isfinite(W[i, j]).all() else None))
+            else:
+                found.append(PairMotion(arrays[f"flow/{k:05d}/{j}"]))
+        out[k] = tuple(found)
     return out
 
 

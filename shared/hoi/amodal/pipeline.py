@@ -33,6 +33,7 @@ from .btf_warping import (
     warp_support,
 )
 from .completion import CompletionRequest, frame_seed
+from .deformable import body_motion, body_pair, reverse
 from .fusion_attention import LOCAL_WINDOW, fuse
 from .fusion_attention import MODES as ATTENTION_MODES
 from .occlusion import (
@@ -50,7 +51,9 @@ from .shape_memory import ShapeMemory, build_shape_memory
 class PipelineConfig:
     window: int = 7  # n: S(t) holds up to n frames on each side
     flow: str = "dis-medium"
-    motion: str = "target"  # "target": target-layer motion; "flow": raw flow everywhere (ablation)
+    # "target": the target layer (a person with body/ moves with its mesh, deformable.py; anything else by one
+    # similarity a frame pair); "rigid": the similarity for a person too (ablation); "flow": raw flow (ablation)
+    motion: str = "target"
     warping: bool = True  # False: neighbours read at the same pixel (ablation)
     attention: str = "per_position"  # "per_position" | "paper" | "mean" (no attention)
     encoder: str = "identity"
@@ -73,8 +76,8 @@ class PipelineConfig:
 
         if not isinstance(self.window, int) or self.window < 1:
             raise ValueError(f"config field 'window' = {self.window!r}; expected an integer >= 1")
-        if self.motion not in ("target", "flow"):
-            bad("motion", ("target", "flow"))
+        if self.motion not in ("target", "rigid", "flow"):
+            bad("motion", ("target", "rigid", "flow"))
         if self.attention not in ATTENTION_MODES:
             bad("attention", ATTENTION_MODES)
         if self.masks not in ("estimated", "gt"):
@@ -133,15 +136,22 @@ class FrameMasks:
     occlusion: np.ndarray  # bool [H, W], M_occlusion
 
 
-def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
-    """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1."""
-    return fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b)
+def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple, mesh=None) -> tuple[PairMotion, PairMotion]:
+    """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1; mesh: a person's
+    body meshes of k and k+1 (deformable.body_pair), None for anything else."""
+    return fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b, mesh)
 
 
-def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
+def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple,
+                    mesh=None) -> tuple[PairMotion, PairMotion]:
     """The same from the two flows already computed: several targets of one clip share the flows (amodal/targets.py)."""
     f, b_ = flows
-    if config.motion == "target":
+    if config.motion == "target" and mesh is not None:  # a person: the layer deforms with the body
+        forward = body_motion(mesh, a[1], a[2], b[1], b[2])
+        backward = body_motion(reverse(mesh), b[1], b[2], a[1], a[2])
+        if forward is not None and backward is not None:
+            return forward, backward
+    if config.motion in ("target", "rigid"):
         return fit_target_motion(f, a[1], a[2], b[1], b[2]), fit_target_motion(b_, b[1], b[2], a[1], a[2])
     return PairMotion(f), PairMotion(b_)
 
@@ -222,7 +232,7 @@ class _Window:
         t0 = time.perf_counter()  # reading the frames is the loads' own time
         self.forward[k], self.backward[k] = pair_motion(
             self.flow, self.cfg, (self.frames[k], self.visible[k], self.occluder[k]),
-            (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]))
+            (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]), body_pair(self.seq, k))
         self.timer.add("flow", t0)
 
     def support(self, t: int, roi: tuple[int, int, int, int], features: bool = True) -> WarpedSupport:
@@ -242,6 +252,9 @@ class _Window:
         return support
 
     def evict_before(self, k: int) -> None:
+        for store in (self.forward, self.backward):  # a person's dense motions are made again if asked for
+            for old in [i for i in store if i < k]:
+                store[old].forget()
         for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.visible_f,
                       self.occluder_wide, self.forward, self.backward):
             for old in [i for i in store if i < k]:
@@ -284,16 +297,21 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
     lo, hi = win.around(t, images=features)
     t0 = time.perf_counter()
     projected_full = gt_amodal = None
+    body_shape = False  # the shape is a person's mesh
     if config.projection == "auto" and seq.points_files is not None:
         projected_full = alpha_shape_mask(project_points(seq.points(t), seq.camera.K), H, W)
     elif config.projection == "auto" and seq.body is not None and seq.camera is not None:
         # float32, as body.npz holds them (the service turns body/ PLYs into one): the same mask from either form
         projected_full = mesh_mask(seq.body.vertices(t).astype(np.float32), seq.body.faces, seq.camera.K, H, W)
+        body_shape = True
     if config.masks == "gt":
         gt_amodal = seq.gt_amodal(t)
     remembered = None
-    if win.memory is not None and gt_amodal is None:
-        # the memory's shape, kept where the grown occluder is: the part of the target no frame of the window may show
+    if win.memory is not None and gt_amodal is None and not (body_shape and config.motion == "target"):
+        # the memory's shape, kept where the grown occluder is: the part of the target no frame of the window may show.
+        # Not for a person whose mesh is the shape and moves the layer: a map carried for dozens of frames along a
+        # mesh's piecewise motion tears where an arm passes the torso (IoU 95.1 -> 91.4% on the synthetic human);
+        # its colour still fills what no neighbour saw
         remembered = win.memory.project(t, (0, H, 0, W))[0]
     timer.add("occlusion", t0)
     roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
@@ -403,7 +421,7 @@ def pair_motions(seq: Sequence, config: PipelineConfig, pairs: range,
 def clip_memory(seq: Sequence, config: PipelineConfig, motions: MotionSource) -> ShapeMemory | None:
     """The job-level step between flow and masking: the shape memory of the whole clip, from every frame's masks and
     colours and every pair motion (None when config.memory is off or the motion is raw flow)."""
-    if not config.memory or config.motion != "target" or seq.n_frames < 2:
+    if not config.memory or config.motion == "flow" or seq.n_frames < 2:
         return None
     return build_shape_memory(seq.n_frames, (seq.height, seq.width),
                               lambda t: (seq.target_mask(t), seq.occluder_mask(t)), seq.frame, motions,
@@ -430,7 +448,7 @@ def _in_process(seq: Sequence, config: PipelineConfig, timer: StageTimer, motion
     """In-process (no motions handed in: the whole clip is ours), the pair motions of the whole clip first, then its
     shape memory; a chunk of a job gets both from the job's flow and memory stages. The sequence comes back reading
     through a KeptInputs when it kept nothing itself (each frame would be decoded four times)."""
-    if motions is not None or memory is not None or not config.memory or config.motion != "target":
+    if motions is not None or memory is not None or not config.memory or config.motion == "flow":
         return seq, motions, memory
     if seq.decoded is None:
         seq = replace(seq, decoded=KeptInputs())

@@ -99,25 +99,33 @@ class _Pass:
         y0, y1, x0, x1 = b[0] - m, b[1] + m, b[2] - m, b[3] + m
         return (-py if y0 <= 0 else y0, H + py if y1 >= H else y1, -px if x0 <= 0 else x0, W + px if x1 >= W else x1)
 
-    def move(self, H_back: np.ndarray | None, box: tuple[int, int, int, int]) -> None:
-        """Carry the map into the next frame, over its box: H_back maps the next frame's pixels to the current
+    def move(self, back: PairMotion | None, box: tuple[int, int, int, int]) -> None:
+        """Carry the map into the next frame, over its box: `back` maps the next frame's pixels to the current
         frame's (None: the first frame, an empty map)."""
         shape = (box[1] - box[0], box[3] - box[2])
-        if H_back is None or self.box is None or 0 in shape or 0 in self.target.shape:
+        if back is None or self.box is None or 0 in shape or 0 in self.target.shape:
             self.target = np.zeros(shape, np.float32)
             self.seen = np.zeros_like(self.target)
             self.colour = np.zeros(shape + (3,), np.float32) if self.with_colour else None
             self.box = box
             return
         o, n = self.box, box
-        M = (np.array([[1, 0, -o[2]], [0, 1, -o[0]], [0, 0, 1.0]]) @ H_back
-             @ np.array([[1, 0, n[2]], [0, 1, n[0]], [0, 0, 1.0]]))
         dsize = (shape[1], shape[0])
+        if back.H is None:  # a dense motion (a person's mesh): looked up pixel by pixel, past the frame's edge too
+            gx, gy = np.meshgrid(np.arange(n[2], n[3], dtype=np.float32), np.arange(n[0], n[1], dtype=np.float32))
+            dx, dy = back.sample(gx, gy)
+            mx, my = gx + dx - o[2], gy + dy - o[0]
 
-        def warp(img):
-            if np.array_equal(M[2], (0, 0, 1)):  # the target layer's similarities: an affine lookup
-                return cv2.warpAffine(img, M[:2], dsize, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-            return cv2.warpPerspective(img, M, dsize, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+            def warp(img):
+                return cv2.remap(img, mx, my, cv2.INTER_LINEAR)
+        else:
+            M = (np.array([[1, 0, -o[2]], [0, 1, -o[0]], [0, 0, 1.0]]) @ back.H
+                 @ np.array([[1, 0, n[2]], [0, 1, n[0]], [0, 0, 1.0]]))
+
+            def warp(img):
+                if np.array_equal(M[2], (0, 0, 1)):  # the target layer's similarities: an affine lookup
+                    return cv2.warpAffine(img, M[:2], dsize, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+                return cv2.warpPerspective(img, M, dsize, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
 
         self.target, self.seen = warp(self.target), warp(self.seen)
         if self.colour is not None:
@@ -159,10 +167,6 @@ class _Pass:
         return self.target[sl], self.seen[sl], (self.colour[sl] if self.colour is not None else None)
 
 
-def _matrix(m: PairMotion) -> np.ndarray:
-    return m.H if m.H is not None else np.eye(3)  # a pair with no parametric motion (nothing to fit) counts as still
-
-
 def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[int], tuple[np.ndarray, np.ndarray]],
                        frame: Callable[[int], np.ndarray] | None,
                        motions: Callable[[int], tuple[PairMotion, PairMotion]], occluder_dilation: int = 3,
@@ -190,7 +194,10 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
     for t in range(n_frames - 1, -1, -1):
         visible, ok, occ, seen_now = evidence(t)
         # the map of t+1, looked up through t -> t+1
-        backward.move(_matrix(motions(t)[0]) if t < n_frames - 1 else None, backward.region(seen_now) or _EMPTY)
+        step = motions(t)[0] if t < n_frames - 1 else None
+        backward.move(step, backward.region(seen_now) or _EMPTY)
+        if step is not None:
+            step.forget()  # a person's dense motion: one pair's field at a time
         backward.observe(visible, ok, frame(t) if colours else None)
         box = bbox(occ)
         if box is not None:
@@ -203,7 +210,10 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
     for t in range(n_frames):
         visible, ok, _, seen_now = evidence(t)
         # the map of t-1, looked up through t -> t-1
-        forward.move(_matrix(motions(t - 1)[1]) if t > 0 else None, forward.region(seen_now) or _EMPTY)
+        step = motions(t - 1)[1] if t > 0 else None
+        forward.move(step, forward.region(seen_now) or _EMPTY)
+        if step is not None:
+            step.forget()
         forward.observe(visible, ok, frame(t) if colours else None)
         if t not in kept:
             packed.append(b"")

@@ -19,6 +19,7 @@ from typing import Callable, Iterable
 
 from ..contract import OutputWriter, Sequence, camera_file, list_targets, load_sequence
 from .btf_warping import PairMotion
+from .deformable import body_pair
 from .pipeline import (
     FrameResult,
     KeptInputs,
@@ -70,11 +71,14 @@ def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Ite
         t0 = time.perf_counter()
         flow = flow or make_flow(config.flow)
         flows = flow(frames[k], frames[k + 1]), flow(frames[k + 1], frames[k])
-        found = [fit_pair_motion(config, flows, (frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j]))
-                 for j in range(len(seqs))]
+        found = [fit_pair_motion(config, flows, (frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j]),
+                                 body_pair(seqs[j], k)) for j in range(len(seqs))]
         timer.add("flow", t0)
         t0 = time.perf_counter()
         on_pair(k, found)
+        for motions in found:  # a person's dense fields: made again when a window samples them
+            for m in motions:
+                m.forget()
         timer.add("write", t0)
     return dict(timer.seconds)
 
@@ -84,7 +88,7 @@ def prepass(seqs: list[Sequence], config: PipelineConfig, timer: StageTimer) -> 
     per pair for all targets) and each target's shape memory. Returns (motions, memory) per target, what
     complete_frames takes from a job's flow and memory stages. With raw flow as the motion (an ablation) nothing is
     kept: a dense field per pair of the whole clip does not fit in memory, so each target's window computes its own."""
-    if config.motion != "target" or seqs[0].n_frames < 2:
+    if config.motion == "flow" or seqs[0].n_frames < 2:
         return [(None, None)] * len(seqs)
     found = [dict() for _ in seqs]
 

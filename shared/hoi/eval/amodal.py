@@ -42,6 +42,7 @@ AMODAL_ROWS: dict[str, dict] = {
     "ours, no attention (mean)": {"attention": "mean"},
     "ours, paper-form attention": {"attention": "paper"},
     "ours, raw flow (no target layer)": {"motion": "flow"},
+    "ours, rigid target layer (a person without its mesh's motion)": {"motion": "rigid"},
     "ours, temporal M_projected (no points / body)": {"projection": "temporal"},
     "ours, inpaint whole occluder": {"completion_region": "occluder"},
     "per-frame Telea, whole frame": {"completer": "spatial"},
@@ -265,6 +266,8 @@ def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = 
         for name, cfg in rows.items():
             if cfg.get("projection") == "temporal" and seq.points_files is None and seq.body is None:
                 continue  # the same as "ours" where there are neither points nor a body
+            if cfg.get("motion") == "rigid" and seq.body is None:
+                continue  # the same as "ours" where no body moves the layer
             where = _variant(Path(d), cfg)
             if where is None:
                 continue
