@@ -111,15 +111,38 @@ def test_a_staged_run_of_a_person_equals_the_in_process_one(person, digest):
     assert digest(staged) == digest(whole)
 
 
+class _Behind:
+    """A person's pair of meshes mirrored behind the camera."""
+
+    def __init__(self, pair):
+        self.pair = pair
+
+    def meshes(self):
+        v0, v1, faces, K = self.pair.meshes()
+        return v0 * [1, 1, -1], v1 * [1, 1, -1], faces, K
+
+    def reversed(self):
+        return _Behind(self.pair.reversed())
+
+
 def test_a_pair_the_mesh_misses_falls_back_to_the_similarity(person):
     """A mesh that covers no pixel of the frame (here, behind the camera) gives no mesh motion: the rigid layer's."""
+    from hoi.amodal.flow import DISFlow
     from hoi.amodal.pipeline import pair_motion
 
-    mesh = body_pair(person, 0)
-    behind = tuple(v * [1, 1, -1] for v in mesh[:2]) + mesh[2:]
     a = (person.frame(0), person.target_mask(0), person.occluder_mask(0))
     b = (person.frame(1), person.target_mask(1), person.occluder_mask(1))
-    from hoi.amodal.flow import DISFlow
-
-    f, bk = pair_motion(DISFlow(), PipelineConfig(), a, b, behind)
+    f, bk = pair_motion(DISFlow(), PipelineConfig(), a, b, _Behind(body_pair(person, 0)))
     assert f.H is not None and bk.H is not None
+    f, bk = pair_motion(DISFlow(), PipelineConfig(), a, b, body_pair(person, 0))
+    assert isinstance(f, BodyMotion) and isinstance(bk, BodyMotion)
+
+
+def test_a_persons_motions_hold_no_meshes(person):
+    """A clip's motions stay referenced (the memory, a worker's cache): each holds its frame index, not vertices."""
+    got = {}
+    pair_motions(person, PipelineConfig(), range(person.n_frames - 1), lambda k, f, b: got.__setitem__(k, (f, b)))
+    for k, (f, b) in got.items():
+        assert f.pair.k == b.pair.k == k and not f.pair.reverse and b.pair.reverse
+        assert not any(isinstance(v, np.ndarray) and v.size > 9 for m in (f, f.pair) for v in vars(m).values()
+                       if v is not m.__dict__.get("_flow"))

@@ -13,9 +13,12 @@ Objects keep the rigid layer: their shape is rigid, and their points/ do not say
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import cv2
 import numpy as np
 
+from ..body import Body
 from .btf_warping import PairMotion, bbox, dilate
 
 NEAR = 1e-3
@@ -26,42 +29,57 @@ def moves_with_body(seq) -> bool:
     return seq.body is not None and seq.camera is not None
 
 
-def body_pair(seq, k: int):
-    """(vertices of k, vertices of k + 1, faces, K) of a person with body/ and a camera, else None."""
-    if not moves_with_body(seq):
-        return None
-    # float32, as body.npz holds them (the service turns body/ PLYs into one): the same motion from either form
-    v0, v1 = (seq.body.vertices(i).astype(np.float32).astype(np.float64) for i in (k, k + 1))
-    return v0, v1, seq.body.faces, seq.camera.K
+@dataclass(frozen=True, eq=False)
+class BodyPair:
+    """Frames k -> k + 1 of a person's meshes (k + 1 -> k when reverse): read when a field is made, not held (an
+    SMPL pair is 330 KB as float64, and a clip's pairs stay referenced)."""
+
+    body: Body
+    K: np.ndarray
+    k: int
+    reverse: bool = False
+
+    def meshes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(vertices from, vertices to, faces, K). float32, as body.npz holds them (the service turns body/ PLYs
+        into one): the same motion from either form."""
+        v0, v1 = (self.body.vertices(i).astype(np.float32).astype(np.float64) for i in (self.k, self.k + 1))
+        return ((v1, v0) if self.reverse else (v0, v1)) + (self.body.faces, self.K)
+
+    def reversed(self) -> "BodyPair":
+        return replace(self, reverse=not self.reverse)
 
 
-def reverse(mesh):
-    """The same pair, k + 1 -> k."""
-    v0, v1, faces, K = mesh
-    return v1, v0, faces, K
+def body_pair(seq, k: int) -> BodyPair | None:
+    """Pair k -> k + 1 of a person with body/ and a camera, else None."""
+    return BodyPair(seq.body, seq.camera.K, k) if moves_with_body(seq) else None
 
 
 def body_motions(seq):
     """What unpack_motions needs to make seq's mesh motions again: (k, j, W) -> BodyMotion (j = 0: k -> k+1)."""
     def make(k: int, j: int, W: np.ndarray | None) -> "BodyMotion":
-        mesh = body_pair(seq, k)
-        return BodyMotion(mesh if j == 0 else reverse(mesh), W, (seq.height, seq.width))
+        pair = body_pair(seq, k)
+        return BodyMotion(pair.reversed() if j else pair, W, (seq.height, seq.width))
     return make
 
 
 class BodyMotion(PairMotion):
-    """A person's motion k -> k+1: the two meshes and the mask registration's affine map (2x3, or None). Its dense
+    """A person's motion k -> k+1: its BodyPair and the mask registration's affine map (2x3, or None). Its dense
     field is made when first sampled and dropped by forget(): a clip's pairs of dense fields would not fit in memory
-    (6.5 MB a pair at 854x480), and a chunked job hands on the 2x3 map alone (pack_motions)."""
+    (6.5 MB a pair at 854x480), and a chunked job hands on the 2x3 map alone (pack_motions). Dense, it takes the
+    forward-backward test when composed, as flow does: the two directions' meshes and registrations disagree by up
+    to a pixel, so the test drops a third of the window's sightings (hidden pixels some neighbour saw: 63% against
+    97% untested), and with them the pairs whose mesh went astray. Untested, the synthetic person scored 16.21 dB
+    over its hidden pixels but 92.9% IoU, against 15.98 dB and 95.1% tested."""
 
-    def __init__(self, mesh, registration: np.ndarray | None, size: tuple[int, int], field: np.ndarray | None = None):
+    def __init__(self, pair: BodyPair, registration: np.ndarray | None, size: tuple[int, int],
+                 field: np.ndarray | None = None):
         super().__init__(field, None, size)
-        self.mesh, self.registration = mesh, registration
+        self.pair, self.registration = pair, registration
 
     @property
     def flow(self) -> np.ndarray:
         if self._flow is None:
-            self._flow = _compose(_extend(*mesh_flow(*self.mesh, self.size)), self.registration)
+            self._flow = _compose(_extend(*mesh_flow(*self.pair.meshes(), self.size)), self.registration)
         return self._flow
 
     def forget(self) -> None:
@@ -133,10 +151,13 @@ def _mask_registration(flow: np.ndarray, src_visible: np.ndarray, src_occluder: 
     src = cv2.GaussianBlur(src_visible[y0:y1, x0:x1].astype(np.float32), (0, 0), 1.5)
     dst = cv2.GaussianBlur(dst, (0, 0), 1.5)
     W = np.eye(2, 3, dtype=np.float32)
-    try:
-        _, W = cv2.findTransformECCWithMask(src, dst, src_ok, dst_ok, W, cv2.MOTION_TRANSLATION,
-                                            (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-4), 1)
+    try:  # kept only where it lines the masks up better than the mesh alone, as register_masks does
+        rho0 = cv2.computeECC(src, dst, src_ok & dst_ok)
+        rho, W = cv2.findTransformECCWithMask(src, dst, src_ok, dst_ok, W, cv2.MOTION_TRANSLATION,
+                                              (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-4), 1)
     except cv2.error:
+        return None
+    if not rho > rho0:
         return None
     W = W.astype(np.float64)
     W[:, 2] += W[:, :2] @ np.array([-x0, -y0]) + np.array([x0, y0])  # box pixels -> frame pixels
@@ -155,14 +176,24 @@ def _compose(flow: np.ndarray, W: np.ndarray | None) -> np.ndarray:
     return np.stack([px - gx, py - gy], -1) + moved
 
 
-def body_motion(mesh, src_visible: np.ndarray, src_occluder: np.ndarray, dst_visible: np.ndarray,
+def body_motion(pair: BodyPair, src_visible: np.ndarray, src_occluder: np.ndarray, dst_visible: np.ndarray,
                 dst_occluder: np.ndarray) -> BodyMotion | None:
-    """The deformable layer's motion k -> k+1 from mesh = body_pair(seq, k) and the two frames' masks (None when the
-    mesh covers no pixel of frame k: the rigid layer then)."""
+    """The deformable layer's motion of `pair` from the two frames' masks (None when the mesh covers no pixel of the
+    source frame)."""
     size = src_visible.shape
-    flow, on = mesh_flow(*mesh, size)
+    flow, on = mesh_flow(*pair.meshes(), size)
     if not on.any():
         return None
     flow = _extend(flow, on)
     W = _mask_registration(flow, src_visible, src_occluder, dst_visible, dst_occluder)
-    return BodyMotion(mesh, W, size, _compose(flow, W))
+    return BodyMotion(pair, W, size, _compose(flow, W))
+
+
+def person_motions(pair: BodyPair | None, a: tuple, b: tuple) -> tuple[BodyMotion, BodyMotion] | None:
+    """Motions k -> k+1 and back of a person from a = (frame, visible, occluder) of k and b the same of k+1; None
+    when there is no pair (not a person with body/) or its mesh covers neither frame (the rigid layer then)."""
+    if pair is None:
+        return None
+    forward = body_motion(pair, a[1], a[2], b[1], b[2])
+    backward = body_motion(pair.reversed(), b[1], b[2], a[1], a[2]) if forward is not None else None
+    return (forward, backward) if backward is not None else None

@@ -33,7 +33,7 @@ from .btf_warping import (
     warp_support,
 )
 from .completion import CompletionRequest, frame_seed
-from .deformable import body_motion, body_pair, reverse
+from .deformable import body_pair, person_motions
 from .fusion_attention import LOCAL_WINDOW, fuse
 from .fusion_attention import MODES as ATTENTION_MODES
 from .occlusion import (
@@ -136,21 +136,17 @@ class FrameMasks:
     occlusion: np.ndarray  # bool [H, W], M_occlusion
 
 
-def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple, mesh=None) -> tuple[PairMotion, PairMotion]:
-    """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1; mesh: a person's
-    body meshes of k and k+1 (deformable.body_pair), None for anything else."""
-    return fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b, mesh)
+def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple, body=None) -> tuple[PairMotion, PairMotion]:
+    """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1; body: a person's
+    meshes of k and k+1 (deformable.body_pair), which move the layer (no flow is computed then)."""
+    return (config.motion == "target" and person_motions(body, a, b)) or \
+        fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b)
 
 
-def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple,
-                    mesh=None) -> tuple[PairMotion, PairMotion]:
-    """The same from the two flows already computed: several targets of one clip share the flows (amodal/targets.py)."""
+def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
+    """The same from the two flows already computed, for a target without a body: several targets of one clip share
+    the flows (amodal/targets.py)."""
     f, b_ = flows
-    if config.motion == "target" and mesh is not None:  # a person: the layer deforms with the body
-        forward = body_motion(mesh, a[1], a[2], b[1], b[2])
-        backward = body_motion(reverse(mesh), b[1], b[2], a[1], a[2])
-        if forward is not None and backward is not None:
-            return forward, backward
     if config.motion in ("target", "rigid"):
         return fit_target_motion(f, a[1], a[2], b[1], b[2]), fit_target_motion(b_, b[1], b[2], a[1], a[2])
     return PairMotion(f), PairMotion(b_)

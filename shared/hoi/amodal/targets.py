@@ -19,7 +19,7 @@ from typing import Callable, Iterable
 
 from ..contract import OutputWriter, Sequence, camera_file, list_targets, load_sequence
 from .btf_warping import PairMotion
-from .deformable import body_pair
+from .deformable import body_pair, person_motions
 from .pipeline import (
     FrameResult,
     KeptInputs,
@@ -69,10 +69,13 @@ def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Ite
             del frames[old], masks[old]
         read(k), read(k + 1)
         t0 = time.perf_counter()
-        flow = flow or make_flow(config.flow)
-        flows = flow(frames[k], frames[k + 1]), flow(frames[k + 1], frames[k])
-        found = [fit_pair_motion(config, flows, (frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j]),
-                                 body_pair(seqs[j], k)) for j in range(len(seqs))]
+        ends = [((frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j])) for j in range(len(seqs))]
+        # a person with body/ moves with its mesh; the flow is computed once, when some target needs it
+        found = [config.motion == "target" and person_motions(body_pair(s, k), *e) or None for s, e in zip(seqs, ends)]
+        if None in found:
+            flow = flow or make_flow(config.flow)
+            flows = flow(frames[k], frames[k + 1]), flow(frames[k + 1], frames[k])
+            found = [f or fit_pair_motion(config, flows, *e) for f, e in zip(found, ends)]
         timer.add("flow", t0)
         t0 = time.perf_counter()
         on_pair(k, found)
