@@ -49,11 +49,6 @@ class PairMotion:
             self._flow = (moved - grid).astype(np.float32)
         return self._flow
 
-    @property
-    def checked(self) -> bool:
-        """Whether composing through it takes the forward-backward test: a dense flow's, not a parametric fit's."""
-        return self.H is None
-
     def forget(self) -> None:
         """Drop a dense field that can be made again (a parametric motion's; deformable.BodyMotion's)."""
         if self.H is not None:
@@ -261,7 +256,7 @@ def compose_positions(steps: list[PairMotion], checks: list[PairMotion], x: np.n
     (|f + b|^2 > 0.01 (|f|^2 + |b|^2) + 0.5, the usual test) is marked inconsistent from then on.
 
     The test is for dense flow, where disagreement marks a point that is occluded in one of the two frames. A step
-    whose two motions are both the target layer's (parametric, or a person's mesh motions) is not tested: its fits are made independently each
+    whose two motions are both parametric (the target layer's) is not tested: its fits are made independently each
     way, so they differ by a small rotation or scale that grows with the distance from the fit's centre, and the
     test would reject the far side of the target at every step (on the synthetic suite it left 48% of the hidden
     pixels without a neighbour, against 98% untested). Whether the point is seen in tau is what the warped visible
@@ -272,7 +267,7 @@ def compose_positions(steps: list[PairMotion], checks: list[PairMotion], x: np.n
     for F, B in zip(steps, checks):
         dx, dy = F.sample(x, y)
         nx, ny = x + dx, y + dy
-        if fb_check and (F.checked or B.checked):
+        if fb_check and (F.H is None or B.H is None):
             bx, by = B.sample(nx, ny)
             err = (dx + bx) ** 2 + (dy + by) ** 2
             ok &= err <= 0.01 * (dx * dx + dy * dy + bx * bx + by * by) + 0.5
