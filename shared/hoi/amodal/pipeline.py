@@ -1,7 +1,7 @@
 """The whole method over a sequence, or over one chunk of it, streaming a window of frames.
 
-For core frames [a, b) the pipeline reads frames [a - n, b + n) (clamped), computes 2 flows per adjacent pair,
-and for each core frame t: BTF warping of S(t) -> temporal fusion attention -> occlusion identification ->
+For core frames [a, b) the pipeline reads frames [a - n, b + n) (clamped), computes the target layer's 2 motions per
+adjacent pair (from 2 flows; a person with body/, from its meshes: deformable.py), and for each core frame t: BTF warping of S(t) -> temporal fusion attention -> occlusion identification ->
 completion. Every quantity of frame t depends only on frames t - n .. t + n and on the clip's shape memory (where
 each hidden point was last seen and how it looked, built once per clip from every frame's masks, colours and pair
 motions: shape_memory.py), so a job's output does not depend on how it was chunked. Memory holds one window and the
