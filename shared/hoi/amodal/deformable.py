@@ -24,11 +24,6 @@ from .btf_warping import PairMotion, bbox, dilate
 NEAR = 1e-3
 
 
-def moves_with_body(seq) -> bool:
-    """Whether the target layer of seq follows a body mesh: a person with body/ and a camera."""
-    return seq.body is not None and seq.camera is not None
-
-
 @dataclass(frozen=True, eq=False)
 class BodyPair:
     """Frames k -> k + 1 of a person's meshes (k + 1 -> k when reverse): read when a field is made, not held (an
@@ -51,7 +46,7 @@ class BodyPair:
 
 def body_pair(seq, k: int) -> BodyPair | None:
     """Pair k -> k + 1 of a person with body/ and a camera, else None."""
-    return BodyPair(seq.body, seq.camera.K, k) if moves_with_body(seq) else None
+    return BodyPair(seq.body, seq.camera.K, k) if seq.body is not None and seq.camera is not None else None
 
 
 def body_motions(seq):

@@ -139,8 +139,13 @@ class FrameMasks:
 def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple, body=None) -> tuple[PairMotion, PairMotion]:
     """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1; body: a person's
     meshes of k and k+1 (deformable.body_pair), which move the layer (no flow is computed then)."""
-    return (config.motion == "target" and person_motions(body, a, b)) or \
-        fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b)
+    return mesh_pair_motion(config, a, b, body) or fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b)
+
+
+def mesh_pair_motion(config: PipelineConfig, a: tuple, b: tuple, body) -> tuple[PairMotion, PairMotion] | None:
+    """A person's two motions when its mesh moves the layer (the default motion, body/ given, the mesh in view),
+    else None: the one place that decides it, for one target and for several."""
+    return person_motions(body, a, b) if config.motion == "target" else None
 
 
 def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:

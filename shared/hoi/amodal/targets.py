@@ -19,7 +19,7 @@ from typing import Callable, Iterable
 
 from ..contract import OutputWriter, Sequence, camera_file, list_targets, load_sequence
 from .btf_warping import PairMotion
-from .deformable import body_pair, person_motions
+from .deformable import body_pair
 from .pipeline import (
     FrameResult,
     KeptInputs,
@@ -31,6 +31,7 @@ from .pipeline import (
     clip_memory,
     complete_frames,
     fit_pair_motion,
+    mesh_pair_motion,
     run_sequence,
     versions,
 )
@@ -71,7 +72,7 @@ def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Ite
         t0 = time.perf_counter()
         ends = [((frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j])) for j in range(len(seqs))]
         # a person with body/ moves with its mesh; the flow is computed once, when some target needs it
-        found = [config.motion == "target" and person_motions(body_pair(s, k), *e) or None for s, e in zip(seqs, ends)]
+        found = [mesh_pair_motion(config, *e, body_pair(s, k)) for s, e in zip(seqs, ends)]
         if None in found:
             flow = flow or make_flow(config.flow)
             flows = flow(frames[k], frames[k + 1]), flow(frames[k + 1], frames[k])

@@ -128,10 +128,16 @@ def adjacent_truth_shape(seq, t: int) -> np.ndarray:
     return np.logical_and.reduce(shapes) if shapes else truth
 
 
-def _adjacent_truth_masks(seq, cfg: PipelineConfig) -> dict[int, FrameMasks]:
-    """The method's frame masks with M_projected replaced by adjacent_truth_shape (the same roi and occluder)."""
+def _method_masks(seq, cfg: PipelineConfig) -> dict[int, FrameMasks]:
+    """The method's own frame masks of every frame (what the oracle and the ceiling rows start from)."""
     found: dict[int, FrameMasks] = {}
     identify_frames(seq, cfg, range(seq.n_frames), lambda m: found.__setitem__(m.t, m))
+    return found
+
+
+def _adjacent_truth_masks(seq, cfg: PipelineConfig) -> dict[int, FrameMasks]:
+    """The method's frame masks with M_projected replaced by adjacent_truth_shape (the same roi and occluder)."""
+    found = _method_masks(seq, cfg)
     for t, m in found.items():
         if m.roi is None:
             continue
@@ -178,9 +184,7 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
             found = _adjacent_truth_masks(seq, PipelineConfig(**config))
             stages = complete_frames(seq, PipelineConfig(**config), on_frame=on_frame, masks=found.__getitem__)
         elif config.pop(ORACLE_FLOW, False):  # the method's masks, then completion along the clean frames' flow
-            cfg = PipelineConfig(**config)
-            found = {}
-            identify_frames(seq, cfg, range(seq.n_frames), lambda m: found.__setitem__(m.t, m))
+            found = _method_masks(seq, PipelineConfig(**config))
             stages = complete_frames(seq, PipelineConfig(**{**config, "motion": "flow"}), on_frame=on_frame,
                                      motions=_oracle_motions(seq), masks=found.__getitem__)
         else:
