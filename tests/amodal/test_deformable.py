@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 from hoi.amodal.btf_warping import pack_motions, unpack_motions
-from hoi.amodal.deformable import BodyMotion, body_motions, body_pair, mesh_flow
+from hoi.amodal.deformable import BodyMotion, body_motions, body_pair, fit_camera, mesh_flow
 from hoi.amodal.pipeline import PipelineConfig, clip_memory, complete_frames, identify_frames, pair_motions
 from hoi.contract import load_sequence
 from hoi.synth.scene import synth_sequence
@@ -28,13 +28,13 @@ def test_a_pixel_goes_where_its_point_of_the_mesh_goes():
     turned about its centre: each pixel moves as its point does."""
     v0, f = _square(2.0)
     v1, _ = _square(2.0, 0.04, 0.02)
-    flow, on = mesh_flow(v0, v1, f, K, (120, 160))
+    flow, on = mesh_flow(v0, v1, f, K, K, (120, 160))
     assert on.sum() > 300 and not on[0, 0]
     np.testing.assert_allclose(flow[on], np.tile([4.0, 2.0], (on.sum(), 1)), atol=1e-4)
     a = np.deg2rad(10)
     R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     v2 = (v0 - [0, 0, 2.0]) @ R.T + [0, 0, 2.0]
-    flow, on = mesh_flow(v0, v2, f, K, (120, 160))
+    flow, on = mesh_flow(v0, v2, f, K, K, (120, 160))
     ys, xs = np.nonzero(on)
     # the point under pixel (x, y) is ((x - 80) z / 200, (y - 60) z / 200, z); turned, it projects back here:
     p = np.stack([(xs - 80) / 100.0, (ys - 60) / 100.0, np.full(len(xs), 2.0)], 1)
@@ -50,9 +50,32 @@ def test_the_nearer_triangle_wins():
     v0 = np.vstack([far, near])
     v1 = np.vstack([far, near + [0.02, 0, 0]])
     faces = np.vstack([f, f + 4])
-    flow, on = mesh_flow(v0, v1, faces, K, (120, 160))
+    flow, on = mesh_flow(v0, v1, faces, K, K, (120, 160))
     assert np.allclose(flow[60, 80], [4.0, 0.0], atol=1e-4)  # the near square, 2 cm at 1 m
     assert np.allclose(flow[60, 80 + 15], [0.0, 0.0], atol=1e-4)  # the far one, outside the near
+
+
+def test_the_camera_moves_the_mesh_onto_the_visible_mask():
+    """A square mesh whose projection lies 3 px right and 2 px up of the target's mask, a third of which an occluder
+    hides: the fitted camera moves its silhouette back onto the mask (to a fraction of a pixel), from the part the
+    occluder leaves; a mesh already on its mask keeps the camera it came with."""
+    from types import SimpleNamespace
+
+    from hoi.amodal.occlusion import mesh_mask
+
+    v, f = _square(2.0)
+    v = (v - [0, 0, 2.0]) * 3 + [0, 0, 2.0]  # 60 px across
+    body = SimpleNamespace(vertices=lambda t: v, faces=f)
+    truth = mesh_mask(v, f, K, 120, 160)
+    K_off = K.copy()
+    K_off[:2, 2] += [3.0, -2.0]
+    occluder = np.zeros_like(truth)
+    occluder[:, 95:] = True  # the square's right quarter
+    fitted = fit_camera(body, K_off, 0, truth & ~occluder, occluder)
+    np.testing.assert_allclose(fitted[:2, 2], K[:2, 2], atol=0.3)
+    np.testing.assert_array_equal(fitted[[0, 0, 1, 1, 2], [0, 1, 0, 1, 2]], K_off[[0, 0, 1, 1, 2], [0, 1, 0, 1, 2]])
+    np.testing.assert_allclose(fit_camera(body, K, 0, truth & ~occluder, occluder), K, atol=0.05)
+    assert fit_camera(body, K_off, 0, np.zeros_like(truth), occluder) is K_off  # nothing to fit to
 
 
 def _true_alignment(seq, motion_of):
@@ -84,8 +107,8 @@ def test_the_mesh_follows_the_person_better_than_one_similarity(person):
 
 
 def test_a_staged_run_of_a_person_equals_the_in_process_one(person, digest):
-    """As the service runs it: the flow stage hands on each pair's 2x3 map, never a dense field; the workers
-    downstream make the fields again from the meshes; the output is the same bytes."""
+    """As the service runs it: the flow stage hands on each pair's two fitted cameras, never a dense field; the
+    workers downstream make the fields again from the meshes; the output is the same bytes."""
     cfg = PipelineConfig()
     handed, stored = [], {}
     for a in range(0, person.n_frames - 1, 5):
@@ -118,8 +141,8 @@ class _Behind:
         self.pair = pair
 
     def meshes(self):
-        v0, v1, faces, K = self.pair.meshes()
-        return v0 * [1, 1, -1], v1 * [1, 1, -1], faces, K
+        v0, v1, faces, K0, K1 = self.pair.meshes()
+        return v0 * [1, 1, -1], v1 * [1, 1, -1], faces, K0, K1
 
     def reversed(self):
         return _Behind(self.pair.reversed())

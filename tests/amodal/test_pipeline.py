@@ -107,7 +107,7 @@ def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq, di
         complete_frames(seq, cfg, core=core, on_frame=staged.append, motions=motions, masks=masks.__getitem__,
                         memory=memory)
     # parametric pairs travel as 3x3 matrices alone
-    assert all(set(a) == {"pairs", "H", "W", "body", "size"} and not a["body"].any() for a in handed)
+    assert all(set(a) == {"pairs", "H", "cameras", "body", "size"} and not a["body"].any() for a in handed)
     assert digest(staged) == digest(_run(seq))
 
 

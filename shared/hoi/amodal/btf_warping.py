@@ -194,34 +194,33 @@ def pack_motions(motions: dict[int, tuple[PairMotion, PairMotion]]) -> dict[str,
     """Pair motions k -> (forward, backward) as a few arrays, for a worker downstream (one npz, read in one go).
 
     Parametric motions travel as their 3x3 matrices, all pairs in one [P, 2, 3, 3] array (a few hundred bytes per
-    pair); a person's mesh motion (deformable.BodyMotion) as its mask registration's 2x3 map, in a [P, 2, 2, 3]
-    array with a flag (the worker downstream has the meshes); a dense one (raw-flow ablation) as its float32 flow,
+    pair); a person's mesh motion (deformable.BodyMotion) as a flag and the two frames' fitted cameras, in a
+    [P, 2, 3, 3] array (the worker downstream has the meshes); a dense one (raw-flow ablation) as its float32 flow,
     lossless, so a chunked job gives the same bytes as an in-process run.
     """
     pairs = sorted(motions)
     H = np.full((len(pairs), 2, 3, 3), np.nan)
-    W = np.full((len(pairs), 2, 2, 3), np.nan)
+    cameras = np.full((len(pairs), 2, 3, 3), np.nan)
     body = np.zeros((len(pairs), 2), bool)
-    out = {"pairs": np.array(pairs, np.int64), "H": H, "W": W, "body": body,
+    out = {"pairs": np.array(pairs, np.int64), "H": H, "cameras": cameras, "body": body,
            "size": np.array(motions[pairs[0]][0].size if pairs else (0, 0), np.int64)}
     for i, k in enumerate(pairs):
         for j, m in enumerate(motions[k]):
             if m.H is not None:
                 H[i, j] = m.H
-            elif hasattr(m, "registration"):
+            elif hasattr(m, "pair"):
                 body[i, j] = True
-                if m.registration is not None:
-                    W[i, j] = m.registration
+                cameras[i] = m.pair.K0, m.pair.K1
             else:
                 out[f"flow/{k:05d}/{j}"] = m.flow
     return out
 
 
 def unpack_motions(arrays: dict[str, np.ndarray], body=None) -> dict[int, tuple[PairMotion, PairMotion]]:
-    """pack_motions' arrays back; body(k, j, W) makes a person's motion of pair k, direction j (0: k -> k+1) from
-    its map W (None when it had none) and the meshes (deformable.body_motions)."""
+    """pack_motions' arrays back; body(k, j, cameras) makes a person's motion of pair k, direction j (0: k -> k+1)
+    from the two frames' cameras and the meshes (deformable.body_motions)."""
     size = tuple(int(v) for v in arrays["size"])
-    W, flagged = arrays.get("W"), arrays.get("body")
+    cameras, flagged = arrays.get("cameras"), arrays.get("body")
     out = {}
     for i, (k, Hs) in enumerate(zip(arrays["pairs"].tolist(), arrays["H"])):
         found = []
@@ -231,7 +230,7 @@ def unpack_motions(arrays: dict[str, np.ndarray], body=None) -> dict[int, tuple[
             elif flagged is not None and flagged[i, j]:
                 if body is None:
                     raise ValueError(f"pair {k}: a person's mesh motion, and no body to make it from")
-                found.append(body(k, j, W[i, j] if np.isfinite(W[i, j]).all() else None))
+                found.append(body(k, j, cameras[i]))
             else:
                 found.append(PairMotion(arrays[f"flow/{k:05d}/{j}"]))
         out[k] = tuple(found)

@@ -33,7 +33,7 @@ from .btf_warping import (
     warp_support,
 )
 from .completion import CompletionRequest, frame_seed
-from .deformable import body_pair, person_motions
+from .deformable import body_pair, fit_camera, person_motions
 from .fusion_attention import LOCAL_WINDOW, fuse
 from .fusion_attention import MODES as ATTENTION_MODES
 from .occlusion import (
@@ -139,13 +139,14 @@ class FrameMasks:
 def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple, body=None) -> tuple[PairMotion, PairMotion]:
     """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1; body: a person's
     meshes of k and k+1 (deformable.body_pair), which move the layer (no flow is computed then)."""
-    return mesh_pair_motion(config, a, b, body) or fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b)
+    return (mesh_pair_motion(config, body, a[1].shape)
+            or fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b))
 
 
-def mesh_pair_motion(config: PipelineConfig, a: tuple, b: tuple, body) -> tuple[PairMotion, PairMotion] | None:
+def mesh_pair_motion(config: PipelineConfig, body, size: tuple[int, int]) -> tuple[PairMotion, PairMotion] | None:
     """A person's two motions when its mesh moves the layer (the default motion, body/ given, the mesh in view),
     else None: the one place that decides it, for one target and for several."""
-    return person_motions(body, a, b) if config.motion == "target" else None
+    return person_motions(body, size) if config.motion == "target" else None
 
 
 def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
@@ -170,6 +171,7 @@ class _Window:
         # visible mask is not shrunk: thin parts (a bicycle's rims, a few pixels wide) would vanish, and on the DAVIS
         # sequence shrinking it by a pixel cost 3 points of IoU and 1.7 dB
         self.visible_f, self.occluder_wide = {}, {}
+        self.cameras: dict[int, np.ndarray] = {}  # a person's fitted camera of each frame (deformable.fit_camera)
         self.forward: dict[int, PairMotion] = {}
         self.backward: dict[int, PairMotion] = {}
 
@@ -220,6 +222,14 @@ class _Window:
             self.load(k, images)
         return lo, hi
 
+    def camera(self, t: int) -> np.ndarray:
+        """Frame t's camera for the person's mesh, fitted to its visible mask once (a pair motion and the frame's
+        shape both use it; its time is that of the stage that first asks)."""
+        if t not in self.cameras:
+            self.load(t, image=False)
+            self.cameras[t] = fit_camera(self.seq.body, self.seq.camera.K, t, self.visible[t], self.occluder[t])
+        return self.cameras[t]
+
     def pair(self, k: int) -> None:
         """Motions k -> k+1 and k+1 -> k."""
         if k in self.forward:
@@ -233,7 +243,7 @@ class _Window:
         t0 = time.perf_counter()  # reading the frames is the loads' own time
         self.forward[k], self.backward[k] = pair_motion(
             self.flow, self.cfg, (self.frames[k], self.visible[k], self.occluder[k]),
-            (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]), body_pair(self.seq, k))
+            (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]), body_pair(self.seq, k, self.camera))
         self.timer.add("flow", t0)
 
     def support(self, t: int, roi: tuple[int, int, int, int], features: bool = True) -> WarpedSupport:
@@ -257,7 +267,7 @@ class _Window:
             for old in [i for i in store if i < k]:
                 store[old].forget()
         for store in (self.frames, self.visible, self.occluder, self.features, self.boxes, self.visible_f,
-                      self.occluder_wide, self.forward, self.backward):
+                      self.occluder_wide, self.cameras, self.forward, self.backward):
             for old in [i for i in store if i < k]:
                 del store[old]
 
@@ -303,7 +313,8 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         projected_full = alpha_shape_mask(project_points(seq.points(t), seq.camera.K), H, W)
     elif config.projection == "auto" and seq.body is not None and seq.camera is not None:
         # float32, as body.npz holds them (the service turns body/ PLYs into one): the same mask from either form
-        projected_full = mesh_mask(seq.body.vertices(t).astype(np.float32), seq.body.faces, seq.camera.K, H, W)
+        # the mesh moved onto the visible mask: an estimator's is a few % off in scale and place
+        projected_full = mesh_mask(seq.body.vertices(t).astype(np.float32), seq.body.faces, win.camera(t), H, W)
         body_shape = True
     if config.masks == "gt":
         gt_amodal = seq.gt_amodal(t)

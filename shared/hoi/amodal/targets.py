@@ -14,12 +14,15 @@ import shutil
 import tempfile
 import time
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 from typing import Callable, Iterable
 
+import numpy as np
+
 from ..contract import OutputWriter, Sequence, camera_file, list_targets, load_sequence
 from .btf_warping import PairMotion
-from .deformable import body_pair
+from .deformable import body_pair, fit_camera
 from .pipeline import (
     FrameResult,
     KeptInputs,
@@ -55,7 +58,7 @@ def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Ite
         _check(seq, config)
     from ..models.backends import make_flow
 
-    timer, flow, frames, masks = StageTimer(), None, {}, {}
+    timer, flow, frames, masks, cameras = StageTimer(), None, {}, {}, {}
     first = seqs[0]  # the targets' frames are the same files
 
     def read(k: int) -> None:
@@ -68,11 +71,14 @@ def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Ite
     for k in _each(pairs, should_stop):
         for old in [i for i in frames if i < k]:
             del frames[old], masks[old]
+        for old in [key for key in cameras if key[1] < k]:
+            del cameras[old]
         read(k), read(k + 1)
         t0 = time.perf_counter()
         ends = [((frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j])) for j in range(len(seqs))]
         # a person with body/ moves with its mesh; the flow is computed once, when some target needs it
-        found = [mesh_pair_motion(config, *e, body_pair(s, k)) for s, e in zip(seqs, ends)]
+        found = [mesh_pair_motion(config, body_pair(s, k, partial(_camera, cameras, s, j, masks)), (s.height, s.width))
+                 for j, s in enumerate(seqs)]
         if None in found:
             flow = flow or make_flow(config.flow)
             flows = flow(frames[k], frames[k + 1]), flow(frames[k + 1], frames[k])
@@ -85,6 +91,13 @@ def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Ite
                 m.forget()
         timer.add("write", t0)
     return dict(timer.seconds)
+
+
+def _camera(cameras: dict, seq: Sequence, j: int, masks: dict, t: int) -> np.ndarray:
+    """Target j's fitted camera of frame t (a person's mesh moved onto its visible mask), fitted once."""
+    if (j, t) not in cameras:
+        cameras[j, t] = fit_camera(seq.body, seq.camera.K, t, *masks[t][j])
+    return cameras[j, t]
 
 
 def prepass(seqs: list[Sequence], config: PipelineConfig, timer: StageTimer) -> list[tuple]:
