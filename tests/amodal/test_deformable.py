@@ -56,9 +56,9 @@ def test_the_nearer_triangle_wins():
 
 
 def test_the_camera_moves_the_mesh_onto_the_visible_mask():
-    """A square mesh whose projection lies 3 px right and 2 px up of the target's mask, a third of which an occluder
-    hides: the fitted camera moves its silhouette back onto the mask (to a fraction of a pixel), from the part the
-    occluder leaves; a mesh already on its mask keeps the camera it came with."""
+    """A square mesh whose projection lies 3 px right and 2 px up (or 6 px left and 1 px down) of the target's mask,
+    a quarter of which an occluder hides: the fitted camera moves its silhouette back onto the mask (to 0.05 px), from
+    the part the occluder leaves; a mesh already on its mask keeps the camera it came with."""
     from types import SimpleNamespace
 
     from hoi.amodal.occlusion import mesh_mask
@@ -72,7 +72,10 @@ def test_the_camera_moves_the_mesh_onto_the_visible_mask():
     occluder = np.zeros_like(truth)
     occluder[:, 95:] = True  # the square's right quarter
     fitted = fit_camera(body, K_off, 0, truth & ~occluder, occluder)
-    np.testing.assert_allclose(fitted[:2, 2], K[:2, 2], atol=0.3)
+    np.testing.assert_allclose(fitted[:2, 2], K[:2, 2], atol=0.05)
+    K_left = K.copy()  # the other way, away from the occluder: the occluder's margin stays in the mask's pixels
+    K_left[:2, 2] += [-6.0, 1.0]
+    np.testing.assert_allclose(fit_camera(body, K_left, 0, truth & ~occluder, occluder)[:2, 2], K[:2, 2], atol=0.05)
     np.testing.assert_array_equal(fitted[[0, 0, 1, 1, 2], [0, 1, 0, 1, 2]], K_off[[0, 0, 1, 1, 2], [0, 1, 0, 1, 2]])
     np.testing.assert_allclose(fit_camera(body, K, 0, truth & ~occluder, occluder), K, atol=0.05)
     assert fit_camera(body, K_off, 0, np.zeros_like(truth), occluder) is K_off  # nothing to fit to
@@ -155,9 +158,9 @@ def test_a_pair_the_mesh_misses_falls_back_to_the_similarity(person):
 
     a = (person.frame(0), person.target_mask(0), person.occluder_mask(0))
     b = (person.frame(1), person.target_mask(1), person.occluder_mask(1))
-    f, bk = pair_motion(DISFlow(), PipelineConfig(), a, b, _Behind(body_pair(person, 0)))
+    f, bk = pair_motion(DISFlow(), PipelineConfig(), a, b, lambda: _Behind(body_pair(person, 0)))
     assert f.H is not None and bk.H is not None
-    f, bk = pair_motion(DISFlow(), PipelineConfig(), a, b, body_pair(person, 0))
+    f, bk = pair_motion(DISFlow(), PipelineConfig(), a, b, lambda: body_pair(person, 0))
     assert isinstance(f, BodyMotion) and isinstance(bk, BodyMotion)
 
 

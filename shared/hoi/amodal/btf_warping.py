@@ -230,6 +230,9 @@ def unpack_motions(arrays: dict[str, np.ndarray], body=None) -> dict[int, tuple[
             elif flagged is not None and flagged[i, j]:
                 if body is None:
                     raise ValueError(f"pair {k}: a person's mesh motion, and no body to make it from")
+                if cameras is None:
+                    raise ValueError(f"pair {k}: a person's mesh motion handed on without its fitted cameras "
+                                     "(written by an older version: run the job again)")
                 found.append(body(k, j, cameras[i]))
             else:
                 found.append(PairMotion(arrays[f"flow/{k:05d}/{j}"]))

@@ -54,7 +54,10 @@ def fit_camera(body: Body, K: np.ndarray, t: int, visible: np.ndarray, occluder:
     up with the visible mask (a translation by ECC over the pixels the grown occluder leaves, kept only where it lines
     them up better). A body estimator's mesh is a few % off in scale and place, and jitters by about 1% of the body
     from frame to frame; moved onto the mask, a pixel of the frame lies on the part of the mesh it shows, so the
-    mesh's motion is that part's motion, and the silhouette is the person's shape where it is hidden."""
+    mesh's motion is that part's motion, and the silhouette is the person's shape where it is hidden. Where nothing
+    can be fitted (no visible mask, the mesh out of view, ECC failing or lining them up no better) K comes back as it
+    is: frame by frame, so that no chunking of a job changes a frame's camera, though such a frame's pair motions then
+    carry its neighbours' shifts."""
     from .occlusion import mesh_mask
 
     h, w = visible.shape
@@ -68,10 +71,10 @@ def fit_camera(body: Body, K: np.ndarray, t: int, visible: np.ndarray, occluder:
     mask, shape = (cv2.GaussianBlur(a[y0:y1, x0:x1].astype(np.float32), (0, 0), 1.5) for a in (visible, sil))
     seen = (~dilate(occluder, 3))[y0:y1, x0:x1].astype(np.uint8)
     W = np.eye(2, 3, dtype=np.float32)
-    try:
+    try:  # `seen` is in the mask's pixels (the template's), not the moving silhouette's
         rho0 = cv2.computeECC(mask, shape, seen)
-        rho, W = cv2.findTransformECC(mask, shape, W, cv2.MOTION_TRANSLATION,
-                                      (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-4), seen, 1)
+        rho, W = cv2.findTransformECCWithMask(mask, shape, seen, np.ones_like(seen), W, cv2.MOTION_TRANSLATION,
+                                              (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-4), 1)
     except cv2.error:
         return K
     if not rho > rho0 or not np.isfinite(W).all():
@@ -104,8 +107,8 @@ class BodyMotion(PairMotion):
     """A person's motion k -> k+1: its BodyPair. Its dense field is made when first sampled and dropped by forget(): a
     clip's pairs of dense fields would not fit in memory (6.5 MB a pair at 854x480), and a chunked job hands on the
     two cameras alone (pack_motions). Dense, it takes the forward-backward test when composed, as flow does: on the
-    synthetic person the test drops the pairs whose mesh went astray and raises IoU from 93.3 to 96.4% at the same
-    PSNR over the hidden pixels (18.5 against 18.6 dB untested)."""
+    synthetic person the test drops the sightings along a mesh gone astray: IoU 96.4% and 18.6 dB over the hidden
+    pixels, against 93.3% and 18.5 dB untested."""
 
     def __init__(self, pair: BodyPair, size: tuple[int, int], field: np.ndarray | None = None):
         super().__init__(field, None, size)

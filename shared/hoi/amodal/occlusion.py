@@ -4,7 +4,8 @@ M_projected: a temporal estimate from the window (the target's visible masks of 
 counting as target when most neighbours that saw it, target or background, not occluder, saw the target, each
 neighbour weighted by how well it lines up with frame t's own visible mask), united with the projected full shape
 where there is one: the concave hull (alpha shape) of the projected point cloud when points/ and camera.json exist,
-or the silhouette of the posed body mesh of a human target with body/ (and camera.json's K). An estimator's shape
+or the silhouette of the posed body mesh of a human target with body/ (projected by camera.json's K moved so that
+the mesh lines up with the frame's visible mask: deformable.fit_camera). An estimator's shape
 misses parts and is a few % off; the masks know where the target was seen.
 
 M_union = M_visible | (M_projected & dilate(M_occluder)); outside the occluder the target is observed directly, so

@@ -137,16 +137,17 @@ class FrameMasks:
 
 
 def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple, body=None) -> tuple[PairMotion, PairMotion]:
-    """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1; body: a person's
-    meshes of k and k+1 (deformable.body_pair), which move the layer (no flow is computed then)."""
+    """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1; body() gives a
+    person's meshes of k and k+1 (deformable.body_pair), which move the layer (no flow is computed then)."""
     return (mesh_pair_motion(config, body, a[1].shape)
             or fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b))
 
 
 def mesh_pair_motion(config: PipelineConfig, body, size: tuple[int, int]) -> tuple[PairMotion, PairMotion] | None:
     """A person's two motions when its mesh moves the layer (the default motion, body/ given, the mesh in view),
-    else None: the one place that decides it, for one target and for several."""
-    return person_motions(body, size) if config.motion == "target" else None
+    else None: the one place that decides it, for one target and for several. body() makes the pair (None: not a
+    person), called only then: it fits the two frames' cameras."""
+    return person_motions(body(), size) if config.motion == "target" and body is not None else None
 
 
 def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple) -> tuple[PairMotion, PairMotion]:
@@ -243,7 +244,7 @@ class _Window:
         t0 = time.perf_counter()  # reading the frames is the loads' own time
         self.forward[k], self.backward[k] = pair_motion(
             self.flow, self.cfg, (self.frames[k], self.visible[k], self.occluder[k]),
-            (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]), body_pair(self.seq, k, self.camera))
+            (self.frames[k + 1], self.visible[k + 1], self.occluder[k + 1]), lambda: body_pair(self.seq, k, self.camera))
         self.timer.add("flow", t0)
 
     def support(self, t: int, roi: tuple[int, int, int, int], features: bool = True) -> WarpedSupport:

@@ -77,8 +77,8 @@ def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Ite
         t0 = time.perf_counter()
         ends = [((frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j])) for j in range(len(seqs))]
         # a person with body/ moves with its mesh; the flow is computed once, when some target needs it
-        found = [mesh_pair_motion(config, body_pair(s, k, partial(_camera, cameras, s, j, masks)), (s.height, s.width))
-                 for j, s in enumerate(seqs)]
+        found = [mesh_pair_motion(config, partial(body_pair, s, k, partial(_camera, cameras, s, j, masks)),
+                                  (s.height, s.width)) for j, s in enumerate(seqs)]
         if None in found:
             flow = flow or make_flow(config.flow)
             flows = flow(frames[k], frames[k + 1]), flow(frames[k + 1], frames[k])
