@@ -118,7 +118,7 @@ def splat(chunk: Chunk, target: int, completed_dir, out_dir) -> float:
 def avatar(chunk: Chunk, target: int, completed_dir, out_dir) -> float:
     """Train the avatar of the job's human target number `target` (its body.npz came with the job's files) on its
     completed frames in completed_dir, scored against them on the held-out frames; its files land in out_dir."""
-    from hoi.splat.avatar import reconstruct_avatar, write_avatar_outputs
+    from hoi.splat.avatar import fitted_body, reconstruct_avatar, write_avatar_outputs
     from hoi.splat.reconstruction import recon_config
 
     t0 = time.perf_counter()
@@ -128,11 +128,12 @@ def avatar(chunk: Chunk, target: int, completed_dir, out_dir) -> float:
                                     cv2.COLOR_BGRA2RGBA)
     cfg = recon_config(chunk.job["recon"])
     size = (d["height"], d["width"])
-    g, stats = reconstruct_avatar(frames, seq.body, seq.camera.K, d["fps"], seq.name, cfg, size,
+    body = fitted_body(seq.body, seq.camera.K, frames)
+    g, stats = reconstruct_avatar(frames, body, seq.camera.K, d["fps"], seq.name, cfg, size,
                                   should_stop=chunk.should_stop)
     if chunk.should_stop():  # before the video's renders (seconds, not stoppable)
         raise Cancelled("stopped after training")
-    write_avatar_outputs(g, stats, seq.body, seq.camera.K, size, d["fps"], out_dir, cfg.rasterizer)
+    write_avatar_outputs(g, stats, body, seq.camera.K, size, d["fps"], out_dir, cfg.rasterizer)
     return time.perf_counter() - t0
 
 

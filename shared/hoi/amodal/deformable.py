@@ -84,6 +84,28 @@ def fit_camera(body: Body, K: np.ndarray, t: int, visible: np.ndarray, occluder:
     return K
 
 
+class FittedBody:
+    """A person's meshes each moved onto its frame's mask, for what poses the meshes in 3-D (the avatar) and so cannot
+    take a camera per frame: vertices(t) are translated parallel to the image plane so that their projection moves as
+    fit_camera's principal-point shift does (exactly at the mesh's mean depth, to a few % of the shift elsewhere).
+    mask(t): frame t's target mask to fit to (the completed frame's alpha: its hidden part is the fitted silhouette).
+    The Body's other fields are its own."""
+
+    def __init__(self, body: Body, K: np.ndarray, mask: Callable[[int], np.ndarray]):
+        self.body, self.K, self.mask = body, K, mask
+        self.faces, self.n_vertices, self.n_frames, self.source = body.faces, body.n_vertices, body.n_frames, body.source
+        self._offset: dict[int, np.ndarray] = {}
+
+    def vertices(self, t: int) -> np.ndarray:
+        v = self.body.vertices(t)
+        if t not in self._offset:
+            m = self.mask(t)
+            shift = fit_camera(self.body, self.K, t, m, np.zeros_like(m))[:2, 2] - self.K[:2, 2]
+            z = float(v[:, 2].mean())
+            self._offset[t] = np.array([shift[0] * z / self.K[0, 0], shift[1] * z / self.K[1, 1], 0.0])
+        return v + self._offset[t]
+
+
 def body_pair(seq, k: int, camera: Callable[[int], np.ndarray] | None = None) -> BodyPair | None:
     """Pair k -> k + 1 of a person with body/ and a camera, else None. camera(t): frame t's fitted camera (a window
     keeps them; default: fit_camera from seq's masks)."""

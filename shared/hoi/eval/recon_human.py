@@ -35,7 +35,7 @@ def bench_recon_human(frames: int = 64, views: int = 16, iterations: int = 500, 
     import torch
 
     from ..contract import load_sequence
-    from ..splat.avatar import evaluate_avatar, reconstruct_avatar
+    from ..splat.avatar import evaluate_avatar, fitted_body, reconstruct_avatar
     from ..splat.reconstruction import ReconConfig, split_frames
     from ..synth.scene import synth_sequence
     from ..threads import limit_threads
@@ -61,9 +61,12 @@ def bench_recon_human(frames: int = 64, views: int = 16, iterations: int = 500, 
                         for t in range(seq.n_frames)}
             else:
                 rgba = _completed(seq, config)
-            avatar, st = reconstruct_avatar(rgba.__getitem__, seq.body, seq.camera.K, seq.fps, seq.name, cfg, hw, gt,
+            # the meshes fitted to each row's own frames (the held-out poses' too: frames of the clip, whose masks a
+            # user has; a pose with no frame would take its raw mesh)
+            body = fitted_body(seq.body, seq.camera.K, rgba.__getitem__)
+            avatar, st = reconstruct_avatar(rgba.__getitem__, body, seq.camera.K, seq.fps, seq.name, cfg, hw, gt,
                                             train_t, held)
-            novel = evaluate_avatar(avatar, poses_t, seq.camera.K, seq.body.vertices, gt, hw, cfg.rasterizer)
+            novel = evaluate_avatar(avatar, poses_t, seq.camera.K, body.vertices, gt, hw, cfg.rasterizer)
             runs[row] = {"held_out_frames": st["held_out"], "held_out_poses": novel, "gaussians": st["gaussians"],
                          "train_seconds": st["train_seconds"], "iterations_per_second": st["iterations_per_second"],
                          "first_loss": st["first_loss"], "final_loss": st["final_loss"]}

@@ -377,6 +377,16 @@ def avatar_views(frames: Callable[[int], np.ndarray], train_t: list[int], K: np.
     return views, verts
 
 
+def fitted_body(body, K: np.ndarray, frames: Callable[[int], np.ndarray]):
+    """The meshes an avatar is trained on, posed along and scored with: each frame's mesh moved onto that completed
+    frame's alpha (amodal.deformable.FittedBody). An estimator's mesh is a few % off the person in the image; trained
+    on the raw meshes, the avatar learns the person smeared over that offset (on the synthetic person, its held-out
+    frames scored 19.3 dB raw against 22.0 fitted: BENCHMARKS.md, session 8)."""
+    from ..amodal.deformable import FittedBody
+
+    return FittedBody(body, K, lambda t: frames(t)[..., 3] > 127)
+
+
 def reconstruct_avatar(frames: Callable[[int], np.ndarray], body, K: np.ndarray, fps: float, name: str,
                        cfg: ReconConfig, size: tuple[int, int],
                        reference: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
@@ -384,7 +394,7 @@ def reconstruct_avatar(frames: Callable[[int], np.ndarray], body, K: np.ndarray,
                        should_stop: Callable[[], bool] | None = None) -> tuple[Avatar, dict]:
     """Train the avatar on the completed RGBA frames `frames(t)` (training frames as reconstruction.split_frames
     samples them, unless given) and score it on the held-out frames against reference(t) (ground truth where there
-    is some, else the completed frames)."""
+    is some, else the completed frames). body: the person's meshes, as fitted_body gives them for these frames."""
     if train_t is None or held is None:
         train_t, held = split_frames(body.n_frames, fps, cfg)
     views, verts = avatar_views(frames, train_t, K, body, cfg.crop)
@@ -437,9 +447,10 @@ def reconstruct_avatar_output(input_dir: str | Path, out: str | Path, cfg: Recon
 
     reference = (lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t))) if seq.has_ground_truth() else None
     size = (seq.height, seq.width)
-    avatar, stats = reconstruct_avatar(completed, seq.body, seq.camera.K, seq.fps, seq.name, cfg, size, reference,
+    body = fitted_body(seq.body, seq.camera.K, completed)
+    avatar, stats = reconstruct_avatar(completed, body, seq.camera.K, seq.fps, seq.name, cfg, size, reference,
                                        progress=progress)
-    stats["outputs"] = write_avatar_outputs(avatar, stats, seq.body, seq.camera.K, size, seq.fps, out, cfg.rasterizer)
+    stats["outputs"] = write_avatar_outputs(avatar, stats, body, seq.camera.K, size, seq.fps, out, cfg.rasterizer)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["reconstruction"] = {k: stats[k] for k in ("kind", "gaussians", "iterations", "train_seconds",
                                                         "rasterizer", "held_out", "reference", "rest_frame")}
