@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 from hoi.amodal.btf_warping import pack_motions, unpack_motions
-from hoi.amodal.deformable import BodyMotion, body_motions, body_pair, fit_camera, mesh_flow
+from hoi.amodal.deformable import BodyMotion, FittedBody, body_motions, body_pair, fit_camera, mesh_flow
 from hoi.amodal.pipeline import PipelineConfig, clip_memory, complete_frames, identify_frames, pair_motions
 from hoi.contract import load_sequence
 from hoi.synth.scene import synth_sequence
@@ -79,6 +79,26 @@ def test_the_camera_moves_the_mesh_onto_the_visible_mask():
     np.testing.assert_array_equal(fitted[[0, 0, 1, 1, 2], [0, 1, 0, 1, 2]], K_off[[0, 0, 1, 1, 2], [0, 1, 0, 1, 2]])
     np.testing.assert_allclose(fit_camera(body, K, 0, truth & ~occluder, occluder), K, atol=0.05)
     assert fit_camera(body, K_off, 0, np.zeros_like(truth), occluder) is K_off  # nothing to fit to
+
+
+def test_a_fitted_body_projects_onto_its_frames_mask():
+    """FittedBody (what the avatar is trained on): each frame's vertices moved parallel to the image plane so that
+    the mesh's silhouette lands on that frame's mask; a frame already on its mask keeps its vertices."""
+    from types import SimpleNamespace
+
+    from hoi.amodal.occlusion import mesh_mask
+
+    v, f = _square(2.0)
+    v = (v - [0, 0, 2.0]) * 3 + [0, 0, 2.0]
+    K_off = K.copy()
+    K_off[:2, 2] += [3.0, -2.0]  # frame 0's mask is where the mesh would project 3 px right and 2 px up
+    masks = {0: mesh_mask(v, f, K_off, 120, 160), 1: mesh_mask(v, f, K, 120, 160)}
+    fitted = FittedBody(SimpleNamespace(vertices=lambda t: v, faces=f, n_vertices=4, n_frames=2, source=None), K,
+                        masks.__getitem__)
+    u = fitted.vertices(0) @ K.T
+    np.testing.assert_allclose((u[:, :2] / u[:, 2:]).mean(0), (v @ K_off.T)[:, :2].mean(0) / 2.0, atol=0.05)
+    np.testing.assert_allclose(fitted.vertices(1), v, atol=1e-3)
+    assert (mesh_mask(fitted.vertices(0), f, K, 120, 160) == masks[0]).mean() > 0.999
 
 
 def _true_alignment(seq, motion_of):
