@@ -5,7 +5,9 @@ and the ground-truth completed frames (gt/target_rgb inside gt/amodal: the upper
 
 The clip is cut in two: its first three quarters give the training frames (sampled evenly, `views` of them) and the
 held-out frames (half-way between training frames); its last quarter gives the held-out poses, frames whose body
-pose was never trained on, rendered by re-posing the avatar on their meshes. Both are scored against the exact
+pose was never trained on, rendered by re-posing the avatar on their meshes. Each row trains on the meshes fitted to
+its own frames (splat.avatar.fitted_body) and every row is scored on the same meshes, fitted to our completed
+frames (the upper bound's own would be fitted to the masks it is scored against). Both are scored against the exact
 ground truth with PSNR-M / SSIM-M in the paper's box (the tight box of the ground-truth amodal mask x1.2). How far
 each set's poses are from the training poses is reported too (`pose_distance`: per frame, the mean vertex distance
 to the nearest training frame's mesh, in the mesh's units, averaged). One core (torch and OpenCV one thread each).
@@ -54,19 +56,24 @@ def bench_recon_human(frames: int = 64, views: int = 16, iterations: int = 500, 
         poses_t = list(range(n_train, seq.n_frames))
         gt = lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t))
         hw = (seq.height, seq.width)
+        # every row is scored on the same meshes, fitted to our completed frames (what a user's run gives): fitted
+        # to each row's own frames, the upper bound's would be fitted to the very masks it is scored against
+        ours_rgba = _completed(seq, ROWS["ours"])
+        scoring = fitted_body(seq.body, seq.camera.K, ours_rgba.__getitem__)
         for row, config in ROWS.items():
             if config == "gt":
                 rgba = {t: np.dstack([seq.gt_target_rgb(t) * seq.gt_amodal(t)[..., None],
                                       seq.gt_amodal(t).astype(np.uint8) * 255]).astype(np.uint8)
                         for t in range(seq.n_frames)}
             else:
-                rgba = _completed(seq, config)
-            # the meshes fitted to each row's own frames (the held-out poses' too: frames of the clip, whose masks a
-            # user has; a pose with no frame would take its raw mesh)
+                rgba = ours_rgba if config == ROWS["ours"] else _completed(seq, config)
+            # trained on the meshes fitted to the row's own frames; scored on `scoring` (the held-out poses too:
+            # frames of the clip, whose masks a user has; a pose with no frame would take its raw mesh)
             body = fitted_body(seq.body, seq.camera.K, rgba.__getitem__)
             avatar, st = reconstruct_avatar(rgba.__getitem__, body, seq.camera.K, seq.fps, seq.name, cfg, hw, gt,
                                             train_t, held)
-            novel = evaluate_avatar(avatar, poses_t, seq.camera.K, body.vertices, gt, hw, cfg.rasterizer)
+            st["held_out"] = evaluate_avatar(avatar, held, seq.camera.K, scoring.vertices, gt, hw, cfg.rasterizer)
+            novel = evaluate_avatar(avatar, poses_t, seq.camera.K, scoring.vertices, gt, hw, cfg.rasterizer)
             runs[row] = {"held_out_frames": st["held_out"], "held_out_poses": novel, "gaussians": st["gaussians"],
                          "train_seconds": st["train_seconds"], "iterations_per_second": st["iterations_per_second"],
                          "first_loss": st["first_loss"], "final_loss": st["final_loss"]}

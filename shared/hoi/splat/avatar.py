@@ -15,7 +15,8 @@ SSIM) of the RGBA, crops around the amodal mask x1.2), optimiser and seeds are r
 
 avatar.npz (write_avatar / read_avatar), one row per Gaussian unless noted:
     format          "hoi-avatar-1"
-    rest_vertices   [V, 3] float32   the mesh at the rest pose (the first training frame), camera frame
+    rest_vertices   [V, 3] float32   the mesh at the rest pose (the first training frame, fitted to that frame: see
+                                     fitted_body), camera frame
     faces           [F, 3] int64     the mesh's triangles
     face_id         [N] int64        the triangle each Gaussian is attached to
     barycentric     [N, 3] float64   its barycentric coordinates in that triangle (they sum to 1)
@@ -330,7 +331,7 @@ def render_scene(splats: list[tuple[Gaussians, np.ndarray]], K: np.ndarray, size
 def render_avatar_video(avatar: Avatar, body, K: np.ndarray, size: tuple[int, int], out: Path, fps: float,
                         obj: Gaussians | None = None, obj_poses: np.ndarray | None = None,
                         rasterizer: str = "auto", progress: bool = False) -> int:
-    """The avatar along the meshes of `body` (a hoi.body.Body), with the object splat `obj` moved by `obj_poses`
+    """The avatar along the meshes of `body` (a hoi.body.Body, or a FittedBody), with the object splat `obj` moved by `obj_poses`
     (camera-from-object, one per body frame) in the same scene when given; to a video. Returns the frame count."""
     it = range(body.n_frames)
     if progress:
