@@ -382,7 +382,7 @@ def fitted_body(body, K: np.ndarray, frames: Callable[[int], np.ndarray]):
     """The meshes an avatar is trained on, posed along and scored with: each frame's mesh moved onto that completed
     frame's alpha (amodal.deformable.FittedBody). An estimator's mesh is a few % off the person in the image; trained
     on the raw meshes, the avatar learns the person smeared over that offset (on the synthetic person, its held-out
-    frames scored 19.3 dB raw against 22.0 fitted: BENCHMARKS.md, session 8)."""
+    frames scored 19.1 dB PSNR-M raw against 22.5 fitted: BENCHMARKS.md, session 8)."""
     from ..amodal.deformable import FittedBody
 
     return FittedBody(body, K, lambda t: frames(t)[..., 3] > 127)
