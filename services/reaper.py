@@ -132,13 +132,15 @@ class Reaper:
                     jobs.ingested(job_id)  # its chunks not queued yet are found missing below, next pass
                     did(f"job {job_id}: its gateway stopped after storing the input; resumed", "ingest_resumed")
                 else:
-                    fail_job(job_id, "ingest", 0, "the gateway stopped while storing the job's input (it was killed "
-                             "or restarted mid-upload); submit the job again")
-                    try:  # the part of the input it stored, and its temporary folder if it was on this machine
+                    # the part of the input it stored, and its temporary folder if it was on this machine, removed
+                    # before the job reads as failed: a client that saw the state and listed the job found them
+                    try:
                         shared_store().delete_prefix(job_prefix(job_id) + "input/")
                     except Exception as e:
                         log.warning("job %s: its partial input not removed yet: %s", job_id, e)
                     remove_dead_dirs()
+                    fail_job(job_id, "ingest", 0, "the gateway stopped while storing the job's input (it was killed "
+                             "or restarted mid-upload); submit the job again")
                     did(f"job {job_id}: its gateway stopped mid-ingest; failed", "ingest_failed")
                 continue
             stage = jobs.current_stage(job)
