@@ -134,3 +134,64 @@ def test_mask_registration_recovers_the_motion_that_flow_missed():
     np.testing.assert_allclose(moved(layer.H), moved(true), atol=0.75)
     # a motion that is already right stays right
     np.testing.assert_allclose(moved(register_masks(true, src_vis, src_occ, dst_vis, dst_occ)), moved(true), atol=0.75)
+
+
+def _textured(h, w, rng):
+    import cv2
+
+    return cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3)).astype(np.uint8), (0, 0), 1.5)
+
+
+def _moved(img, H):
+    """img as seen after the motion H (3x3, source pixels -> destination pixels)."""
+    import cv2
+
+    return cv2.warpPerspective(img, H, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR)
+
+
+def test_an_affine_motion_replaces_the_similarity_where_the_colours_say_so():
+    """A car that recedes and turns: squeezed 12% across, 3% down, and sheared. Given the frames, the pair motion
+    is the affine fit of the flow (the similarity can follow neither the squeeze nor the shear); without them, the
+    registered similarity as before."""
+    h, w = 120, 160
+    rng = np.random.default_rng(3)
+    true = np.array([[0.88, 0.06, 12.0], [0.0, 0.97, 3.0], [0, 0, 1.0]])
+    body = np.zeros((h, w), bool)
+    body[30:90, 30:130] = True
+    src_occ, dst_occ = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    src_occ[:, 95:110], dst_occ[:, 85:100] = True, True
+    frame = _textured(h, w, rng)
+    src_vis = body & ~src_occ
+    dst_vis = _moved(body.astype(np.uint8), true).astype(bool) & ~dst_occ
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    flow = np.stack([true[0, 0] * gx + true[0, 1] * gy + true[0, 2] - gx,
+                     true[1, 1] * gy + true[1, 2] - gy], -1).astype(np.float32)
+    frames = (frame, _moved(frame, true))
+    pts = np.array([[30.0, 30.0], [129.0, 89.0], [80.0, 60.0]])
+    moved = lambda H: (pts @ H[:2, :2].T) + H[:2, 2]
+    chosen = fit_target_motion(flow, src_vis, src_occ, dst_vis, dst_occ, frames=frames)
+    np.testing.assert_allclose(moved(chosen.H), moved(true), atol=0.5)
+    similarity = fit_target_motion(flow, src_vis, src_occ, dst_vis, dst_occ)
+    assert np.abs(moved(similarity.H) - moved(true)).max() > 3  # what the frames changed
+
+
+def test_the_registered_similarity_stays_where_the_masks_disagree_with_the_flow():
+    """The bicycle of the test above, whose flow says it stands still: the affine fit of that flow (the identity)
+    matches the frames' colours no worse, but lines the masks up far worse than the registration, so the registered
+    motion is kept."""
+    h, w = 110, 140
+    rng = np.random.default_rng(4)
+    a = np.deg2rad(3.0)
+    c, s = np.cos(a), np.sin(a)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    centre = np.array([[1, 0, 65], [0, 1, 60], [0, 0, 1.0]])
+    true = np.array([[1, 0, 4.0], [0, 1, 2.0], [0, 0, 1]]) @ centre @ R @ np.linalg.inv(centre)
+    src_occ, dst_occ = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    src_occ[:, 75:95], dst_occ[:, 70:88] = True, True
+    src_vis = _bicycle(h, w, np.eye(3)) & ~src_occ
+    dst_vis = _bicycle(h, w, true) & ~dst_occ
+    frame = _textured(h, w, rng)
+    still = np.zeros((h, w, 2), np.float32)
+    kept = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ, frames=(frame, frame))
+    registered = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ)
+    np.testing.assert_array_equal(kept.H, registered.H)

@@ -7,8 +7,10 @@ consecutive-frame flows (2 flows per frame instead of 2n), which is also what le
 Raw flow inside the occluded region follows the occluder, not the target. `fit_target_motion` therefore builds a
 target-layer motion per frame pair: a robust parametric fit (similarity, RANSAC) of the flow on the target's visible
 pixels away from the occluder, so that a hidden target point is carried along with the target; then the fit is
-refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not. A person
-with body/ is carried by its mesh instead, which deforms with it (deformable.py).
+refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not. Given the
+two frames, an affine fit of the same flow replaces it where it matches the frames' colours better and the masks
+about as well (`choose_motion`): a car that turns or recedes changes its shape in the image, which a similarity
+cannot follow. A person with body/ is carried by its mesh instead, which deforms with it (deformable.py).
 """
 from __future__ import annotations
 
@@ -116,7 +118,8 @@ def fit_parametric(src: np.ndarray, flow: np.ndarray, model: str = "similarity")
 
 def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np.ndarray,
                       dst_visible: np.ndarray | None = None, dst_occluder: np.ndarray | None = None,
-                      model: str = "similarity", stride: int = 4, edge: int = 6) -> PairMotion:
+                      model: str = "similarity", stride: int = 4, edge: int = 6,
+                      frames: tuple[np.ndarray, np.ndarray] | None = None) -> PairMotion:
     """Target-layer motion of one frame pair, from its dense flow, the source frame's masks and, when given, the
     destination frame's masks.
 
@@ -125,17 +128,95 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     and the composed chain stays smooth. (Keeping the dense flow on the trusted pixels, or interpolating its residual
     into the hidden region, scored worse on the synthetic suite: DIS flow near an occluder is not clean enough.)
     With the destination's masks the fit is then refined by registering the two visible masks (from the identity
-    when no pixel is trusted: the masks are all there is then).
+    when no pixel is trusted: the masks are all there is then). With the two frames (source, destination) as well,
+    an affine fit of the flow is the other candidate (choose_motion).
     """
     trusted = erode(target_visible, 2) & ~dilate(occluder, edge)
     ys, xs = np.nonzero(trusted[::stride, ::stride])
     ys, xs = ys * stride, xs * stride
     if len(xs) == 0 and dst_visible is None:
         return PairMotion(flow)
-    H = fit_parametric(np.stack([xs, ys], 1).astype(np.float32), flow[ys, xs], model)
-    if dst_visible is not None:
-        H = register_masks(H, target_visible, occluder, dst_visible, dst_occluder)
+    src = np.stack([xs, ys], 1).astype(np.float32)
+    H = fit_parametric(src, flow[ys, xs], model)
+    if dst_visible is None:
+        return PairMotion.parametric(H, flow.shape[:2])
+    H = register_masks(H, target_visible, occluder, dst_visible, dst_occluder)
+    if frames is not None and len(xs):
+        H = choose_motion([H, fit_parametric(src, flow[ys, xs], "affine")], frames, trusted,
+                          (target_visible, occluder), (dst_visible, dst_occluder))
     return PairMotion.parametric(H, flow.shape[:2])
+
+
+def choose_motion(candidates: list[np.ndarray], frames: tuple[np.ndarray, np.ndarray], trusted: np.ndarray,
+                  src_masks: tuple[np.ndarray, np.ndarray], dst_masks: tuple[np.ndarray, np.ndarray],
+                  mask_tolerance: float = 0.01) -> np.ndarray:
+    """The first candidate (the registered similarity), unless a later one brings the destination frame's colours
+    closer to the source's on the trusted pixels and lines the visible masks up within mask_tolerance of its IoU.
+
+    Each test covers what the other misses. The colours see the target's inside, where a car that turns or recedes
+    changes its shape in the image: an affine fit there gained 2.1 dB over the hidden pixels of car-roundabout-bars.
+    The masks see thin parts over a moving background (a bicycle), where DIS smooths the background's motion
+    across them and the colours of a few pixels decide little: there the affine fit lost 2.8 IoU points on
+    bmx-trees-hand when the colours alone chose."""
+    colours = [_colour_error(H, frames, trusted, dst_masks[1]) for H in candidates]
+    overlap = [_mask_overlap(H, src_masks, dst_masks) for H in candidates]
+    best = 0
+    for i in range(1, len(candidates)):
+        if colours[i] < colours[best] and overlap[i] >= overlap[0] - mask_tolerance:
+            best = i
+    return candidates[best]
+
+
+def _colour_error(H: np.ndarray, frames: tuple[np.ndarray, np.ndarray], trusted: np.ndarray,
+                  dst_occluder: np.ndarray, stride: int = 2, clip: float = 50.0) -> float:
+    """Mean absolute grey-level difference between the source's trusted pixels and where H takes them in the
+    destination (those landing on its occluder or outside it left out; each difference clipped, so that a few
+    pixels of background or specular light do not decide). inf with fewer than 12 pixels to compare."""
+    ys, xs = np.nonzero(trusted[::stride, ::stride])
+    if len(xs) < 12:
+        return float("inf")
+    ys, xs = ys * stride, xs * stride
+    nx, ny = apply_matrix(H, xs.astype(np.float32)[None], ys.astype(np.float32)[None])
+    # grey levels only over the boxes that are read (the source's points; the pixels the destination's bilinear
+    # samples touch): the same values, for a fraction of converting two whole 854x480 frames
+    sy0, sx0 = ys.min(), xs.min()
+    src = cv2.cvtColor(np.ascontiguousarray(frames[0][sy0:ys.max() + 1, sx0:xs.max() + 1]), cv2.COLOR_RGB2GRAY)
+    src = src[ys - sy0, xs - sx0].astype(np.float32)
+    h, w = dst_occluder.shape
+    x0, x1 = int(np.clip(np.floor(nx.min()) - 1, 0, w)), int(np.clip(np.ceil(nx.max()) + 2, 0, w))
+    y0, y1 = int(np.clip(np.floor(ny.min()) - 1, 0, h)), int(np.clip(np.ceil(ny.max()) + 2, 0, h))
+    if x1 <= x0 or y1 <= y0:
+        return float("inf")
+    grey = cv2.cvtColor(np.ascontiguousarray(frames[1][y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    bx, by = nx - x0, ny - y0
+    # a sample outside the frame reads the border: outside the box too only where the box ends at the frame's edge
+    moved = cv2.remap(grey, bx, by, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)[0]
+    hidden = cv2.remap(np.ascontiguousarray(dst_occluder[y0:y1, x0:x1]).astype(np.uint8), bx, by, cv2.INTER_NEAREST,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=1)[0]
+    ok = (moved >= 0) & (hidden == 0)
+    if ok.sum() < 12:
+        return float("inf")
+    return float(np.minimum(np.abs(moved[ok] - src[ok]), clip).mean())
+
+
+def _mask_overlap(H: np.ndarray, src_masks: tuple[np.ndarray, np.ndarray],
+                  dst_masks: tuple[np.ndarray, np.ndarray], occluder_margin: int = 3) -> float:
+    """IoU of the source's visible mask and the destination's brought back by H, over the pixels that neither
+    frame's grown occluder covers, in the box around both masks."""
+    box = bbox(src_masks[0] | dst_masks[0])
+    if box is None:
+        return 0.0
+    y0, y1, x0, x1 = box
+    gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
+    nx, ny = apply_matrix(H, gx, gy)
+    dst = cv2.remap(dst_masks[0].astype(np.uint8), nx, ny, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=0) > 0
+    dst_hidden = cv2.remap(dilate(dst_masks[1], occluder_margin).astype(np.uint8), nx, ny, cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=1) > 0
+    ok = ~dilate(src_masks[1], occluder_margin)[y0:y1, x0:x1] & ~dst_hidden
+    src, dst = src_masks[0][y0:y1, x0:x1] & ok, dst & ok
+    union = (src | dst).sum()
+    return float((src & dst).sum() / union) if union else 0.0
 
 
 def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, dst_visible: np.ndarray,

@@ -155,7 +155,8 @@ def fit_pair_motion(config: PipelineConfig, flows: tuple, a: tuple, b: tuple) ->
     the flows (amodal/targets.py)."""
     f, b_ = flows
     if config.motion in ("target", "rigid"):
-        return fit_target_motion(f, a[1], a[2], b[1], b[2]), fit_target_motion(b_, b[1], b[2], a[1], a[2])
+        return (fit_target_motion(f, a[1], a[2], b[1], b[2], frames=(a[0], b[0])),
+                fit_target_motion(b_, b[1], b[2], a[1], a[2], frames=(b[0], a[0])))
     return PairMotion(f), PairMotion(b_)
 
 
