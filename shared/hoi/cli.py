@@ -364,7 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--attention", choices=("per_position", "paper", "mean"), help="fusion attention form")
     r.add_argument("--motion", choices=("target", "rigid", "flow"),
                    help="target layer (default: a person with body/ moves with its mesh, anything else by one "
-                        "similarity a frame pair), the similarity for a person too (rigid), or raw flow")
+                        "similarity or affine map a frame pair), that map for a person too (rigid), or raw flow")
     r.add_argument("--completer", choices=("temporal", "spatial", "spatial-target"),
                    help="completion backend: temporal (default), or a per-frame Telea baseline from the whole frame "
                    "(spatial) or from the target's own pixels (spatial-target)")

@@ -176,9 +176,9 @@ def test_an_affine_motion_replaces_the_similarity_where_the_colours_say_so():
 
 
 def test_the_registered_similarity_stays_where_the_masks_disagree_with_the_flow():
-    """The bicycle of the test above, whose flow says it stands still: the affine fit of that flow (the identity)
-    matches the frames' colours no worse, but lines the masks up far worse than the registration, so the registered
-    motion is kept."""
+    """The bicycle of test_mask_registration_recovers_the_motion_that_flow_missed, whose flow says it stands still,
+    over a frame that does not change: the affine fit of that flow (the identity) matches the colours exactly, but
+    lines the masks up far worse than the registration, so the registered motion is kept."""
     h, w = 110, 140
     rng = np.random.default_rng(4)
     a = np.deg2rad(3.0)

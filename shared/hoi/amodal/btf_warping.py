@@ -187,6 +187,9 @@ def _colour_error(H: np.ndarray, frames: tuple[np.ndarray, np.ndarray], trusted:
     y0, y1 = int(np.clip(np.floor(ny.min()) - 1, 0, h)), int(np.clip(np.ceil(ny.max()) + 2, 0, h))
     if x1 <= x0 or y1 <= y0:
         return float("inf")
+    # even offsets: nearest-neighbour lookup rounds a coordinate of exactly k + 0.5 to the even pixel, so an odd
+    # shift would pick the other one of a tie
+    x0, y0 = x0 - x0 % 2, y0 - y0 % 2
     grey = cv2.cvtColor(np.ascontiguousarray(frames[1][y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY).astype(np.float32)
     bx, by = nx - x0, ny - y0
     # a sample outside the frame reads the border: outside the box too only where the box ends at the frame's edge

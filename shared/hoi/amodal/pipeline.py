@@ -52,7 +52,8 @@ class PipelineConfig:
     window: int = 7  # n: S(t) holds up to n frames on each side
     flow: str = "dis-medium"
     # "target": the target layer (a person with body/ moves with its mesh, deformable.py; anything else by one
-    # similarity a frame pair); "rigid": the similarity for a person too (ablation); "flow": raw flow (ablation)
+    # similarity or affine map a frame pair, btf_warping.fit_target_motion); "rigid": that map for a person too
+    # (ablation); "flow": raw flow (ablation)
     motion: str = "target"
     warping: bool = True  # False: neighbours read at the same pixel (ablation)
     attention: str = "per_position"  # "per_position" | "paper" | "mean" (no attention)
