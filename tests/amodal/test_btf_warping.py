@@ -111,10 +111,9 @@ def _bicycle(h, w, H):
     return cv2.remap(mask, sx.astype(np.float32), sy.astype(np.float32), cv2.INTER_NEAREST) > 0
 
 
-def test_mask_registration_recovers_the_motion_that_flow_missed():
-    """The flow says the target stands still (as DIS says of thin parts over a background it smooths across); the
-    visible masks say it moved 4 px right, 2 px down and turned 3 degrees. Registering them finds that motion,
-    with an occluder hiding part of the target in each frame."""
+def _bicycle_pair():
+    """The bicycle moved 4 px right, 2 px down and turned 3 degrees, each frame with an occluder: (the true motion,
+    the source's visible mask and occluder, the destination's)."""
     h, w = 110, 140
     a = np.deg2rad(3.0)
     c, s = np.cos(a), np.sin(a)
@@ -125,6 +124,15 @@ def test_mask_registration_recovers_the_motion_that_flow_missed():
     src_occ[:, 75:95], dst_occ[:, 70:88] = True, True
     src_vis = _bicycle(h, w, np.eye(3)) & ~src_occ
     dst_vis = _bicycle(h, w, true) & ~dst_occ
+    return true, src_vis, src_occ, dst_vis, dst_occ
+
+
+def test_mask_registration_recovers_the_motion_that_flow_missed():
+    """The flow says the target stands still (as DIS says of thin parts over a background it smooths across); the
+    visible masks say it moved 4 px right, 2 px down and turned 3 degrees. Registering them finds that motion,
+    with an occluder hiding part of the target in each frame."""
+    true, src_vis, src_occ, dst_vis, dst_occ = _bicycle_pair()
+    h, w = src_vis.shape
     still = np.zeros((h, w, 2), np.float32)
     from_flow = fit_target_motion(still, src_vis, src_occ)
     layer = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ)
@@ -179,17 +187,9 @@ def test_the_registered_similarity_stays_where_the_masks_disagree_with_the_flow(
     """The bicycle of test_mask_registration_recovers_the_motion_that_flow_missed, whose flow says it stands still,
     over a frame that does not change: the affine fit of that flow (the identity) matches the colours exactly, but
     lines the masks up far worse than the registration, so the registered motion is kept."""
-    h, w = 110, 140
     rng = np.random.default_rng(4)
-    a = np.deg2rad(3.0)
-    c, s = np.cos(a), np.sin(a)
-    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-    centre = np.array([[1, 0, 65], [0, 1, 60], [0, 0, 1.0]])
-    true = np.array([[1, 0, 4.0], [0, 1, 2.0], [0, 0, 1]]) @ centre @ R @ np.linalg.inv(centre)
-    src_occ, dst_occ = np.zeros((h, w), bool), np.zeros((h, w), bool)
-    src_occ[:, 75:95], dst_occ[:, 70:88] = True, True
-    src_vis = _bicycle(h, w, np.eye(3)) & ~src_occ
-    dst_vis = _bicycle(h, w, true) & ~dst_occ
+    _, src_vis, src_occ, dst_vis, dst_occ = _bicycle_pair()
+    h, w = src_vis.shape
     frame = _textured(h, w, rng)
     still = np.zeros((h, w, 2), np.float32)
     kept = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ, frames=(frame, frame))

@@ -159,7 +159,8 @@ def choose_motion(candidates: list[np.ndarray], frames: tuple[np.ndarray, np.nda
     across them and the colours of a few pixels decide little: there the affine fit lost 2.8 IoU points on
     bmx-trees-hand when the colours alone chose."""
     colours = [_colour_error(H, frames, trusted, dst_masks[1]) for H in candidates]
-    overlap = [_mask_overlap(H, src_masks, dst_masks) for H in candidates]
+    grown = [dilate(m[1], 3) for m in (src_masks, dst_masks)]  # each occluder grown once for every candidate
+    overlap = [_mask_overlap(H, src_masks[0], dst_masks[0], *grown) for H in candidates]
     best = 0
     for i in range(1, len(candidates)):
         if colours[i] < colours[best] and overlap[i] >= overlap[0] - mask_tolerance:
@@ -202,22 +203,22 @@ def _colour_error(H: np.ndarray, frames: tuple[np.ndarray, np.ndarray], trusted:
     return float(np.minimum(np.abs(moved[ok] - src[ok]), clip).mean())
 
 
-def _mask_overlap(H: np.ndarray, src_masks: tuple[np.ndarray, np.ndarray],
-                  dst_masks: tuple[np.ndarray, np.ndarray], occluder_margin: int = 3) -> float:
+def _mask_overlap(H: np.ndarray, src_visible: np.ndarray, dst_visible: np.ndarray, src_hidden: np.ndarray,
+                  dst_hidden: np.ndarray) -> float:
     """IoU of the source's visible mask and the destination's brought back by H, over the pixels that neither
-    frame's grown occluder covers, in the box around both masks."""
-    box = bbox(src_masks[0] | dst_masks[0])
+    frame's grown occluder (src_hidden, dst_hidden) covers, in the box around both masks."""
+    box = bbox(src_visible | dst_visible)
     if box is None:
         return 0.0
     y0, y1, x0, x1 = box
     gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
     nx, ny = apply_matrix(H, gx, gy)
-    dst = cv2.remap(dst_masks[0].astype(np.uint8), nx, ny, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+    dst = cv2.remap(dst_visible.astype(np.uint8), nx, ny, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                     borderValue=0) > 0
-    dst_hidden = cv2.remap(dilate(dst_masks[1], occluder_margin).astype(np.uint8), nx, ny, cv2.INTER_NEAREST,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=1) > 0
-    ok = ~dilate(src_masks[1], occluder_margin)[y0:y1, x0:x1] & ~dst_hidden
-    src, dst = src_masks[0][y0:y1, x0:x1] & ok, dst & ok
+    moved_hidden = cv2.remap(dst_hidden.astype(np.uint8), nx, ny, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=1) > 0
+    ok = ~src_hidden[y0:y1, x0:x1] & ~moved_hidden
+    src, dst = src_visible[y0:y1, x0:x1] & ok, dst & ok
     union = (src | dst).sum()
     return float((src & dst).sum() / union) if union else 0.0
 
