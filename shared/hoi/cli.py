@@ -439,7 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="synthetic: procedural sequences (default); real: the DAVIS sequences of ../shared/data with "
                     "the bars and the hand occluder, no points (skipped when ../shared is not there)")
     ba.add_argument("--row", action="append", help="run only this row (repeatable; default: every row of the suite)")
-    ba.add_argument("--work", help="where the suite's sequences are made and kept (default: a temporary directory)")
+    ba.add_argument("--work", help="where the suite's sequences, and the copies some rows need (a segmenter's noisy "
+                    "masks), are made and kept (default: a temporary directory)")
     ba.add_argument("--json", help="write the full results here")
     ba.set_defaults(func=cmd_bench_amodal)
     bs = b.add_parser("speed", help="frames/s and peak memory of the default pipeline on one core")

@@ -52,9 +52,11 @@ AMODAL_ROWS: dict[str, dict] = {
 
 # The real suite: ours against per-frame fills given the same masks, the best a per-frame fill can do (the true
 # shape), and the best pure propagation can do (dense flow computed on the occluder-free frames, the only row that
-# reads them; the masks are still the method's own).
+# reads them; the masks are still the method's own). The noisy-mask row scores what a user with a segmenter's masks
+# gets on real footage: the synthetic scenes' crisp edges make a segmenter's errors easier to undo there.
 REAL_ROWS: dict[str, dict] = {
     "ours": {},
+    "ours, noisy masks": {NOISY_MASKS: True},
     "ours, no shape memory (window only)": {"memory": False},
     "per-frame Telea, target's pixels": {"completer": "spatial-target"},
     "per-frame Telea, whole frame": {"completer": "spatial"},
@@ -231,14 +233,15 @@ def synthetic_suite(root: Path, seeds=(0, 1, 2), frames: int = 48) -> list[Path]
     return dirs
 
 
-def _variant(d: Path, cfg: dict) -> Path | None:
-    """The sequence directory a row runs on (None: the row does not apply to d)."""
+def _variant(d: Path, cfg: dict, work: Path) -> Path | None:
+    """The sequence directory a row runs on (None: the row does not apply to d); a copy it needs is made under work,
+    never beside a sequence the user gave."""
     if cfg.get(EXACT_POINTS):
         return d if (d / "gt" / "points").is_dir() or (d / "gt" / "body.npz").is_file() else None
     if cfg.get(NOISY_MASKS):
         from ..synth.perturb import noisy_masks
 
-        noisy = d.parent / f"{d.name}-noisy-masks"
+        noisy = work / f"{d.name}-noisy-masks"
         if not (noisy / "meta.json").is_file():
             noisy_masks(d, noisy)
         return noisy
@@ -247,14 +250,14 @@ def _variant(d: Path, cfg: dict) -> Path | None:
 
 def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = None, progress: bool = True,
                  suite: str = "synthetic", work: Path | None = None) -> dict:
-    """The table of `rows` over the sequences `data`, or over the suite's own (made under `work`, default a temporary
-    directory). The real suite needs ../shared/data: ValueError when it is not there."""
+    """The table of `rows` over the sequences `data`, or over the suite's own, made under `work` (default a temporary
+    directory) with the copies some rows need. The real suite needs ../shared/data: ValueError when it is not there."""
     rows = rows or (REAL_ROWS if suite == "real" else AMODAL_ROWS)
     tmp = None
+    if work is None:
+        tmp = tempfile.TemporaryDirectory(prefix="hoi-bench-")
+        work = Path(tmp.name)
     if not data:
-        if work is None:
-            tmp = tempfile.TemporaryDirectory(prefix="hoi-bench-")
-            work = Path(tmp.name)
         if suite == "real":
             shared = shared_data()
             if shared is None:
@@ -272,7 +275,7 @@ def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = 
                 continue  # the same as "ours" where there are neither points nor a body
             if cfg.get("motion") == "rigid" and seq.body is None:
                 continue  # the same as "ours" where no body moves the layer
-            where = _variant(Path(d), cfg)
+            where = _variant(Path(d), cfg, Path(work))
             if where is None:
                 continue
             if progress:
