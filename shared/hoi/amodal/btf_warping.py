@@ -136,13 +136,13 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     ys, xs = ys * stride, xs * stride
     if len(xs) == 0 and dst_visible is None:
         return PairMotion(flow)
-    src = np.stack([xs, ys], 1).astype(np.float32)
-    H = fit_parametric(src, flow[ys, xs], model)
+    src, moved = np.stack([xs, ys], 1).astype(np.float32), flow[ys, xs]
+    H = fit_parametric(src, moved, model)
     if dst_visible is None:
         return PairMotion.parametric(H, flow.shape[:2])
     H = register_masks(H, target_visible, occluder, dst_visible, dst_occluder)
     if frames is not None and len(xs):
-        H = choose_motion([H, fit_parametric(src, flow[ys, xs], "affine")], frames, trusted,
+        H = choose_motion([H, fit_parametric(src, moved, "affine")], frames, trusted,
                           (target_visible, occluder), (dst_visible, dst_occluder))
     return PairMotion.parametric(H, flow.shape[:2])
 
@@ -158,7 +158,8 @@ def choose_motion(candidates: list[np.ndarray], frames: tuple[np.ndarray, np.nda
     The masks see thin parts over a moving background (a bicycle), where DIS smooths the background's motion
     across them and the colours of a few pixels decide little: there the affine fit lost 2.8 IoU points on
     bmx-trees-hand when the colours alone chose."""
-    colours = [_colour_error(H, frames, trusted, dst_masks[1]) for H in candidates]
+    points = _trusted_grey(frames[0], trusted)  # the source's side, the same for every candidate
+    colours = [_colour_error(H, points, frames[1], dst_masks[1]) for H in candidates]
     grown = [dilate(m[1], 3) for m in (src_masks, dst_masks)]  # each occluder grown once for every candidate
     overlap = [_mask_overlap(H, src_masks[0], dst_masks[0], *grown) for H in candidates]
     best = 0
@@ -168,21 +169,29 @@ def choose_motion(candidates: list[np.ndarray], frames: tuple[np.ndarray, np.nda
     return candidates[best]
 
 
-def _colour_error(H: np.ndarray, frames: tuple[np.ndarray, np.ndarray], trusted: np.ndarray,
-                  dst_occluder: np.ndarray, stride: int = 2, clip: float = 50.0) -> float:
-    """Mean absolute grey-level difference between the source's trusted pixels and where H takes them in the
-    destination (those landing on its occluder or outside it left out; each difference clipped, so that a few
-    pixels of background or specular light do not decide). inf with fewer than 12 pixels to compare."""
+def _trusted_grey(frame: np.ndarray, trusted: np.ndarray, stride: int = 2):
+    """(x, y, grey level) of every stride-th trusted pixel of the source frame, None with fewer than 12."""
     ys, xs = np.nonzero(trusted[::stride, ::stride])
     if len(xs) < 12:
-        return float("inf")
+        return None
     ys, xs = ys * stride, xs * stride
-    nx, ny = apply_matrix(H, xs.astype(np.float32)[None], ys.astype(np.float32)[None])
     # grey levels only over the boxes that are read (the source's points; the pixels the destination's bilinear
     # samples touch): the same values, for a fraction of converting two whole 854x480 frames
     sy0, sx0 = ys.min(), xs.min()
-    src = cv2.cvtColor(np.ascontiguousarray(frames[0][sy0:ys.max() + 1, sx0:xs.max() + 1]), cv2.COLOR_RGB2GRAY)
-    src = src[ys - sy0, xs - sx0].astype(np.float32)
+    grey = cv2.cvtColor(np.ascontiguousarray(frame[sy0:ys.max() + 1, sx0:xs.max() + 1]), cv2.COLOR_RGB2GRAY)
+    return xs, ys, grey[ys - sy0, xs - sx0].astype(np.float32)
+
+
+def _colour_error(H: np.ndarray, points, dst_frame: np.ndarray, dst_occluder: np.ndarray,
+                  clip: float = 50.0) -> float:
+    """Mean absolute grey-level difference between the source's trusted pixels (`points`, _trusted_grey's) and
+    where H takes them in the destination (those landing on its occluder or outside it left out; each difference
+    clipped, so that a few pixels of background or specular light do not decide). inf with fewer than 12 pixels to
+    compare."""
+    if points is None:
+        return float("inf")
+    xs, ys, src = points
+    nx, ny = apply_matrix(H, xs.astype(np.float32)[None], ys.astype(np.float32)[None])
     h, w = dst_occluder.shape
     x0, x1 = int(np.clip(np.floor(nx.min()) - 1, 0, w)), int(np.clip(np.ceil(nx.max()) + 2, 0, w))
     y0, y1 = int(np.clip(np.floor(ny.min()) - 1, 0, h)), int(np.clip(np.ceil(ny.max()) + 2, 0, h))
@@ -191,7 +200,7 @@ def _colour_error(H: np.ndarray, frames: tuple[np.ndarray, np.ndarray], trusted:
     # even offsets: nearest-neighbour lookup rounds a coordinate of exactly k + 0.5 to the even pixel, so an odd
     # shift would pick the other one of a tie
     x0, y0 = x0 - x0 % 2, y0 - y0 % 2
-    grey = cv2.cvtColor(np.ascontiguousarray(frames[1][y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    grey = cv2.cvtColor(np.ascontiguousarray(dst_frame[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY).astype(np.float32)
     bx, by = nx - x0, ny - y0
     # a sample outside the frame reads the border: outside the box too only where the box ends at the frame's edge
     moved = cv2.remap(grey, bx, by, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)[0]
