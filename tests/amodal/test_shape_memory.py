@@ -99,3 +99,30 @@ def test_memory_is_bounded_by_its_canvas_and_round_trips(held_seq):
         np.testing.assert_array_equal(a, b)
     assert clip_memory(seq, PipelineConfig(memory=False), stored.__getitem__) is None
     assert clip_memory(seq, PipelineConfig(motion="flow"), stored.__getitem__) is None
+
+
+def test_memory_is_kept_only_under_the_grown_occluder():
+    """What frame t may not show, and nothing of its box beyond: a diagonal bar's box is mostly target in view."""
+    import cv2
+    from hoi.amodal.btf_warping import PairMotion, dilate
+    from hoi.amodal.shape_memory import build_shape_memory
+
+    n, rng = 12, np.random.default_rng(1)
+    visible, occluders = [], []
+    target = np.zeros((H, W), bool)
+    target[10:60, 20:90] = True
+    for t in range(n):
+        bar = np.zeros((H, W), np.uint8)
+        cv2.line(bar, (20 + 4 * t, 8), (50 + 4 * t, 64), 1, 6)
+        occluders.append(bar > 0)
+        visible.append(target & (bar == 0))
+    frame = (rng.uniform(0, 255, (H, W, 3))).astype(np.uint8)
+    still = PairMotion.parametric(np.eye(3), (H, W))
+    memory = build_shape_memory(n, (H, W), lambda t: (visible[t], occluders[t]), lambda t: frame,
+                                lambda k: (still, still), occluder_dilation=3)
+    for t in range(1, n):
+        grown = dilate(occluders[t], 3)
+        shape, colour, has = memory.project(t, (0, H, 0, W))
+        assert shape[grown].any() and has[grown].any()  # the bar hides target that other frames saw
+        for kept in (shape, colour, has):
+            assert not kept[~grown].any()

@@ -7,6 +7,7 @@ through `hoi.models.backends.make_flow`.
 """
 from __future__ import annotations
 
+import weakref
 from typing import Protocol
 
 import cv2
@@ -36,24 +37,52 @@ class DISFlow:
         self.preset, self.max_side = preset, max_side
         self.name = f"dis-{preset}"
         self._dis = cv2.DISOpticalFlow_create(self.PRESETS[preset])
+        self._inputs: dict[int, tuple[weakref.ref, np.ndarray]] = {}
 
     def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-        return at_most(self.max_side, lambda a, b: self._dis.calc(a, b, None), _gray(src), _gray(dst))
+        h, w = src.shape[:2]
+        return grow(self._dis.calc(self._input(src), self._input(dst), None), h, w)
+
+    def _input(self, img: np.ndarray) -> np.ndarray:
+        """img in grey at the flow's size. The pipeline flows each frame four times (to and from both neighbours),
+        and shrinking an 854x480 frame costs 1.6 ms, a tenth of its flow: a read-only frame that owns its pixels
+        (as the sequence's decoded frames do: contract.Sequence.decoded) cannot change, so it is shrunk once."""
+        hit = self._inputs.get(id(img))
+        if hit is not None and hit[0]() is img:
+            return hit[1]
+        small = shrink(self.max_side, _gray(img))
+        if not img.flags.writeable and img.flags.owndata:
+            self._inputs[id(img)] = (weakref.ref(img), small)
+            while len(self._inputs) > 4:  # a pair and the next: the frames still to come
+                del self._inputs[next(iter(self._inputs))]
+        return small
+
+
+def shrink(max_side: int | None, img: np.ndarray) -> np.ndarray:
+    """img shrunk so that its longer side is at most max_side (itself when it is no larger)."""
+    h, w = img.shape[:2]
+    s = 1.0 if max_side is None else min(1.0, max_side / max(h, w))
+    if s == 1.0:
+        return img
+    return cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+
+
+def grow(flow: np.ndarray, h: int, w: int) -> np.ndarray:
+    """A flow computed on shrunk frames, scaled back up in size and magnitude to (h, w)."""
+    if flow.shape[:2] == (h, w):
+        return flow
+    sh, sw = flow.shape[:2]
+    flow = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
+    flow[..., 0] *= w / sw
+    flow[..., 1] *= h / sh
+    return flow
 
 
 def at_most(max_side: int | None, calc, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """calc(a, b) on the pair shrunk so that its longer side is at most max_side, the flow scaled back up in size
     and magnitude to a's resolution."""
     h, w = a.shape[:2]
-    s = 1.0 if max_side is None else min(1.0, max_side / max(h, w))
-    if s == 1.0:
-        return calc(a, b)
-    size = (round(w * s), round(h * s))
-    small = calc(cv2.resize(a, size, interpolation=cv2.INTER_AREA), cv2.resize(b, size, interpolation=cv2.INTER_AREA))
-    flow = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
-    flow[..., 0] *= w / size[0]
-    flow[..., 1] *= h / size[1]
-    return flow
+    return grow(calc(shrink(max_side, a), shrink(max_side, b)), h, w)
 
 
 def _gray(img: np.ndarray) -> np.ndarray:

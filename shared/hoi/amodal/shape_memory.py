@@ -23,7 +23,7 @@ the output does not depend on the chunking.
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import cv2
@@ -38,11 +38,13 @@ FORGET = 0.3  # share of the old evidence that a new observation of a point repl
 @dataclass
 class ShapeMemory:
     """Per frame t: the box (y0, y1, x0, x1) of the grown occluder over which the memory is kept, and, packed, the
-    remembered shape (bool, inside the grown occluder only) and colour (RGB, with whether any frame saw the target
-    there) over that box."""
+    remembered shape (bool) and colour (RGB, with whether any frame saw the target there) over that box, inside the
+    grown occluder only (what frame t may not show; zero elsewhere)."""
 
     boxes: np.ndarray  # int64 [T, 4]; y0 == y1 where nothing is kept
     packed: list[bytes]  # zlib of [h, w, 5] uint8: shape, R, G, B, has_colour
+    # the last frame unpacked: occlusion identification and completion each read frame t's memory in turn
+    _last: tuple = field(default=(None, None), repr=False, compare=False)
 
     def select(self, frames: range) -> "ShapeMemory":
         """The same memory keeping only `frames` (what one chunk of a job reads)."""
@@ -72,7 +74,10 @@ class ShapeMemory:
         iy0, iy1, ix0, ix1 = max(y0, b0), min(y1, b1), max(x0, c0), min(x1, c1)
         if iy0 >= iy1 or ix0 >= ix1:
             return shape, colour, has
-        kept = np.frombuffer(zlib.decompress(self.packed[t]), np.uint8).reshape(b1 - b0, c1 - c0, 5)
+        last, kept = self._last  # read once: two threads may share the memory
+        if last != t:
+            kept = np.frombuffer(zlib.decompress(self.packed[t]), np.uint8).reshape(b1 - b0, c1 - c0, 5)
+            self._last = (t, kept)
         src = kept[iy0 - b0:iy1 - b0, ix0 - c0:ix1 - c0]
         dst = np.s_[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0]
         shape[dst], colour[dst], has[dst] = src[..., 0] > 0, src[..., 1:4], src[..., 4] > 0
@@ -157,7 +162,10 @@ class _Pass:
         if self.colour is not None:
             colour = self.colour[m]
             colour *= keep[..., None]
-            colour += (w * visible * ok)[..., None] * (rgb[f].astype(np.float32) / 255.0)
+            new = rgb[f].astype(np.float32)  # the frame's colour over the box, made float once and scaled in place
+            np.divide(new, 255.0, out=new)
+            np.multiply(new, (w * visible * ok)[..., None], out=new)
+            colour += new
 
     def at(self, box: tuple[int, int, int, int]):
         """The map over box (frame coordinates, inside this frame's box)."""
@@ -203,8 +211,10 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
         if box is not None:
             boxes[t] = box
             target, seen, colour = backward.at(box)
-            kept[t] = zlib.compress(np.dstack([target, seen] + ([colour] if colours else [])).astype(np.float16)
-                                    .tobytes(), 1)
+            # kept under the grown occluder alone, where the memory is read (60% of its box on DAVIS with the hand)
+            inside = occ[box[0]:box[1], box[2]:box[3]]
+            kept[t] = zlib.compress(np.column_stack([target[inside], seen[inside]]
+                                                    + ([colour[inside]] if colours else [])).astype(np.float16), 1)
     forward = _Pass(size, padding, margin, colours)
     packed = []
     for t in range(n_frames):
@@ -220,15 +230,15 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
             continue
         y0, y1, x0, x1 = boxes[t].tolist()
         target, seen, colour = forward.at((y0, y1, x0, x1))
-        back = np.frombuffer(zlib.decompress(kept.pop(t)), np.float16).reshape(y1 - y0, x1 - x0, 5 if colours else 2)
-        target, seen = target + back[..., 0], seen + back[..., 1]
+        inside = ok[y0:y1, x0:x1] == 0  # the grown occluder, where the backward pass kept its evidence
+        back = np.frombuffer(zlib.decompress(kept.pop(t)), np.float16).reshape(-1, 5 if colours else 2)
+        target, seen = target[inside] + back[:, 0], seen[inside] + back[:, 1]
         out = np.zeros((y1 - y0, x1 - x0, 5), np.uint8)
-        # the shape is read only where the grown occluder hides the target: kept there alone
-        out[..., 0] = (seen > 1e-6) & (target >= MIN_SHARE * seen) & (ok[y0:y1, x0:x1] == 0)
+        out[inside, 0] = (seen > 1e-6) & (target >= MIN_SHARE * seen)
         if colours:
-            colour = colour + back[..., 2:5]
-            out[..., 1:4] = np.clip(np.rint(colour / np.maximum(target, 1e-6)[..., None] * 255), 0, 255)
-            out[..., 4] = target > 1e-3
+            colour = colour[inside] + back[:, 2:5]
+            out[inside, 1:4] = np.clip(np.rint(colour / np.maximum(target, 1e-6)[:, None] * 255), 0, 255)
+            out[inside, 4] = target > 1e-3
         packed.append(zlib.compress(out.tobytes(), 1))
     return ShapeMemory(boxes, packed)
 

@@ -1,0 +1,32 @@
+"""Step 1, the flow: a frame flowed to and from both neighbours is shrunk once, only where it cannot change."""
+import numpy as np
+from hoi.amodal.flow import DISFlow
+
+
+def _pair():
+    rng = np.random.default_rng(0)
+    a = (rng.uniform(0, 255, (24, 40, 3)).repeat(4, 0).repeat(4, 1)).astype(np.uint8)  # 96 x 160, blocky texture
+    return a, np.roll(a, (2, 3), (0, 1))
+
+
+def test_a_read_only_frame_is_shrunk_once_with_the_same_flow():
+    a, b = _pair()
+    fresh = DISFlow(max_side=64)
+    expected = fresh(a.copy(), b.copy()), fresh(b.copy(), a.copy())
+    a.flags.writeable = b.flags.writeable = False  # as the sequence's decoded frames are
+    flow = DISFlow(max_side=64)
+    got = flow(a, b), flow(b, a)
+    assert len(flow._inputs) == 2  # one shrunk copy of each frame, used both ways
+    for e, g in zip(expected, got):
+        assert g.shape == (96, 160, 2)
+        np.testing.assert_array_equal(e, g)
+
+
+def test_a_writeable_frame_is_shrunk_anew_each_time():
+    a, b = _pair()
+    flow = DISFlow(max_side=64)
+    first = flow(a, b)
+    a[:] = np.roll(a, (3, 2), (0, 1))  # a caller may change its own array between calls
+    assert not flow._inputs
+    np.testing.assert_array_equal(flow(a, b), DISFlow(max_side=64)(a.copy(), b))
+    assert not np.array_equal(first, flow(a, b))
