@@ -5,6 +5,7 @@ from hoi.amodal.occlusion import (
     identify_occlusion,
     mesh_mask,
     project_points,
+    silhouette_closure,
     temporal_projected_mask,
 )
 
@@ -96,3 +97,41 @@ def test_mesh_mask_clips_a_triangle_that_reaches_the_camera():
     bary = np.stack([w @ e1, w @ e2], -1) @ g
     exact = (bary >= 0).all(-1) & (bary.sum(-1) <= 1)
     assert exact.sum() > 900 and (m ^ exact).sum() < 0.08 * exact.sum()
+
+
+def _closed_over_the_whole_frame(visible, occluder, r):
+    """The closing by a disk of radius r by its definition: exact distance transforms over the whole frame, padded."""
+    import cv2
+
+    pad = int(r) + 1
+    v = cv2.copyMakeBorder(visible.astype(np.uint8), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+    dilated = cv2.distanceTransform(1 - v, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= r
+    closed = cv2.distanceTransform(dilated.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > r
+    return closed[pad:-pad, pad:-pad] & occluder
+
+
+def test_the_silhouette_is_closed_across_the_occluder_as_over_the_whole_frame():
+    """Computed near the occluder alone, the closure is what the whole frame's gives, at the frame's edges too."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    bridged = 0
+    for _ in range(60):
+        h, w = (int(n) for n in rng.integers(20, 160, 2))
+        v, o = np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)
+        for _ in range(int(rng.integers(1, 5))):
+            centre = (int(rng.integers(-10, w + 10)), int(rng.integers(-10, h + 10)))
+            axes = (int(rng.integers(3, 50)), int(rng.integers(3, 50)))
+            cv2.ellipse(v, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        ends = [(int(rng.integers(-20, w + 20)), int(rng.integers(-20, h + 20))) for _ in range(2)]
+        cv2.line(o, ends[0], ends[1], 1, int(rng.integers(1, 40)))
+        visible, occluder = (v > 0) & (o == 0), o > 0
+        if not occluder.any() or not visible.any():
+            continue
+        thick = cv2.distanceTransform(o, cv2.DIST_L2, 3).max()
+        for max_radius in (40, 6):
+            r = float(min(max_radius, np.ceil(thick) + 2))
+            expected = _closed_over_the_whole_frame(visible, occluder, r)
+            np.testing.assert_array_equal(silhouette_closure(visible, occluder, max_radius), expected)
+            bridged += int(expected.any())
+    assert bridged > 20  # most cases close something across the bar

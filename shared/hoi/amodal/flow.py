@@ -72,10 +72,8 @@ def grow(flow: np.ndarray, h: int, w: int) -> np.ndarray:
     if flow.shape[:2] == (h, w):
         return flow
     sh, sw = flow.shape[:2]
-    flow = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
-    flow[..., 0] *= w / sw
-    flow[..., 1] *= h / sh
-    return flow
+    # one pass over both channels (numpy's two strided ones took twice as long; the same float32 products)
+    return cv2.multiply(cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR), (w / sw, h / sh, 0, 0))
 
 
 def at_most(max_side: int | None, calc, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from scipy.spatial import Delaunay
 
-from .btf_warping import WarpedSupport, dilate
+from .btf_warping import WarpedSupport, bbox, dilate
 
 
 def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -135,16 +135,25 @@ def silhouette_closure(visible: np.ndarray, occluder: np.ndarray, max_radius: in
     closing of the visible mask with a disk as wide as the occluder is thick bridges the target wherever it shows on
     both sides of the occluder (a hand over the middle of an object), and adds nothing where it shows on one side only
     (fingers that reach past the object's edge). Kept inside the occluder: outside, the visible mask is the truth."""
-    if not occluder.any() or not visible.any():
+    b = bbox(occluder)
+    if b is None or not visible.any():
         return np.zeros_like(visible)
-    thick = cv2.distanceTransform(occluder.astype(np.uint8), cv2.DIST_L2, 3).max()
+    # the thickness over the occluder's box and a ring of background around it, where every pixel's nearest
+    # background pixel is
+    ring = np.s_[max(0, b[0] - 1):b[1] + 1, max(0, b[2] - 1):b[3] + 1]
+    thick = cv2.distanceTransform(occluder[ring].astype(np.uint8), cv2.DIST_L2, 3).max()
     r = float(min(max_radius, np.ceil(thick) + 2))
     pad = int(r) + 1  # so that the closing does not stop at the box's edge
     v = cv2.copyMakeBorder(visible.astype(np.uint8), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+    # the closing over the occluder's box grown by 2r + 2 alone: a point of the occluder is closed by what lies
+    # within 2r of it, and at 2r + 2 from the edge of the part computed nothing depends on the edge
+    m = 2 * pad
+    near = np.s_[max(0, b[0] + pad - m):b[1] + pad + m, max(0, b[2] + pad - m):b[3] + pad + m]
     # dilation then erosion by a disk of radius r, each as a threshold of an exact Euclidean distance transform: a
     # morphological closing with an 81-pixel disk kernel took 15 ms a frame at 854x480, these take the same at any r
-    dilated = cv2.distanceTransform(1 - v, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= r
-    closed = cv2.distanceTransform(dilated.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > r
+    dilated = cv2.distanceTransform(1 - v[near], cv2.DIST_L2, cv2.DIST_MASK_PRECISE) <= r
+    closed = np.zeros(v.shape, bool)
+    closed[near] = cv2.distanceTransform(dilated.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > r
     return closed[pad:-pad, pad:-pad] & occluder
 
 
