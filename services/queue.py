@@ -54,11 +54,12 @@ def requeue(job_id: str, stage: str, chunk: int) -> None:
 
 @signals.worker_process_init.connect
 def _child_start(**_):
-    """In the pool process that runs the tasks (prefork, one per worker: time limits need it): one thread for
-    OpenCV and BLAS, and this process's metrics on the worker's port."""
-    if _s.one_thread:
-        from hoi.threads import limit_threads
+    """In the pool process that runs the tasks (prefork, one per worker: time limits need it): freed memory kept for
+    the next frames, one thread for OpenCV and BLAS, and this process's metrics on the worker's port."""
+    from hoi.threads import keep_freed_memory, limit_threads
 
+    keep_freed_memory()
+    if _s.one_thread:
         limit_threads()
     if _s.metrics_port:
         from . import metrics

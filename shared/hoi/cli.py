@@ -53,8 +53,9 @@ def _reconstruct_one(input_dir, out, recon, progress: bool = False) -> dict | No
 
 def cmd_run(args) -> int:
     from .amodal.targets import reconstruct_targets, run_input
-    from .threads import limit_threads
+    from .threads import keep_freed_memory, limit_threads
 
+    keep_freed_memory()
     if args.threads:
         limit_threads()
     recon = None

@@ -23,7 +23,7 @@ from ..amodal.flow import DISFlow
 from ..amodal.occlusion import identify_occlusion
 from ..amodal.pipeline import FrameMasks, PipelineConfig, complete_frames, identify_frames
 from ..contract import load_sequence
-from ..threads import limit_threads
+from ..threads import keep_freed_memory, limit_threads
 from .metrics import SequenceScorer
 
 ORACLE_FLOW = "oracle_flow"  # row keys, not config fields
@@ -158,6 +158,7 @@ def _peak_rss_mb() -> float:
 def _score_child(seq_dir: str, config: dict, conn) -> None:
     try:
         limit_threads()
+        keep_freed_memory()
         config = dict(config)
         seq = load_sequence(seq_dir)
         if config.pop(EXACT_POINTS, False):  # the exact points, or the human target's exact body
