@@ -100,7 +100,8 @@ class VAEEncoder:
     def latent(self, rgb: np.ndarray) -> np.ndarray:
         """[ceil(H/8), ceil(W/8), 4]: the latent cells of an image (sides padded to multiples of 8)."""
         torch = _torch()
-        x = torch.from_numpy(pad8(rgb, True)).permute(2, 0, 1)[None].to(self.device, self.dtype) / 127.5 - 1
+        rgb = np.array(pad8(rgb, True))  # a copy: torch.from_numpy warns on a read-only frame, as decoded ones are
+        x = torch.from_numpy(rgb).permute(2, 0, 1)[None].to(self.device, self.dtype) / 127.5 - 1
         with torch.no_grad():
             z = self.vae.encode(x).latent_dist.mean * self.sf
         return z[0].permute(1, 2, 0).float().cpu().numpy()
