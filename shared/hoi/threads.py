@@ -38,5 +38,9 @@ def keep_freed_memory() -> bool:
     except (OSError, AttributeError, TypeError):  # no C library by that name, or not glibc
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    # blocks up to 256 MB from the heap, and its top given back only past 1 GB free
-    return bool(mallopt(_M_MMAP_THRESHOLD, 256 << 20)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
+    # blocks up to 256 MB from the heap (glibc before 2.35 takes at most 32 MB). Without either, the trim threshold
+    # is left alone: set by itself it turns glibc's adaptive mmap threshold off, and every large block is mapped
+    # afresh (3.4 frames/s against 6.0)
+    if not (mallopt(_M_MMAP_THRESHOLD, 256 << 20) or mallopt(_M_MMAP_THRESHOLD, 32 << 20)):
+        return False
+    return bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))  # the heap's top given back only past 1 GB free

@@ -1,4 +1,5 @@
 """Step 1, the flow: a frame flowed to and from both neighbours is shrunk once, only where it cannot change."""
+import cv2
 import numpy as np
 from hoi.amodal.flow import DISFlow
 
@@ -30,3 +31,13 @@ def test_a_writeable_frame_is_shrunk_anew_each_time():
     assert not flow._inputs
     np.testing.assert_array_equal(flow(a, b), DISFlow(max_side=64)(a.copy(), b))
     assert not np.array_equal(first, flow(a, b))
+
+
+def test_the_flow_is_dis_on_the_shrunk_grey_frames_scaled_back_up():
+    a, b = _pair()
+    grey = [cv2.resize(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY), (64, 38), interpolation=cv2.INTER_AREA) for x in (a, b)]
+    small = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(grey[0], grey[1], None)
+    expected = cv2.resize(small, (160, 96), interpolation=cv2.INTER_LINEAR)
+    expected[..., 0] *= 160 / 64  # in size and in magnitude, each axis by its own factor
+    expected[..., 1] *= 96 / 38
+    np.testing.assert_array_equal(DISFlow(max_side=64)(a, b), expected)

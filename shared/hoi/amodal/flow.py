@@ -51,7 +51,7 @@ class DISFlow:
         if hit is not None and hit[0]() is img:
             return hit[1]
         small = shrink(self.max_side, _gray(img))
-        if not img.flags.writeable and img.flags.owndata:
+        if not img.flags.writeable and img.flags.owndata and small is not img:  # (a grey frame's own size: no work)
             self._inputs[id(img)] = (weakref.ref(img), small)
             while len(self._inputs) > 4:  # a pair and the next: the frames still to come
                 del self._inputs[next(iter(self._inputs))]
