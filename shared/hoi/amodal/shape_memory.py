@@ -218,7 +218,7 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
     forward = _Pass(size, padding, margin, colours)
     packed = []
     for t in range(n_frames):
-        visible, ok, _, seen_now = evidence(t)
+        visible, ok, occ, seen_now = evidence(t)
         # the map of t-1, looked up through t -> t-1
         step = motions(t - 1)[1] if t > 0 else None
         forward.move(step, forward.region(seen_now) or _EMPTY)
@@ -230,7 +230,7 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
             continue
         y0, y1, x0, x1 = boxes[t].tolist()
         target, seen, colour = forward.at((y0, y1, x0, x1))
-        inside = ok[y0:y1, x0:x1] == 0  # the grown occluder, where the backward pass kept its evidence
+        inside = occ[y0:y1, x0:x1]  # the grown occluder, where the backward pass kept its evidence
         back = np.frombuffer(zlib.decompress(kept.pop(t)), np.float16).reshape(-1, 5 if colours else 2)
         target, seen = target[inside] + back[:, 0], seen[inside] + back[:, 1]
         out = np.zeros((y1 - y0, x1 - x0, 5), np.uint8)
