@@ -24,6 +24,16 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _seed(text: str) -> int:
+    try:
+        seed = int(text)
+    except ValueError:
+        seed = -1
+    if seed < 0:
+        raise argparse.ArgumentTypeError(f"a seed is a whole number >= 0, not {text!r}")
+    return seed
+
+
 def _config(args):
     from .amodal.pipeline import PipelineConfig
 
@@ -226,8 +236,10 @@ def cmd_bench_amodal(args) -> int:
         if unknown:
             raise ValueError(f"--row: unknown {unknown}; rows of this suite: {list(rows)}")
         rows = {r: rows[r] for r in args.row}
+    if args.data and args.seed:
+        raise ValueError("--seed draws the suite's own sequences; it does not apply to --data")
     result = bench_amodal([Path(d) for d in args.data] if args.data else None, rows=rows, suite=args.suite,
-                          work=Path(args.work) if args.work else None)
+                          work=Path(args.work) if args.work else None, seed=args.seed)
     print(format_table(result))
     print()
     print(format_per_sequence(result))
@@ -406,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "with --from-video real footage with the figure composited over its target.")
     s.add_argument("out", help="output sequence directory")
     s.add_argument("--frames", type=int, help="number of frames (default 48; with --from-video: all)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=_seed, default=0)
     s.add_argument("--size", type=_size, default=(240, 320), help="WxH of a procedural sequence (default 320x240)")
     s.add_argument("--from-video", nargs=2, metavar=("FRAMES", "MASKS"),
                    help="directories of real frames and target masks (0/255 PNG)")
@@ -442,6 +454,10 @@ def build_parser() -> argparse.ArgumentParser:
     ba.add_argument("--row", action="append", help="run only this row (repeatable; default: every row of the suite)")
     ba.add_argument("--work", help="where the suite's sequences, and the copies some rows need (a segmenter's noisy "
                     "masks), are made and kept (default: a temporary directory)")
+    ba.add_argument("--seed", type=_seed, default=0,
+                    help="draw the suite's sequences from this seed: the real suite's occluder tracks, the synthetic "
+                    "scenes 3K..3K+2. 0 (default) is the development suite that every constant was chosen on; "
+                    "any other gives held-out sequences")
     ba.add_argument("--json", help="write the full results here")
     ba.set_defaults(func=cmd_bench_amodal)
     bs = b.add_parser("speed", help="frames/s and peak memory of the default pipeline on one core")

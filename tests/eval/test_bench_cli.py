@@ -36,3 +36,39 @@ def test_a_rows_copy_is_made_under_work_never_beside_the_given_sequence(tiny_seq
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "r.json", "w"]
     assert (tmp_path / "w" / "mine-noisy-masks" / "meta.json").is_file()
     assert json.loads(out.read_text())["rows"]["ours, noisy masks"]["iou"] > 50
+
+
+def test_a_seed_draws_the_real_suite_with_new_occluders(tmp_path):
+    """--seed K composites the same footage under occluder tracks no constant was chosen on; seed 0 stays the
+    development suite, under its old names."""
+    import numpy as np
+
+    from hoi.contract import encode_png, frame_name, load_sequence
+
+    src = tmp_path / "data" / "davis-car-roundabout"
+    for t in range(6):
+        mask = np.zeros((60, 100), bool)
+        mask[15:45, 20 + 3 * t:60 + 3 * t] = True
+        frame = np.full((60, 100, 3), 90, np.uint8)
+        frame[mask] = (200, 60, 60)
+        for d, img in (("frames", frame), ("masks", mask)):
+            (src / d).mkdir(parents=True, exist_ok=True)
+            (src / d / frame_name(t)).write_bytes(encode_png(img))
+    dev = amodal.real_suite(tmp_path / "w", tmp_path / "data")
+    held = amodal.real_suite(tmp_path / "w", tmp_path / "data", seed=1)
+    assert [d.name for d in dev] == ["car-roundabout-bars", "car-roundabout-hand"]
+    assert [d.name for d in held] == ["car-roundabout-bars-seed1", "car-roundabout-hand-seed1"]
+    for a, b in zip(dev, held):
+        sa, sb = load_sequence(a), load_sequence(b)
+        np.testing.assert_array_equal(sa.gt_amodal(3), sb.gt_amodal(3))  # the same target
+        assert (sa.occluder_mask(3) != sb.occluder_mask(3)).any()  # behind another occluder
+
+
+def test_seed_is_for_the_suites_own_sequences(tiny_seq, capsys):
+    assert main(["bench", "amodal", "--data", str(tiny_seq), "--seed", "2"]) == 2
+    assert "--seed" in capsys.readouterr().err
+    import pytest
+
+    with pytest.raises(SystemExit):
+        main(["bench", "amodal", "--seed", "-1"])
+    assert "whole number >= 0" in capsys.readouterr().err

@@ -78,8 +78,9 @@ def shared_data() -> Path | None:
     return None
 
 
-def real_suite(root: Path, data: Path) -> list[Path]:
-    """The DAVIS sequences of `data` with each occluder composited, made once under root."""
+def real_suite(root: Path, data: Path, seed: int = 0) -> list[Path]:
+    """The DAVIS sequences of `data` with each occluder composited, made once under root. The occluders' tracks and
+    textures are drawn from `seed`: 0 is the development suite, the one every constant was chosen on."""
     from ..synth.from_video import synth_from_video
 
     dirs = []
@@ -88,9 +89,9 @@ def real_suite(root: Path, data: Path) -> list[Path]:
         if not src.is_dir():
             continue
         for occ in OCCLUDERS:
-            d = root / f"{name}-{occ}"
+            d = root / (f"{name}-{occ}" if seed == 0 else f"{name}-{occ}-seed{seed}")
             if not (d / "meta.json").is_file():
-                synth_from_video(src / "frames", src / "masks", d, occluder=occ)
+                synth_from_video(src / "frames", src / "masks", d, seed=seed, occluder=occ)
             dirs.append(d)
     return dirs
 
@@ -250,9 +251,11 @@ def _variant(d: Path, cfg: dict, work: Path) -> Path | None:
 
 
 def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = None, progress: bool = True,
-                 suite: str = "synthetic", work: Path | None = None) -> dict:
+                 suite: str = "synthetic", work: Path | None = None, seed: int = 0) -> dict:
     """The table of `rows` over the sequences `data`, or over the suite's own, made under `work` (default a temporary
-    directory) with the copies some rows need. The real suite needs ../shared/data: ValueError when it is not there."""
+    directory) with the copies some rows need. The real suite needs ../shared/data: ValueError when it is not there.
+    `seed` draws the suite's own sequences: the real suite's occluders, the synthetic scenes 3 seed .. 3 seed + 2.
+    Seed 0 is the development suite; any other gives sequences no constant was chosen on."""
     rows = rows or (REAL_ROWS if suite == "real" else AMODAL_ROWS)
     tmp = None
     if work is None:
@@ -263,9 +266,9 @@ def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = 
             shared = shared_data()
             if shared is None:
                 raise ValueError("the real suite needs ../shared/data (or HOI_SHARED_DATA); it is not here")
-            data = real_suite(Path(work), shared)
+            data = real_suite(Path(work), shared, seed)
         else:
-            data = synthetic_suite(Path(work))
+            data = synthetic_suite(Path(work), seeds=tuple(3 * seed + i for i in range(3)))
     results = {}
     for d in data:
         seq = load_sequence(d, check_masks=False)
@@ -285,7 +288,7 @@ def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = 
     if tmp is not None:
         tmp.cleanup()
     return {"rows": {name: _pool(runs) for name, runs in results.items()}, "per_sequence": results,
-            "config": asdict(PipelineConfig()), "sequences": [str(d) for d in data]}
+            "config": asdict(PipelineConfig()), "sequences": [str(d) for d in data], "seed": seed}
 
 
 def _pool(runs: list[dict]) -> dict:
