@@ -418,7 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "with --from-video real footage with the figure composited over its target.")
     s.add_argument("out", help="output sequence directory")
     s.add_argument("--frames", type=int, help="number of frames (default 48; with --from-video: all)")
-    s.add_argument("--seed", type=_seed, default=0)
+    s.add_argument("--seed", type=_seed, default=0, help="draws the scene, or with --from-video the composited "
+                   "occluder's track and textures (default 0)")
     s.add_argument("--size", type=_size, default=(240, 320), help="WxH of a procedural sequence (default 320x240)")
     s.add_argument("--from-video", nargs=2, metavar=("FRAMES", "MASKS"),
                    help="directories of real frames and target masks (0/255 PNG)")

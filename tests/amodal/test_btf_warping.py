@@ -195,3 +195,33 @@ def test_the_registered_similarity_stays_where_the_masks_disagree_with_the_flow(
     kept = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ, frames=(frame, frame))
     registered = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ)
     np.testing.assert_array_equal(kept.H, registered.H)
+
+
+def test_colour_error_takes_a_target_with_more_trusted_pixels_than_remap_has_columns():
+    """A 1920x1080 frame's target gives more than 32,767 trusted pixels; cv2.remap refuses a map that wide. The
+    error over all of them is the pixel-weighted mean of the errors over parts small enough for one row."""
+    import cv2
+
+    from hoi.amodal.btf_warping import _colour_error, _trusted_grey
+
+    rng = np.random.default_rng(0)
+    frame = cv2.GaussianBlur(rng.integers(0, 256, (420, 700, 3), dtype=np.uint8), (0, 0), 2)
+    trusted = np.zeros((420, 700), bool)
+    trusted[10:410, 10:690] = True
+    occluder = np.zeros((420, 700), bool)
+    occluder[100:200, 300:400] = True
+    H = np.array([[1.0, 0.02, 3.2], [-0.01, 1.0, -1.7], [0.0, 0.0, 1.0]])
+    xs, ys, grey = _trusted_grey(frame, trusted)
+    assert len(xs) > 32767
+    whole = _colour_error(H, (xs, ys, grey), frame, occluder)
+    parts = [(xs[i:i + 20000], ys[i:i + 20000], grey[i:i + 20000]) for i in range(0, len(xs), 20000)]
+    # each part's mean times its count of compared pixels (those not landing on the occluder or outside)
+    counts, errors = [], []
+    for p in parts:
+        nx, ny = p[0] + 0.02 * p[1] + 3.2, -0.01 * p[0] + p[1] - 1.7
+        ok = (nx >= 0) & (nx <= 699) & (ny >= 0) & (ny <= 419)
+        ok &= ~occluder[np.clip(np.round(ny), 0, 419).astype(int), np.clip(np.round(nx), 0, 699).astype(int)]
+        counts.append(ok.sum())
+        errors.append(_colour_error(H, p, frame, occluder))
+    assert 0 < whole < 50
+    np.testing.assert_allclose(whole, np.average(errors, weights=counts), rtol=1e-3)

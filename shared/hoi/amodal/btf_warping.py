@@ -191,7 +191,7 @@ def _colour_error(H: np.ndarray, points, dst_frame: np.ndarray, dst_occluder: np
     if points is None:
         return float("inf")
     xs, ys, src = points
-    nx, ny = apply_matrix(H, xs.astype(np.float32)[None], ys.astype(np.float32)[None])
+    nx, ny = apply_matrix(H, xs.astype(np.float32), ys.astype(np.float32))
     h, w = dst_occluder.shape
     x0, x1 = int(np.clip(np.floor(nx.min()) - 1, 0, w)), int(np.clip(np.ceil(nx.max()) + 2, 0, w))
     y0, y1 = int(np.clip(np.floor(ny.min()) - 1, 0, h)), int(np.clip(np.ceil(ny.max()) + 2, 0, h))
@@ -203,13 +203,24 @@ def _colour_error(H: np.ndarray, points, dst_frame: np.ndarray, dst_occluder: np
     grey = cv2.cvtColor(np.ascontiguousarray(dst_frame[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY).astype(np.float32)
     bx, by = nx - x0, ny - y0
     # a sample outside the frame reads the border: outside the box too only where the box ends at the frame's edge
-    moved = cv2.remap(grey, bx, by, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)[0]
-    hidden = cv2.remap(np.ascontiguousarray(dst_occluder[y0:y1, x0:x1]).astype(np.uint8), bx, by, cv2.INTER_NEAREST,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=1)[0]
+    moved = _remap_points(grey, bx, by, cv2.INTER_LINEAR, -1.0)
+    hidden = _remap_points(np.ascontiguousarray(dst_occluder[y0:y1, x0:x1]).astype(np.uint8), bx, by,
+                           cv2.INTER_NEAREST, 1)
     ok = (moved >= 0) & (hidden == 0)
     if ok.sum() < 12:
         return float("inf")
     return float(np.minimum(np.abs(moved[ok] - src[ok]), clip).mean())
+
+
+def _remap_points(img: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: int, border_value) -> np.ndarray:
+    """img sampled at the points (x, y) [N], outside it border_value. cv2.remap takes maps of fewer than 32,767
+    columns, and a target in 1920x1080 footage has more trusted pixels than that, so the points are laid out in rows
+    of 4,096 (each sample reads its own point only: the same values as one row)."""
+    n = len(x)
+    cols = min(n, 4096)
+    rows = -(-n // cols)
+    mx, my = (np.pad(v, (0, rows * cols - n)).reshape(rows, cols) for v in (x, y))
+    return cv2.remap(img, mx, my, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=border_value).ravel()[:n]
 
 
 def _mask_overlap(H: np.ndarray, src_visible: np.ndarray, dst_visible: np.ndarray, src_hidden: np.ndarray,
