@@ -44,6 +44,18 @@ def test_cli_bad_input_is_a_clear_error(tmp_path):
     assert r.returncode == 2 and "meta.json: missing" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_reconstruct_without_a_camera_is_refused_before_the_run(tiny_seq, tmp_path):
+    import shutil
+
+    seq = tmp_path / "nocam"
+    shutil.copytree(tiny_seq, seq)
+    (seq / "camera.json").unlink()
+    shutil.rmtree(seq / "points")  # points/ need the camera too: the run itself could not start
+    r = _hoi("run", seq, "--out", tmp_path / "out", "--reconstruct", "--quiet")
+    assert r.returncode == 2 and "--reconstruct needs camera.json" in r.stderr and "Traceback" not in r.stderr
+    assert "frames ->" not in r.stdout and not (tmp_path / "out").exists()  # nothing was completed, nothing written
+
+
 @pytest.mark.skipif(not (SHARED_DATA / "davis-bmx-trees").is_dir(), reason="../shared/data/davis-bmx-trees is not here")
 def test_from_video_keeps_the_hidden_pixels(tmp_path):
     src = SHARED_DATA / "davis-bmx-trees"

@@ -61,6 +61,20 @@ def _reconstruct_one(input_dir, out, recon, progress: bool = False) -> dict | No
     return reconstruct_output(input_dir, out, recon, progress=progress)
 
 
+def _check_camera(input_dir) -> None:
+    """--reconstruct of one target needs its camera.json: said before the completion's minutes, not after them. (A
+    person without body/ gets no splat, camera or not; of several targets, those without a camera are skipped.)"""
+    from .amodal.targets import is_multi_target
+    from .contract import load_sequence
+    from .splat.avatar import wants_avatar
+
+    if is_multi_target(input_dir):
+        return
+    seq = load_sequence(input_dir, check_masks=False)
+    if seq.camera is None and (seq.kind != "human" or wants_avatar(input_dir)):
+        raise InputError(f"{seq.root}: --reconstruct needs camera.json (intrinsics and per-frame poses)")
+
+
 def cmd_run(args) -> int:
     from .amodal.targets import reconstruct_targets, run_input
     from .threads import keep_freed_memory, limit_threads
@@ -73,6 +87,7 @@ def cmd_run(args) -> int:
         from .splat.reconstruction import recon_config
 
         recon = recon_config(json.loads(Path(args.recon_config).read_text()) if args.recon_config else {})
+        _check_camera(args.input)
     manifest = run_input(args.input, args.out, _config(args), progress=not args.quiet)
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
