@@ -41,3 +41,32 @@ def test_the_flow_is_dis_on_the_shrunk_grey_frames_scaled_back_up():
     expected[..., 0] *= 160 / 64  # in size and in magnitude, each axis by its own factor
     expected[..., 1] *= 96 / 38
     np.testing.assert_array_equal(DISFlow(max_side=64)(a, b), expected)
+
+
+_WIDE = """
+import sys
+import cv2, numpy as np
+from hoi.amodal.flow import DISFlow
+rng = np.random.default_rng(0)
+for h, w in ((12, 240), (20, 480), (31, 240), (24, 3000), (240, 12), (3000, 24)):
+    a = cv2.GaussianBlur(rng.integers(0, 255, (h, w, 3), dtype=np.uint8), (0, 0), 2)
+    b = np.roll(a, 2, 1)  # dst(p) = src(p - 2): the flow src -> dst is +2 in x
+    for preset, side in (("medium", 480), ("fast", 240)):
+        f = DISFlow(preset, side)(a, b)
+        assert f.shape == (h, w, 2) and np.isfinite(f).all(), (h, w, preset)
+        inner = f[2:-2, 4:-4, 0] if w > h else f[4:-4, 2:-2, 0]
+        print(h, w, preset, round(float(np.median(inner)), 1))
+"""
+
+
+def test_dis_takes_frames_far_wider_than_high():
+    """OpenCV's DIS crashes the process on such frames (its coarsest level has too few rows); run in a child so a
+    crash fails this test instead of the session."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _WIDE], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    shifts = [float(line.split()[-1]) for line in r.stdout.split("\n") if line]
+    assert len(shifts) == 12
+    assert sum(abs(s - 2.0) < 0.6 for s in shifts) >= 9  # the shift is found through the padding

@@ -41,7 +41,17 @@ class DISFlow:
 
     def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         h, w = src.shape[:2]
-        return grow(self._dis.calc(self._input(src), self._input(dst), None), h, w)
+        a, b = self._input(src), self._input(dst)
+        sh, sw = a.shape[:2]
+        # DIS takes its pyramid's depth from the longer side, and on a frame more than 4 times wider than high
+        # (or higher than wide) its coarsest level has too few rows: OpenCV 5.1 then fails an assertion or crashes
+        # the process (seen at 240x12 .. 240x31, 480x14, 3000x24). Such a frame is flowed padded to 4:1, its edge
+        # repeated, and the flow cropped back; every other frame as it is.
+        py, px = max(0, -(-sw // 4) - sh), max(0, -(-sh // 4) - sw)
+        if py or px:
+            a, b = (cv2.copyMakeBorder(x, 0, py, 0, px, cv2.BORDER_REPLICATE) for x in (a, b))
+            return grow(np.ascontiguousarray(self._dis.calc(a, b, None)[:sh, :sw]), h, w)
+        return grow(self._dis.calc(a, b, None), h, w)
 
     def _input(self, img: np.ndarray) -> np.ndarray:
         """img in grey at the flow's size. The pipeline flows each frame four times (to and from both neighbours),
