@@ -162,3 +162,16 @@ def test_twelve_pixel_frames_run(seq_copy, tmp_path):
     (seq_copy / "camera.json").unlink()
     run_sequence(seq_copy, tmp_path / "out")
     assert len(list((tmp_path / "out" / "completed").iterdir())) == 16
+
+
+def test_frames_named_by_ffmpegs_percent_d_come_in_number_order(seq_copy):
+    """0.png ... 15.png (ffmpeg's %d.png): text order would take 10 before 2. A macOS ._ file is not a frame."""
+    expected = [load_sequence(seq_copy).frame(t) for t in range(16)]
+    for d in ("frames", "masks/target", "masks/occluder"):
+        for t in range(16):
+            os.rename(seq_copy / d / f"{t:05d}.png", seq_copy / d / f"{t}.png")
+    (seq_copy / "masks" / "target" / "._0.png").write_bytes(b"\x00\x05\x16\x07 AppleDouble")
+    seq = load_sequence(seq_copy)
+    assert [p.name for p in seq.frame_files][:4] == ["0.png", "1.png", "2.png", "3.png"]
+    for t in range(16):
+        np.testing.assert_array_equal(seq.frame(t), expected[t])
