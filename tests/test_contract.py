@@ -64,6 +64,7 @@ def test_video_input_matches_frames(seq_copy, tmp_path):
 def test_failed_run_leaves_only_a_manifest(seq_copy, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
+    (out / "manifest.json").write_text('{"status": "succeeded"}')  # an earlier output
     (out / "stale.txt").write_text("from an earlier run")
     cv2.imwrite(str(seq_copy / "masks/target/00007.png"), np.full((96, 128), 7, np.uint8))
     with pytest.raises(InputError):
@@ -175,3 +176,39 @@ def test_frames_named_by_ffmpegs_percent_d_come_in_number_order(seq_copy):
     assert [p.name for p in seq.frame_files][:4] == ["0.png", "1.png", "2.png", "3.png"]
     for t in range(16):
         np.testing.assert_array_equal(seq.frame(t), expected[t])
+
+
+def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp_path):
+    """The output replaces its directory whole: --out may be new, empty or an earlier output, nothing else."""
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine")
+    theirs = tmp_path / "thesis"
+    theirs.mkdir()
+    (theirs / "chapter1.tex").write_text("mine too")
+    for out, said in ((a_file, "is a file"), (theirs, "not empty and not an earlier output"),
+                      (seq_copy, "holds the input"), (seq_copy.parent, "holds the input")):
+        with pytest.raises(InputError, match=said):
+            run_sequence(seq_copy, out)
+    assert a_file.read_text() == "mine" and (theirs / "chapter1.tex").read_text() == "mine too"
+    assert load_sequence(seq_copy).n_frames == 16 and not list(tmp_path.glob(".*.partial-*"))
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert run_sequence(seq_copy, empty)["status"] == "succeeded"
+
+
+def test_an_interrupted_run_leaves_the_earlier_output_and_no_staging(seq_copy, tmp_path, monkeypatch):
+    import hoi.amodal.pipeline as pipeline
+    from hoi.cli import main
+
+    out = tmp_path / "out"
+    run_sequence(seq_copy, out)
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+
+    def interrupted(seq, config, on_frame=None, **kw):
+        raise KeyboardInterrupt  # Ctrl-C, or SIGTERM as the command line turns it
+
+    monkeypatch.setattr(pipeline, "complete_frames", interrupted)
+    assert main(["run", str(seq_copy), "--out", str(out), "--quiet"]) == 130
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert json.loads((out / "manifest.json").read_text())["status"] == "succeeded"
+    assert not list(tmp_path.glob(".out.partial-*"))

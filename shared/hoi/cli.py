@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -385,7 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run flow -> BTF warping -> fusion attention -> occlusion identification -> "
                        "completion over INPUT (a data-contract directory) and write OUT.")
     r.add_argument("input", help="input directory: frames/ or video.mp4, masks/target, masks/occluder, meta.json")
-    r.add_argument("--out", required=True, help="output directory (replaced only when the run succeeds)")
+    r.add_argument("--out", required=True, help="output directory: new, empty or an earlier output; replaced whole when the run ends (by "
+                   "a manifest.json saying why, when it fails; an interrupted run leaves it as it was)")
     r.add_argument("--window", type=int, help="n, frames on each side of t in the support set (default 7)")
     r.add_argument("--flow", help="flow backend: dis-medium (default), dis-fast, dis-ultrafast, raft-small:FILE, "
                    "raft-large:FILE")
@@ -561,13 +563,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _terminated(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM unwinds like Ctrl-C, so a run removes what it had staged
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if argv is None:  # the command line (not a caller's own process, whose signals are its own)
+        signal.signal(signal.SIGTERM, _terminated)
     try:
         return args.func(args)
     except (InputError, ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"hoi {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"hoi {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -697,13 +697,30 @@ def output_dirs(target: str | None) -> tuple[str, str, str]:
     return f"completed/{target}", f"masks/{target}/amodal", f"masks/{target}/occlusion"
 
 
+def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None:
+    """An output directory is replaced whole, so it may only be new, empty, or an earlier output (its manifest.json):
+    never a file, a folder of other things, or the input itself or a folder that holds it."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: is a file, not an output directory")
+    if source is not None:
+        src, dst = Path(source).resolve(), out.resolve()
+        if dst == src or dst in src.parents:
+            raise InputError(f"{out}: holds the input {source}; writing the output there would replace it")
+    if out.is_dir() and not (out / "manifest.json").is_file() and any(out.iterdir()):
+        raise InputError(f"{out}: not empty and not an earlier output (it has no manifest.json); the output replaces "
+                         "its directory whole, so name a new or empty one")
+
+
 class OutputWriter:
     """Writes an output directory atomically: everything goes to a staging directory that replaces `out`
     only when the run finished. A failed run leaves `out/manifest.json` saying why, and nothing else."""
 
-    def __init__(self, out: str | os.PathLike, targets: list[str] | None = None):
-        """targets: the names of an input's several targets, each written under its own name; None: one target."""
+    def __init__(self, out: str | os.PathLike, targets: list[str] | None = None,
+                 source: str | os.PathLike | None = None):
+        """targets: the names of an input's several targets, each written under its own name; None: one target.
+        source: the input directory, which `out` must not be or hold."""
         self.out = Path(out)
+        check_output_dir(self.out, source)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=self.out.parent))
         self.targets = [None] if targets is None else list(targets)
@@ -729,6 +746,10 @@ class OutputWriter:
             shutil.rmtree(self.out)
         os.replace(self.stage, self.out)
         return self.out
+
+    def discard(self) -> None:
+        """An interrupted run: the staging directory goes, `out` stays as it was."""
+        shutil.rmtree(self.stage, ignore_errors=True)
 
     def fail(self, manifest: dict) -> None:
         shutil.rmtree(self.stage, ignore_errors=True)

@@ -543,7 +543,7 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
     """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not."""
     config = config or PipelineConfig()
     out = Path(out)
-    writer = OutputWriter(out)
+    writer = OutputWriter(out, source=input_dir)
     started = time.time()
     manifest = {"status": "running", "input": str(input_dir), "config": asdict(config), "versions": versions(),
                 "backends": backends(config)}
@@ -575,6 +575,9 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
     except Exception as e:
         manifest.update(status="failed", error=f"{type(e).__name__}: {e}", wall_seconds=round(time.time() - started, 3))
         writer.fail(manifest)
+        raise
+    except BaseException:  # Ctrl-C or SIGTERM: nothing half-written is left, and an earlier output stays
+        writer.discard()
         raise
     return manifest
 

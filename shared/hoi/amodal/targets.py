@@ -140,7 +140,7 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
 
     started = time.time()
     targets = list_targets(input_dir)
-    writer = OutputWriter(out, targets=[t.name for t in targets])
+    writer = OutputWriter(out, targets=[t.name for t in targets], source=input_dir)
     manifest = {"status": "running", "input": str(input_dir), "config": asdict(config), "versions": versions(),
                 "backends": backends(config)}
     try:
@@ -180,6 +180,9 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
     except Exception as e:
         manifest.update(status="failed", error=f"{type(e).__name__}: {e}", wall_seconds=round(time.time() - started, 3))
         writer.fail(manifest)
+        raise
+    except BaseException:  # Ctrl-C or SIGTERM: nothing half-written is left, and an earlier output stays
+        writer.discard()
         raise
     return manifest
 
