@@ -44,6 +44,25 @@ def test_cli_bad_input_is_a_clear_error(tmp_path):
     assert r.returncode == 2 and "meta.json: missing" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_eval_of_one_frame_says_what_is_undefined_and_writes_valid_json(tmp_path):
+    seq, out = tmp_path / "one", tmp_path / "out"
+    assert _hoi("synth", seq, "--frames", "1", "--size", "160x120").returncode == 0
+    assert _hoi("run", seq, "--out", out, "--quiet").returncode == 0
+    r = _hoi("eval", seq, out, "--json", tmp_path / "s.json")
+    assert r.returncode == 0 and "warp error n/a  TC-NCC n/a  over 1 frames" in r.stdout
+    scores = json.loads((tmp_path / "s.json").read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
+    assert scores["warp_err"] is None and scores["tc_ncc"] is None and scores["iou"] > 50
+
+
+def test_synth_refuses_sizes_and_counts_it_cannot_make(tmp_path):
+    for args, said in ((["--frames", "0"], "--frames: expected a whole number >= 1"),
+                       (["--size", "0x0"], "--size: size must be at least 1x1"),
+                       (["--seed", "-2"], "--seed: a seed is a whole number >= 0")):
+        r = _hoi("synth", tmp_path / "s", *args)
+        assert r.returncode == 2 and said in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "s").exists()
+
+
 def test_reconstruct_without_a_camera_is_refused_before_the_run(tiny_seq, tmp_path):
     import shutil
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import signal
 import sys
 from pathlib import Path
@@ -12,8 +13,25 @@ from .contract import InputError
 from .models.hub import MODELS
 
 
+def _finite(obj):
+    """obj with NaN and infinities as None: JSON has no NaN (json.dumps would write a bare NaN that other readers
+    refuse), and a score can be undefined (warp error over one frame, coverage with nothing hidden)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 def write_json(path: str | Path, obj: dict) -> None:
-    Path(path).write_text(json.dumps(obj, indent=2, default=float))
+    Path(path).write_text(json.dumps(_finite(json.loads(json.dumps(obj, default=float))), indent=2))
+
+
+def _score(value: float, spec: str, unit: str = "") -> str:
+    """A score as text; 'n/a' where it is undefined (NaN)."""
+    return "n/a" if value != value else format(value, spec) + unit
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -22,7 +40,19 @@ def _size(text: str) -> tuple[int, int]:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"size must look like 854x480, not {text!r}") from None
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"size must be at least 1x1, not {text!r}")
     return h, w
+
+
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, not {text!r}")
+    return n
 
 
 def _seed(text: str) -> int:
@@ -210,10 +240,13 @@ def cmd_eval(args) -> int:
     from .contract import frame_name, output_dirs
     from .eval.metrics import SequenceScorer
 
-    results = {}
+    results, missing = {}, []
     for seq in target_sequences(args.input):  # each target against its own gt/ (gt/<name>/ with several)
         if not seq.has_ground_truth():
-            print(f"{seq.target}: no {seq.gt_root.relative_to(seq.root)}/amodal and target_rgb to score against")
+            gt = seq.gt_root.relative_to(seq.root).as_posix()
+            missing.append(" and ".join(f"{gt}/{d}" for d in ("amodal", "target_rgb") if not (seq.gt_root / d).is_dir()))
+            if seq.target is not None:
+                print(f"{seq.target}: no {missing[-1]} to score against")
             continue
         scorer = SequenceScorer(seq)
         for t in range(seq.n_frames):
@@ -221,15 +254,19 @@ def cmd_eval(args) -> int:
             img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             if img is None or img.ndim != 3 or img.shape[2] != 4:
                 raise InputError(f"{path}: missing or not an RGBA image")
+            if img.shape[:2] != (seq.height, seq.width):
+                raise InputError(f"{path}: {img.shape[1]}x{img.shape[0]}, but the input's frames are "
+                                 f"{seq.width}x{seq.height}: an output of another input?")
             scorer.add(t, cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA))
         r = results[seq.target] = scorer.result()
-        print(f"{seq.target + ': ' if seq.target else ''}IoU {r['iou']:.1f}%  coverage {r['coverage']:.1f}%  "
-              f"PSNR(hidden) {r['psnr_hidden']:.2f} dB  PSNR(claimed) {r['psnr_claimed']:.2f} dB  warp error "
-              f"{r['warp_err']:.1f}e-3  TC-NCC {r['tc_ncc']:.3f}  over {r['frames']} frames")
+        print(f"{seq.target + ': ' if seq.target else ''}IoU {_score(r['iou'], '.1f', '%')}  coverage "
+              f"{_score(r['coverage'], '.1f', '%')}  PSNR(hidden) {_score(r['psnr_hidden'], '.2f', ' dB')}  "
+              f"PSNR(claimed) {_score(r['psnr_claimed'], '.2f', ' dB')}  warp error {_score(r['warp_err'], '.1f', 'e-3')}"
+              f"  TC-NCC {_score(r['tc_ncc'], '.3f')}  over {r['frames']} frames")
     if not results:
-        raise InputError(f"{args.input}: no gt/amodal and gt/target_rgb to score against")
+        raise InputError(f"{args.input}: no {', '.join(missing)} to score against")
     if args.json:  # one target: its scores, as before; several: by name
-        Path(args.json).write_text(json.dumps(results[None] if None in results else results, indent=2))
+        write_json(args.json, results[None] if None in results else results)
     return 0
 
 
@@ -434,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="A procedural HOI sequence (textured box carried by an articulated figure), or "
                        "with --from-video real footage with the figure composited over its target.")
     s.add_argument("out", help="output sequence directory")
-    s.add_argument("--frames", type=int, help="number of frames (default 48; with --from-video: all)")
+    s.add_argument("--frames", type=_count, help="number of frames (default 48; with --from-video: all)")
     s.add_argument("--seed", type=_seed, default=0, help="draws the scene, or with --from-video the composited "
                    "occluder's track and textures (default 0)")
     s.add_argument("--size", type=_size, default=(240, 320), help="WxH of a procedural sequence (default 320x240)")
@@ -480,7 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
     ba.set_defaults(func=cmd_bench_amodal)
     bs = b.add_parser("speed", help="frames/s and peak memory of the default pipeline on one core")
     bs.add_argument("--size", type=_size, default=(480, 854), help="WxH (default 854x480)")
-    bs.add_argument("--frames", type=int, default=60)
+    bs.add_argument("--frames", type=_count, default=60)
     bs.add_argument("--data", help="use this sequence instead of synthesising one")
     bs.add_argument("--no-real", action="store_true", help="skip the real 854x480 sequences of ../shared/data")
     bs.add_argument("--json", help="write the results here")
@@ -490,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "queue, one thread each), submits J synthetic jobs over HTTP, and compares with `hoi run`.")
     bv.add_argument("--jobs", type=int, default=4, help="jobs submitted at once per worker count (default 4)")
     bv.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="worker counts to compare (default 1 2)")
-    bv.add_argument("--frames", type=int, default=300, help="frames per job (default 300)")
+    bv.add_argument("--frames", type=_count, default=300, help="frames per job (default 300)")
     bv.add_argument("--size", type=_size, default=(240, 320), help="WxH (default 320x240)")
     bv.add_argument("--chunk-size", type=int, default=32)
     bv.add_argument("--json", help="write the results here")
@@ -504,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "quarter, never trained on, by re-posing the avatar).")
     br.add_argument("--target", choices=("object", "human"), default="object",
                     help="object: the rigid splat of the box (default); human: the avatar of the figure")
-    br.add_argument("--frames", type=int, help="frames of the sequence (default 90; human 64)")
+    br.add_argument("--frames", type=_count, help="frames of the sequence (default 90; human 64)")
     br.add_argument("--views", type=int, help="training views per sequence (default 30; human 16)")
     br.add_argument("--iterations", type=int, help="training iterations (default 1000; human 600)")
     br.add_argument("--crop", type=int, default=128, help="human: side of the training crops (default 128)")
