@@ -63,6 +63,17 @@ def test_synth_refuses_sizes_and_counts_it_cannot_make(tmp_path):
     assert not (tmp_path / "s").exists()
 
 
+def test_a_reconstruction_that_fails_is_in_the_manifest(tmp_path):
+    """Three frames give one training view: the completion succeeded, the splat did not, and the manifest says both."""
+    seq, out = tmp_path / "three", tmp_path / "out"
+    assert _hoi("synth", seq, "--frames", "3", "--size", "160x120").returncode == 0
+    r = _hoi("run", seq, "--out", out, "--reconstruct", "--quiet")
+    assert r.returncode == 2 and "1 training view(s)" in r.stderr
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["status"] == "succeeded" and m["reconstruction"]["status"] == "failed"
+    assert "1 training view(s)" in m["reconstruction"]["error"]
+
+
 def test_reconstruct_without_a_camera_is_refused_before_the_run(tiny_seq, tmp_path):
     import shutil
 

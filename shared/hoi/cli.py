@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import math
@@ -106,6 +107,20 @@ def _check_camera(input_dir) -> None:
         raise InputError(f"{seq.root}: --reconstruct needs camera.json (intrinsics and per-frame poses)")
 
 
+@contextlib.contextmanager
+def _reconstruction_recorded(out):
+    """A reconstruction that fails after the completion succeeded: the output's manifest says so (the completed
+    frames stay, and are what it says succeeded)."""
+    try:
+        yield
+    except Exception as e:
+        path = Path(out) / "manifest.json"
+        manifest = json.loads(path.read_text())
+        manifest["reconstruction"] = {"status": "failed", "error": f"{type(e).__name__}: {e}"}
+        path.write_text(json.dumps(manifest, indent=2))
+        raise
+
+
 def cmd_run(args) -> int:
     from .amodal.targets import reconstruct_targets, run_input
     from .threads import keep_freed_memory, limit_threads
@@ -123,15 +138,17 @@ def cmd_run(args) -> int:
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
     if recon is not None and "targets" in manifest:  # several targets: each its own, in OUT/splat/<name>/
-        for st in reconstruct_targets(args.input, args.out, recon, _reconstruct_one, progress=not args.quiet):
-            print(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
-                  f"{st['train_seconds']:.0f}s -> {st['dir']}")
+        with _reconstruction_recorded(args.out):
+            for st in reconstruct_targets(args.input, args.out, recon, _reconstruct_one, progress=not args.quiet):
+                print(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
+                      f"{st['train_seconds']:.0f}s -> {st['dir']}")
         return 0
     if recon is not None:
         from .splat.avatar import wants_avatar
 
         avatar = wants_avatar(args.input)
-        st = _reconstruct_one(args.input, args.out, recon, progress=not args.quiet)
+        with _reconstruction_recorded(args.out):
+            st = _reconstruct_one(args.input, args.out, recon, progress=not args.quiet)
         if st is None:
             return 0
         h = st["held_out"]

@@ -400,7 +400,8 @@ def reconstruct_avatar(frames: Callable[[int], np.ndarray], body, K: np.ndarray,
         train_t, held = split_frames(body.n_frames, fps, cfg)
     views, verts = avatar_views(frames, train_t, K, body, cfg.crop)
     if len(views) < 2:
-        raise ValueError(f"{name}: {len(views)} training view(s) with a visible target; need at least 2")
+        raise ValueError(f"{name}: {len(views)} training view(s) with a visible target; need at least 2 "
+                         "(a longer clip, or more of its frames with the target in view)")
     bar = None
     if progress:
         from tqdm import tqdm

@@ -309,7 +309,8 @@ def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarra
     train_t, held = split_frames(n_frames, fps, cfg)
     views = [v for v in (make_view(t, frames(t), K, poses[t], cfg.crop) for t in train_t) if v is not None]
     if len(views) < 2:
-        raise ValueError(f"{name}: {len(views)} training view(s) with a visible target; need at least 2")
+        raise ValueError(f"{name}: {len(views)} training view(s) with a visible target; need at least 2 "
+                         "(a longer clip, or more of its frames with the target in view)")
     bar = None
     if progress:
         from tqdm import tqdm
