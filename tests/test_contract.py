@@ -33,10 +33,14 @@ def test_valid_sequence_loads(tiny_seq):
     (lambda d: [p.unlink() for p in (d / "frames").iterdir()], "frames: no frames"),
     (lambda d: (d / "masks/target/00004.png").rename(d / "masks/target/00099.png"), "00005.png: does not pair with frame 00004.png"),
     (lambda d: (d / "camera.json").write_text(json.dumps({"K": [[1, 0], [0, 1]], "poses": []})), "field 'K' has shape"),
+    (lambda d: (d / "meta.json").write_text('["a box"]'), "meta.json: expected a JSON object"),
+    (lambda d: (d / "meta.json").write_text('{"prompt": 5}'), "meta.json: field 'prompt' must be text, not 5"),
+    (lambda d: [p.unlink() for p in (d / "frames").iterdir()] and (d / "video.mp4").write_bytes(b"x"),
+     "frames: no frames (expected 00000.png ..., PNG or JPEG); video.mp4 is not read while frames/ is there"),
 ])
 def test_bad_input_is_named(seq_copy, breakage, expected):
     breakage(seq_copy)
-    with pytest.raises(InputError, match=expected.replace("(", r"\(")):
+    with pytest.raises(InputError, match=re.escape(expected)):
         load_sequence(seq_copy)
 
 
@@ -212,3 +216,10 @@ def test_an_interrupted_run_leaves_the_earlier_output_and_no_staging(seq_copy, t
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
     assert json.loads((out / "manifest.json").read_text())["status"] == "succeeded"
     assert not list(tmp_path.glob(".out.partial-*"))
+
+
+def test_a_file_given_as_the_input_is_named_as_a_file(tmp_path):
+    z = tmp_path / "seq.zip"
+    z.write_bytes(b"PK")
+    with pytest.raises(InputError, match="a file, not an input directory .hoi submit takes a .zip"):
+        load_sequence(z)

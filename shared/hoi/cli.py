@@ -69,7 +69,15 @@ def _seed(text: str) -> int:
 def _config(args):
     from .amodal.pipeline import PipelineConfig
 
-    fields = json.loads(Path(args.config).read_text()) if args.config else {}
+    fields = {}
+    if args.config:
+        try:
+            fields = json.loads(Path(args.config).read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise InputError(f"{args.config}: not a readable JSON file of pipeline config fields ({e})") from None
+        if not isinstance(fields, dict):
+            raise InputError(f"{args.config}: expected a JSON object of pipeline config fields, such as "
+                             "{\"window\": 7}")
     for name in ("window", "flow", "attention", "motion", "completer"):
         value = getattr(args, name, None)
         if value is not None:

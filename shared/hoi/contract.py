@@ -400,6 +400,8 @@ class Target:
 
 
 def _prompt_field(value, field_name: str, meta_path: Path, limits: Limits) -> str:
+    if value is not None and not isinstance(value, str):
+        raise InputError(f"{meta_path}: field '{field_name}' must be text, not {json.dumps(value)[:40]}")
     if not isinstance(value, str) or not value.strip():
         raise InputError(f"{meta_path}: field '{field_name}' is missing or empty")
     if limits.max_prompt_chars is not None and len(value) > limits.max_prompt_chars:
@@ -416,7 +418,9 @@ def _kind_field(value, field_name: str, meta_path: Path) -> str:
 def targets_of(meta, meta_path: Path, limits: Limits = DEFAULT_LIMITS) -> list[Target]:
     """The targets meta.json names: its "targets" list, or, without one, the single-target layout's one target
     (its "prompt", and "kind", default "object")."""
-    meta = meta if isinstance(meta, dict) else {}  # not an object: no prompt, and the error says so
+    if not isinstance(meta, dict):
+        raise InputError(f"{meta_path}: expected a JSON object such as {{\"prompt\": \"a box\", \"fps\": 30}}, "
+                         f"not a {type(meta).__name__}")
     if "targets" not in meta:
         return [Target(None, _prompt_field(meta.get("prompt"), "prompt", meta_path, limits),
                        _kind_field(meta.get("kind", "object"), "kind", meta_path))]
@@ -513,6 +517,9 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
     size is read from its header, before anything is decoded. `target`: which of the targets meta.json lists
     (list_targets) to open; None in the single-target layout."""
     root = Path(root)
+    if root.is_file():
+        raise InputError(f"{root}: a file, not an input directory"
+                         + (" (hoi submit takes a .zip; hoi run an unpacked directory)" if root.suffix == ".zip" else ""))
     if not root.is_dir():
         raise InputError(f"{root}: input directory does not exist")
 
@@ -532,7 +539,8 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
     if frames_dir.is_dir():
         frame_files = _list_images(frames_dir)
         if not frame_files:
-            raise InputError(f"{frames_dir}: no frames (expected 00000.png ...)")
+            raise InputError(f"{frames_dir}: no frames (expected 00000.png ..., PNG or JPEG)"
+                             + (f"; {video.name} is not read while frames/ is there" if video.is_file() else ""))
         if limits.max_frames is not None and len(frame_files) > limits.max_frames:
             raise limits.refuse(f"{frames_dir}:", len(frame_files), "max_frames", " frames")
         check_image_header(frame_files[0], limits, what="frame")
