@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path, PurePosixPath
 
+from hoi.contract import check_output_dir
+
 TERMINAL = ("succeeded", "failed", "cancelled")
 ARCHIVE_SUFFIXES = (".zip", ".tar", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2", ".tar.xz", ".txz")
 DEFAULT_STATE_DIR = ".hoi-stack"  # where `hoi stack up` records the stack it started (services/stack.py)
@@ -253,7 +255,7 @@ class Client:
         from tqdm import tqdm
 
         out = Path(out)
-        check_out_dir(out)
+        check_output_dir(out)
         listing = self.artifacts(job_id)
         out.parent.mkdir(parents=True, exist_ok=True)
         stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
@@ -351,12 +353,6 @@ def describe_failure(job: dict) -> str:
     e = job.get("error") or {}
     where = f" in stage {e['stage']}, chunk {e['chunk']}" if e else ""
     return f"job {job['id']} {job['state']}{where}: {e.get('message', 'no error recorded')}"
-
-
-def check_out_dir(out: Path) -> None:
-    """Refuse, before any work, an output directory that `fetch` would not replace."""
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "manifest.json").exists())):
-        raise ValueError(f"{out}: exists and is not an earlier output (no manifest.json); choose another --out")
 
 
 def _is_archive(path: Path) -> bool:
@@ -465,7 +461,7 @@ def cmd_submit(args) -> int:
     if args.out and not args.wait:
         raise ValueError("--out goes with --wait (or fetch later with `hoi jobs fetch ID --out DIR`)")
     if args.out:
-        check_out_dir(Path(args.out))
+        check_output_dir(Path(args.out))
     config = None
     if args.config:
         try:

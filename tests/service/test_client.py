@@ -131,7 +131,7 @@ def test_jobs_list_show_fetch(stack, finished, local, tmp_path):
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
     r = _hoi("jobs", "fetch", job_id, "--out", tmp_path / "other", *gw)  # anything else is left alone
-    assert r.returncode != 0 and "is not an earlier output" in r.stderr
+    assert r.returncode != 0 and "not an earlier output" in r.stderr
     assert (tmp_path / "other" / "notes.txt").read_text() == "mine"
 
 
