@@ -223,3 +223,19 @@ def test_a_file_given_as_the_input_is_named_as_a_file(tmp_path):
     z.write_bytes(b"PK")
     with pytest.raises(InputError, match="a file, not an input directory .hoi submit takes a .zip"):
         load_sequence(z)
+
+
+def test_a_killed_runs_staging_is_removed_by_the_next_run_onto_its_out(seq_copy, tmp_path):
+    import subprocess
+    import sys
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()  # a process id no process has now
+    orphan = tmp_path / f".out.partial-{gone}-x1"
+    live = tmp_path / f".out.partial-{os.getpid()}-x2"  # a run still going (this process)
+    for d in (orphan, live):
+        (d / "completed").mkdir(parents=True)
+        (d / "completed" / "00000.png").write_bytes(b"half")
+    run_sequence(seq_copy, tmp_path / "out")
+    assert not orphan.exists() and live.is_dir()
+    assert sorted(p.name for p in tmp_path.glob(".out.partial-*")) == [live.name]

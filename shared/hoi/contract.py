@@ -21,6 +21,7 @@ Output directory:
 """
 from __future__ import annotations
 
+import glob
 import json
 import math
 import os
@@ -719,6 +720,21 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
                          "its directory whole, so name a new or empty one")
 
 
+def _remove_orphaned_stages(out: Path) -> None:
+    """The staging directories of earlier runs onto `out` whose process is gone: a run killed outright (SIGKILL, a
+    crash in native code) cannot remove its own. A live run's is left alone: its name carries its process id."""
+    for d in out.parent.glob(f".{glob.escape(out.name)}.partial-*"):
+        pid = d.name[len(out.name) + 10:].split("-", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except PermissionError:  # another user's live process
+            pass
+
+
 class OutputWriter:
     """Writes an output directory atomically: everything goes to a staging directory that replaces `out`
     only when the run finished. A failed run leaves `out/manifest.json` saying why, and nothing else."""
@@ -730,7 +746,8 @@ class OutputWriter:
         self.out = Path(out)
         check_output_dir(self.out, source)
         self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=self.out.parent))
+        _remove_orphaned_stages(self.out)
+        self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-{os.getpid()}-", dir=self.out.parent))
         self.targets = [None] if targets is None else list(targets)
         for target in self.targets:
             for d in output_dirs(target):
