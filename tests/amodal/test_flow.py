@@ -48,7 +48,7 @@ import sys
 import cv2, numpy as np
 from hoi.amodal.flow import DISFlow
 rng = np.random.default_rng(0)
-for h, w in ((12, 240), (20, 480), (31, 240), (24, 3000), (240, 12), (3000, 24)):
+for h, w in ((12, 240), (20, 480), (31, 240), (24, 3000), (240, 12), (3000, 24), (30, 120), (30, 90), (12, 48)):
     a = cv2.GaussianBlur(rng.integers(0, 255, (h, w, 3), dtype=np.uint8), (0, 0), 2)
     b = np.roll(a, 2, 1)  # dst(p) = src(p - 2): the flow src -> dst is +2 in x
     for preset, side in (("medium", 480), ("fast", 240)):
@@ -59,7 +59,7 @@ for h, w in ((12, 240), (20, 480), (31, 240), (24, 3000), (240, 12), (3000, 24))
 """
 
 
-def test_dis_takes_frames_far_wider_than_high():
+def test_dis_takes_frames_far_wider_than_high_and_small_ones():
     """OpenCV's DIS crashes the process on such frames (its coarsest level has too few rows); run in a child so a
     crash fails this test instead of the session."""
     import subprocess
@@ -68,5 +68,5 @@ def test_dis_takes_frames_far_wider_than_high():
     r = subprocess.run([sys.executable, "-c", _WIDE], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     shifts = [float(line.split()[-1]) for line in r.stdout.split("\n") if line]
-    assert len(shifts) == 12
-    assert sum(abs(s - 2.0) < 0.6 for s in shifts) >= 9  # the shift is found through the padding
+    assert len(shifts) == 18
+    assert sum(abs(s - 2.0) < 0.6 for s in shifts) >= 14  # the shift is found through the padding

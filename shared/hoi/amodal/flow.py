@@ -43,11 +43,12 @@ class DISFlow:
         h, w = src.shape[:2]
         a, b = self._input(src), self._input(dst)
         sh, sw = a.shape[:2]
-        # DIS takes its pyramid's depth from the longer side, and on a frame more than 4 times wider than high
-        # (or higher than wide) its coarsest level has too few rows: OpenCV 5.1 then fails an assertion or crashes
-        # the process (seen at 240x12 .. 240x31, 480x14, 3000x24). Such a frame is flowed padded to 4:1, its edge
-        # repeated, and the flow cropped back; every other frame as it is.
-        py, px = max(0, -(-sw // 4) - sh), max(0, -(-sh // 4) - sw)
+        # DIS takes its pyramid's depth from the longer side, and where the shorter one is small its coarsest level
+        # has too few rows: OpenCV 5.1 then fails an assertion or crashes the process (seen at 240x12 .. 240x31,
+        # 480x14, 3000x24, and on frames of ordinary shape under 32 px: 48x12, 80x20, 120x30). A frame whose shorter
+        # side is under 32 px, or under a quarter of the longer, is flowed padded to both (its edge repeated) and the
+        # flow cropped back; any other frame as it is.
+        py, px = max(0, 32 - sh, -(-sw // 4) - sh), max(0, 32 - sw, -(-sh // 4) - sw)
         if py or px:
             a, b = (cv2.copyMakeBorder(x, 0, py, 0, px, cv2.BORDER_REPLICATE) for x in (a, b))
             return grow(np.ascontiguousarray(self._dis.calc(a, b, None)[:sh, :sw]), h, w)
