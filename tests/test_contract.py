@@ -195,8 +195,13 @@ def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp
             run_sequence(seq_copy, out)
     assert a_file.read_text() == "mine" and (theirs / "chapter1.tex").read_text() == "mine too"
     assert load_sequence(seq_copy).n_frames == 16 and not list(tmp_path.glob(".*.partial-*"))
+    link = tmp_path / "link"
+    link.symlink_to(theirs)
+    with pytest.raises(InputError, match="a symbolic link"):
+        run_sequence(seq_copy, link)
     empty = tmp_path / "empty"
     empty.mkdir()
+    (empty / ".DS_Store").write_bytes(b"finder")  # hidden files do not make a folder someone's
     assert run_sequence(seq_copy, empty)["status"] == "succeeded"
 
 
@@ -231,11 +236,40 @@ def test_a_killed_runs_staging_is_removed_by_the_next_run_onto_its_out(seq_copy,
 
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True).stdout.strip()  # a process id no process has now
-    orphan = tmp_path / f".out.partial-{gone}-x1"
-    live = tmp_path / f".out.partial-{os.getpid()}-x2"  # a run still going (this process)
-    for d in (orphan, live):
+    import socket
+
+    host = socket.gethostname()
+    orphan = tmp_path / f".out.partial-{host}-{gone}-x1"
+    live = tmp_path / f".out.partial-{host}-{os.getpid()}-x2"  # a run still going (this process)
+    elsewhere = tmp_path / f".out.partial-another-host-{gone}-x3"  # its processes cannot be seen from here
+    for d in (orphan, live, elsewhere):
         (d / "completed").mkdir(parents=True)
         (d / "completed" / "00000.png").write_bytes(b"half")
     run_sequence(seq_copy, tmp_path / "out")
-    assert not orphan.exists() and live.is_dir()
-    assert sorted(p.name for p in tmp_path.glob(".out.partial-*")) == [live.name]
+    assert not orphan.exists() and live.is_dir() and elsewhere.is_dir()
+    assert sorted(p.name for p in tmp_path.glob(".out.partial-*")) == sorted([live.name, elsewhere.name])
+
+
+def test_sigterm_mid_run_exits_130_and_leaves_the_earlier_output(tmp_path):
+    """SIGTERM (a timeout, a supervisor stopping it) unwinds hoi run as Ctrl-C does: exit 130, nothing staged left."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from hoi.synth.scene import synth_sequence
+
+    seq = synth_sequence(tmp_path / "seq", frames=48, seed=1)  # 320x240: seconds of work after the stage appears
+    out = tmp_path / "out"
+    run_sequence(seq, out)
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    proc = subprocess.Popen([sys.executable, "-m", "hoi.cli", "run", str(seq), "--out", str(out), "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not list(tmp_path.glob(".out.partial-*")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert not list(tmp_path.glob(".out.partial-*"))

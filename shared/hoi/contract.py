@@ -27,6 +27,7 @@ import math
 import os
 import re
 import shutil
+import socket
 import struct
 import tempfile
 from collections.abc import MutableMapping
@@ -169,7 +170,7 @@ def frame_name(t: int) -> str:
 def in_order(paths) -> list[Path]:
     """Files in frame order: the numbers in their names compare as numbers (ffmpeg's %d.png writes 0.png, 1.png,
     ... 10.png, which text order would take as 0, 1, 10, 11, ..., 2), the name itself breaks ties."""
-    return sorted(paths, key=lambda p: ([int(s) if s.isdigit() else s for s in re.split(r"(\d+)", p.name)], p.name))
+    return sorted(paths, key=lambda p: ([int(s) if s.isdecimal() else s for s in re.split(r"(\d+)", p.name)], p.name))
 
 
 def _list_images(d: Path) -> list[Path]:
@@ -707,31 +708,41 @@ def output_dirs(target: str | None) -> tuple[str, str, str]:
 
 
 def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None:
-    """An output directory is replaced whole, so it may only be new, empty, or an earlier output (its manifest.json):
-    never a file, a folder of other things, or the input itself or a folder that holds it."""
+    """An output directory is replaced whole, so it may only be new, empty (hidden files aside), or an earlier output
+    (its manifest.json): never a file, a link, a folder of other things, or the input or a folder that holds it."""
+    if out.is_symlink():
+        raise InputError(f"{out}: a symbolic link; name the directory it points to, or a new one")
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: is a file, not an output directory")
     if source is not None:
         src, dst = Path(source).resolve(), out.resolve()
         if dst == src or dst in src.parents:
             raise InputError(f"{out}: holds the input {source}; writing the output there would replace it")
-    if out.is_dir() and not (out / "manifest.json").is_file() and any(out.iterdir()):
+    if (out.is_dir() and not (out / "manifest.json").is_file()
+            and any(not p.name.startswith(".") for p in out.iterdir())):
         raise InputError(f"{out}: not empty and not an earlier output (it has no manifest.json); the output replaces "
                          "its directory whole, so name a new or empty one")
 
 
+def _stage_prefix(out: Path) -> str:
+    """Where a run onto `out` stages: beside it, named for this host and (after it) this process."""
+    return f".{out.name}.partial-{socket.gethostname()}-"
+
+
 def _remove_orphaned_stages(out: Path) -> None:
     """The staging directories of earlier runs onto `out` whose process is gone: a run killed outright (SIGKILL, a
-    crash in native code) cannot remove its own. A live run's is left alone: its name carries its process id."""
-    for d in out.parent.glob(f".{glob.escape(out.name)}.partial-*"):
-        pid = d.name[len(out.name) + 10:].split("-", 1)[0]
-        if not pid.isdigit():
+    crash in native code) cannot remove its own. A live run's is left alone: its name carries its process id, and
+    its host's name, since another host's (or container's) processes cannot be seen from here."""
+    prefix = _stage_prefix(out)
+    for d in out.parent.glob(glob.escape(prefix) + "*"):
+        pid = d.name[len(prefix):].split("-", 1)[0]
+        if not pid.isdecimal():
             continue
         try:
             os.kill(int(pid), 0)
         except ProcessLookupError:
             shutil.rmtree(d, ignore_errors=True)
-        except PermissionError:  # another user's live process
+        except (PermissionError, OverflowError):  # another user's live process; no such process id at all
             pass
 
 
@@ -747,7 +758,7 @@ class OutputWriter:
         check_output_dir(self.out, source)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         _remove_orphaned_stages(self.out)
-        self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-{os.getpid()}-", dir=self.out.parent))
+        self.stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(self.out)}{os.getpid()}-", dir=self.out.parent))
         self.targets = [None] if targets is None else list(targets)
         for target in self.targets:
             for d in output_dirs(target):
@@ -767,9 +778,14 @@ class OutputWriter:
             # completed/<name>.mp4: not with_suffix, which would make box.1 and box.2 both box.mp4
             write_preview(sorted(completed.glob("*.png")), completed.parent / f"{completed.name}.mp4", fps)
         (self.stage / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        # the earlier output is renamed aside, not deleted first: an interrupt while thousands of its PNGs go would
+        # leave neither it nor this one. Aside, it is a staging directory of this process, removed by a later run if
+        # this one is killed before it goes.
+        aside = self.stage.with_name(self.stage.name + "-replaced")
         if self.out.exists():
-            shutil.rmtree(self.out)
+            os.replace(self.out, aside)
         os.replace(self.stage, self.out)
+        shutil.rmtree(aside, ignore_errors=True)
         return self.out
 
     def discard(self) -> None:

@@ -22,7 +22,7 @@ from ..amodal.btf_warping import PairMotion
 from ..amodal.flow import DISFlow
 from ..amodal.occlusion import identify_occlusion
 from ..amodal.pipeline import FrameMasks, PipelineConfig, complete_frames, identify_frames
-from ..contract import load_sequence
+from ..contract import in_order, load_sequence
 from ..threads import keep_freed_memory, limit_threads
 from .metrics import SequenceScorer
 
@@ -164,7 +164,7 @@ def _score_child(seq_dir: str, config: dict, conn) -> None:
         seq = load_sequence(seq_dir)
         if config.pop(EXACT_POINTS, False):  # the exact points, or the human target's exact body
             if (Path(seq_dir) / "gt" / "points").is_dir():
-                seq.points_files = sorted((Path(seq_dir) / "gt" / "points").glob("*.ply"))
+                seq.points_files = in_order((Path(seq_dir) / "gt" / "points").glob("*.ply"))
             else:
                 from ..body import load_body
 
