@@ -84,6 +84,10 @@ def test_reconstruct_without_a_camera_is_refused_before_the_run(tiny_seq, tmp_pa
     r = _hoi("run", seq, "--out", tmp_path / "out", "--reconstruct", "--quiet")
     assert r.returncode == 2 and "--reconstruct needs camera.json" in r.stderr and "Traceback" not in r.stderr
     assert "frames ->" not in r.stdout and not (tmp_path / "out").exists()  # nothing was completed, nothing written
+    (seq / "masks" / "target" / "00003.png").unlink()  # bad input: the run says so, in OUT/manifest.json as ever
+    r = _hoi("run", seq, "--out", tmp_path / "out", "--reconstruct", "--quiet")
+    assert r.returncode == 2 and "15 masks for 16 frames" in r.stderr
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["status"] == "failed"
 
 
 @pytest.mark.skipif(not (SHARED_DATA / "davis-bmx-trees").is_dir(), reason="../shared/data/davis-bmx-trees is not here")

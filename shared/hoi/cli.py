@@ -66,18 +66,23 @@ def _seed(text: str) -> int:
     return seed
 
 
+def _fields_file(path, what: str, example: str) -> dict:
+    """The JSON object of `what` fields in file `path` ({} without one), or an error that names the file."""
+    if not path:
+        return {}
+    try:
+        fields = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: not a readable JSON file of {what} fields ({e})") from None
+    if not isinstance(fields, dict):
+        raise InputError(f"{path}: expected a JSON object of {what} fields, such as {example}")
+    return fields
+
+
 def _config(args):
     from .amodal.pipeline import PipelineConfig
 
-    fields = {}
-    if args.config:
-        try:
-            fields = json.loads(Path(args.config).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise InputError(f"{args.config}: not a readable JSON file of pipeline config fields ({e})") from None
-        if not isinstance(fields, dict):
-            raise InputError(f"{args.config}: expected a JSON object of pipeline config fields, such as "
-                             "{\"window\": 7}")
+    fields = _fields_file(args.config, "pipeline config", '{"window": 7}')
     for name in ("window", "flow", "attention", "motion", "completer"):
         value = getattr(args, name, None)
         if value is not None:
@@ -108,9 +113,12 @@ def _check_camera(input_dir) -> None:
     from .contract import load_sequence
     from .splat.avatar import wants_avatar
 
-    if is_multi_target(input_dir):
-        return
-    seq = load_sequence(input_dir, check_masks=False)
+    try:
+        if is_multi_target(input_dir):
+            return
+        seq = load_sequence(input_dir, check_masks=False)
+    except (InputError, ValueError):
+        return  # bad input: the run itself says so, in OUT/manifest.json too
     if seq.camera is None and (seq.kind != "human" or wants_avatar(input_dir)):
         raise InputError(f"{seq.root}: --reconstruct needs camera.json (intrinsics and per-frame poses)")
 
@@ -140,16 +148,15 @@ def cmd_run(args) -> int:
     if args.reconstruct:
         from .splat.reconstruction import recon_config
 
-        recon = recon_config(json.loads(Path(args.recon_config).read_text()) if args.recon_config else {})
+        recon = recon_config(_fields_file(args.recon_config, "reconstruction", '{"iterations": 2000}'))
         _check_camera(args.input)
     manifest = run_input(args.input, args.out, _config(args), progress=not args.quiet)
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
     if recon is not None and "targets" in manifest:  # several targets: each its own, in OUT/splat/<name>/
-        with _reconstruction_recorded(args.out):
-            for st in reconstruct_targets(args.input, args.out, recon, _reconstruct_one, progress=not args.quiet):
-                print(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
-                      f"{st['train_seconds']:.0f}s -> {st['dir']}")
+        for st in reconstruct_targets(args.input, args.out, recon, _reconstruct_one, progress=not args.quiet):
+            print(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
+                  f"{st['train_seconds']:.0f}s -> {st['dir']}")
         return 0
     if recon is not None:
         from .splat.avatar import wants_avatar
@@ -572,7 +579,7 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--crop", type=int, default=128, help="human: side of the training crops (default 128)")
     br.add_argument("--points", choices=("estimated", "exact"), default="estimated",
                     help="human: train on a body estimator's meshes, with their errors (default), or the exact ones")
-    br.add_argument("--seeds", type=int, nargs="+", default=[0], help="sequence seeds (human: the first)")
+    br.add_argument("--seeds", type=_seed, nargs="+", default=[0], help="sequence seeds (human: the first)")
     br.add_argument("--json", help="write the results here")
     br.set_defaults(func=cmd_bench_recon)
 
@@ -631,7 +638,7 @@ def _terminated(signum, frame):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if argv is None:  # the command line (not a caller's own process, whose signals are its own)
+    if argv is None and args.command == "run":  # a run on the command line (a caller's process keeps its signals)
         signal.signal(signal.SIGTERM, _terminated)
     try:
         return args.func(args)

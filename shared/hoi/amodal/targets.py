@@ -225,7 +225,12 @@ def reconstruct_targets(input_dir: str | Path, out: str | Path, recon, reconstru
             part.mkdir()
             os.symlink((out / "completed" / seq.target).resolve(), part / "completed")
             (part / "manifest.json").write_text(json.dumps({"status": "succeeded"}))
-            stats = reconstruct_one(view, part, recon, progress=progress)
+            try:
+                stats = reconstruct_one(view, part, recon, progress=progress)
+            except Exception as e:  # this target's entry says why; those before it keep theirs
+                entry["reconstruction"] = {"status": "failed", "error": f"{type(e).__name__}: {e}"}
+                (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+                raise
             if stats is None:  # nothing to reconstruct for this target (a person without its body)
                 continue
             entry["reconstruction"] = json.loads((part / "manifest.json").read_text()).get("reconstruction")
@@ -237,5 +242,5 @@ def reconstruct_targets(input_dir: str | Path, out: str | Path, recon, reconstru
                 if p.name not in ("completed", "manifest.json"):
                     shutil.move(str(p), dest / p.name)
         done.append({"target": seq.target, "dir": str(dest), **stats})
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return done
