@@ -446,7 +446,7 @@ def cases(ctx: Ctx) -> list[Case]:
     add("meta.json missing", 422, "no meta.json", lambda x: b(lambda d: (d / "meta.json").unlink()))
     add("meta.json not JSON", 422, "not valid JSON", lambda x: b(lambda d: _meta_raw(d, "{nope")))
     add("meta.json without prompt", 422, "field 'prompt'", lambda x: b(lambda d: _meta_raw(d, '{"fps": 3}')))
-    add("meta.json a list", 422, "field 'prompt'", lambda x: b(lambda d: _meta_raw(d, "[1, 2]")))
+    add("meta.json a list", 422, "expected a JSON object", lambda x: b(lambda d: _meta_raw(d, "[1, 2]")))
     add("meta.json empty prompt", 422, "field 'prompt'", lambda x: b(lambda d: _meta(d, prompt="  ")))
     add("meta.json prompt over its limit", 422, "HOI_MAX_PROMPT_CHARS",
         lambda x: b(lambda d: _meta(d, prompt="a" * (s.max_prompt_chars + 1))))

@@ -18,8 +18,6 @@ import sys
 import time
 from pathlib import Path, PurePosixPath
 
-from hoi.contract import check_output_dir
-
 TERMINAL = ("succeeded", "failed", "cancelled")
 ARCHIVE_SUFFIXES = (".zip", ".tar", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2", ".tar.xz", ".txz")
 DEFAULT_STATE_DIR = ".hoi-stack"  # where `hoi stack up` records the stack it started (services/stack.py)
@@ -252,6 +250,7 @@ class Client:
         artifact names."""
         import tempfile
 
+        from hoi.contract import check_output_dir
         from tqdm import tqdm
 
         out = Path(out)
@@ -461,6 +460,8 @@ def cmd_submit(args) -> int:
     if args.out and not args.wait:
         raise ValueError("--out goes with --wait (or fetch later with `hoi jobs fetch ID --out DIR`)")
     if args.out:
+        from hoi.contract import check_output_dir
+
         check_output_dir(Path(args.out))
     config = None
     if args.config:
