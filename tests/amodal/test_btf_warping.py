@@ -197,31 +197,26 @@ def test_the_registered_similarity_stays_where_the_masks_disagree_with_the_flow(
     np.testing.assert_array_equal(kept.H, registered.H)
 
 
-def test_colour_error_takes_a_target_with_more_trusted_pixels_than_remap_has_columns():
-    """A 1920x1080 frame's target gives more than 32,767 trusted pixels; cv2.remap refuses a map that wide. The
-    error over all of them is the pixel-weighted mean of the errors over parts small enough for one row."""
+def test_points_are_sampled_as_one_row_would_and_beyond_remaps_column_limit():
+    """A 1920x1080 frame's target gives more than 32,767 trusted pixels, and cv2.remap refuses a map that wide:
+    _remap_points lays them out in rows, with the values one row gives where one row is allowed."""
     import cv2
 
-    from hoi.amodal.btf_warping import _colour_error, _trusted_grey
+    from hoi.amodal.btf_warping import _colour_error, _remap_points, _trusted_grey
 
     rng = np.random.default_rng(0)
+    grey = rng.uniform(0, 255, (300, 500)).astype(np.float32)
+    mask = (rng.uniform(size=(300, 500)) > 0.7).astype(np.uint8)
+    for n in (12, 4096, 4097, 32766):
+        x = rng.uniform(-3, 503, n).astype(np.float32)
+        y = rng.uniform(-3, 303, n).astype(np.float32)
+        for img, interp, border in ((grey, cv2.INTER_LINEAR, -1.0), (mask, cv2.INTER_NEAREST, 1)):
+            one_row = cv2.remap(img, x[None], y[None], interp, borderMode=cv2.BORDER_CONSTANT, borderValue=border)[0]
+            np.testing.assert_array_equal(_remap_points(img, x, y, interp, border), one_row)
     frame = cv2.GaussianBlur(rng.integers(0, 256, (420, 700, 3), dtype=np.uint8), (0, 0), 2)
     trusted = np.zeros((420, 700), bool)
     trusted[10:410, 10:690] = True
-    occluder = np.zeros((420, 700), bool)
-    occluder[100:200, 300:400] = True
+    points = _trusted_grey(frame, trusted)
+    assert len(points[0]) > 32767
     H = np.array([[1.0, 0.02, 3.2], [-0.01, 1.0, -1.7], [0.0, 0.0, 1.0]])
-    xs, ys, grey = _trusted_grey(frame, trusted)
-    assert len(xs) > 32767
-    whole = _colour_error(H, (xs, ys, grey), frame, occluder)
-    parts = [(xs[i:i + 20000], ys[i:i + 20000], grey[i:i + 20000]) for i in range(0, len(xs), 20000)]
-    # each part's mean times its count of compared pixels (those not landing on the occluder or outside)
-    counts, errors = [], []
-    for p in parts:
-        nx, ny = p[0] + 0.02 * p[1] + 3.2, -0.01 * p[0] + p[1] - 1.7
-        ok = (nx >= 0) & (nx <= 699) & (ny >= 0) & (ny <= 419)
-        ok &= ~occluder[np.clip(np.round(ny), 0, 419).astype(int), np.clip(np.round(nx), 0, 699).astype(int)]
-        counts.append(ok.sum())
-        errors.append(_colour_error(H, p, frame, occluder))
-    assert 0 < whole < 50
-    np.testing.assert_allclose(whole, np.average(errors, weights=counts), rtol=1e-3)
+    assert 0 < _colour_error(H, points, frame, np.zeros((420, 700), bool)) < 50
