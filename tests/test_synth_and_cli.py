@@ -55,7 +55,7 @@ def test_eval_of_one_frame_says_what_is_undefined_and_writes_valid_json(tmp_path
 
 
 def test_synth_refuses_sizes_and_counts_it_cannot_make(tmp_path):
-    for args, said in ((["--frames", "0"], "--frames: expected a whole number >= 1"),
+    for args, said in ((["--frames", "0"], "--frames: a count is a whole number >= 1"),
                        (["--size", "0x0"], "--size: size must be at least 1x1"),
                        (["--seed", "-2"], "--seed: a seed is a whole number >= 0")):
         r = _hoi("synth", tmp_path / "s", *args)

@@ -46,24 +46,20 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, not {text!r}")
-    return n
+def _whole(least: int, what: str):
+    """An argparse type: a whole number of at least `least`."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = least - 1
+        if n < least:
+            raise argparse.ArgumentTypeError(f"{what} is a whole number >= {least}, not {text!r}")
+        return n
+    return parse
 
 
-def _seed(text: str) -> int:
-    try:
-        seed = int(text)
-    except ValueError:
-        seed = -1
-    if seed < 0:
-        raise argparse.ArgumentTypeError(f"a seed is a whole number >= 0, not {text!r}")
-    return seed
+_count, _seed = _whole(1, "a count"), _whole(0, "a seed")
 
 
 def _fields_file(path, what: str, example: str) -> dict:
