@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .frame_order import in_order
 
 MAX_VERTICES = 200_000  # per frame; SMPL has 6,890, SMPL-X 10,475
 MAX_FACES = 400_000
@@ -60,11 +61,9 @@ def find_body(root: Path) -> Path | None:
 def load_body(path: str | Path, n_frames: int | None = None, check_all: bool = True) -> Body:
     """Open and validate body/ (a directory of PLYs) or body.npz. n_frames: the sequence's frame count, which the
     meshes must match. check_all: read every PLY now (else only the first; the rest are checked as they are read)."""
-    from .contract import in_order  # (contract reads body/ through this module)
-
     path = Path(path)
     if path.is_dir():
-        files = in_order(p for p in path.glob("*.ply") if not p.name.startswith("."))
+        files = in_order(path.glob("*.ply"))
         if not files:
             raise InputError(f"{path}: no meshes (expected 00000.ply ...)")
         if n_frames is not None and len(files) != n_frames:

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError  # defined apart, so that body.py raises it too
+from .frame_order import in_order  # the same
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 # OpenCV's DIS flow refuses smaller images ("width or height >= 12"); below this a run failed in its first flow call
@@ -167,15 +168,9 @@ def frame_name(t: int) -> str:
     return f"{t:05d}.png"
 
 
-def in_order(paths) -> list[Path]:
-    """Files in frame order: the numbers in their names compare as numbers (ffmpeg's %d.png writes 0.png, 1.png,
-    ... 10.png, which text order would take as 0, 1, 10, 11, ..., 2), the name itself breaks ties."""
-    return sorted(paths, key=lambda p: ([int(s) if s.isdecimal() else s for s in re.split(r"(\d+)", p.name)], p.name))
-
-
 def _list_images(d: Path) -> list[Path]:
-    """The images of d in frame order; hidden files (macOS's ._00000.png beside 00000.png) are not frames."""
-    return in_order(p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXTS and not p.name.startswith("."))
+    """The images of d in frame order."""
+    return in_order(p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXTS)
 
 
 @dataclass
@@ -593,7 +588,7 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
     points_files = None
     pdir = root / "points" if not multi else root / "points" / chosen.name
     if pdir.is_dir():
-        points_files = in_order(p for p in pdir.glob("*.ply") if not p.name.startswith("."))
+        points_files = in_order(pdir.glob("*.ply"))
         if len(points_files) != n:
             raise InputError(f"{pdir}: {len(points_files)} point clouds for {n} frames")
         if camera is None:
