@@ -1,4 +1,5 @@
 import json
+import re
 import subprocess
 import sys
 
@@ -119,3 +120,19 @@ def test_masked_scores_use_the_tight_box_scaled_1_2_not_a_square():
     assert masked_scores(pred, ref, mask)["psnr_m"] == pytest.approx(10 * np.log10(1 / mse), abs=1e-9)
     pred[48, 40] = pred[49, 39] = pred[61, 159] = pred[60, 160] = 255  # just outside the box: no change
     assert masked_scores(pred, ref, mask)["psnr_m"] == pytest.approx(10 * np.log10(1 / mse), abs=1e-9)
+
+
+@pytest.mark.parametrize("fields, said", [
+    ({"iterations": "abc"}, "'iterations' = 'abc'; expected a whole number"),
+    ({"iterations": 10.5}, "'iterations' = 10.5; expected a whole number"),
+    ({"sample_fps": True}, "'sample_fps' = True; expected a number"),
+    ({"rasterizer": 3}, "'rasterizer' = 3; expected a string"),
+    ({"lr": []}, "'lr' = []; expected a JSON object"),
+])
+def test_a_reconstruction_field_of_the_wrong_type_is_named(fields, said):
+    """--recon-config is a JSON file, which can hold anything: a wrong type is named, not a TypeError later."""
+    from hoi.splat.reconstruction import recon_config
+
+    with pytest.raises(ValueError, match=re.escape(said)):
+        recon_config(fields)
+    assert recon_config({"sample_fps": 2, "iterations": 200}).sample_fps == 2

@@ -282,6 +282,18 @@ def recon_config(d: dict | None) -> ReconConfig:
     unknown = set(d) - set(ReconConfig.__dataclass_fields__)
     if unknown:
         raise ValueError(f"unknown reconstruction field(s): {sorted(unknown)}")
+    defaults = ReconConfig()
+    for name, value in d.items():  # each of its default's type: a JSON file can hold anything
+        kind = type(getattr(defaults, name))
+        if kind is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif kind is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, kind)
+        if not ok:
+            expected = {int: "a whole number", float: "a number", str: "a string", dict: "a JSON object"}[kind]
+            raise ValueError(f"reconstruction field {name!r} = {value!r}; expected {expected}")
     cfg = ReconConfig(**d)
     if cfg.iterations < 1 or cfg.crop < 16 or not 0 <= cfg.sh_degree <= 3 or cfg.max_views < 1:
         raise ValueError("reconstruction: need iterations >= 1, crop >= 16, sh_degree in 0..3, max_views >= 1")
