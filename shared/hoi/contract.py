@@ -755,9 +755,13 @@ class OutputWriter:
         _remove_orphaned_stages(self.out)
         self.stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(self.out)}{os.getpid()}-", dir=self.out.parent))
         self.targets = [None] if targets is None else list(targets)
-        for target in self.targets:
-            for d in output_dirs(target):
-                (self.stage / d).mkdir(parents=True)
+        try:
+            for target in self.targets:
+                for d in output_dirs(target):
+                    (self.stage / d).mkdir(parents=True)
+        except BaseException:
+            self.discard()
+            raise
 
     def write_frame(self, t: int, completed_rgba: np.ndarray, amodal: np.ndarray, occlusion: np.ndarray,
                     target: str | None = None) -> None:

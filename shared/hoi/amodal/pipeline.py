@@ -545,9 +545,9 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
     out = Path(out)
     writer = OutputWriter(out, source=input_dir)
     started = time.time()
-    manifest = {"status": "running", "input": str(input_dir), "config": asdict(config), "versions": versions(),
-                "backends": backends(config)}
-    try:
+    manifest = {"status": "running", "input": str(input_dir)}
+    try:  # from the stage's first moment: an interrupt anywhere after it removes it
+        manifest.update(config=asdict(config), versions=versions(), backends=backends(config))
         seq = load_sequence(input_dir)
         bar = None
         if progress:

@@ -141,9 +141,9 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
     started = time.time()
     targets = list_targets(input_dir)
     writer = OutputWriter(out, targets=[t.name for t in targets], source=input_dir)
-    manifest = {"status": "running", "input": str(input_dir), "config": asdict(config), "versions": versions(),
-                "backends": backends(config)}
-    try:
+    manifest = {"status": "running", "input": str(input_dir)}
+    try:  # from the stage's first moment: an interrupt anywhere after it removes it
+        manifest.update(config=asdict(config), versions=versions(), backends=backends(config))
         seqs = [load_sequence(input_dir, target=t.name) for t in targets]
         kept = KeptInputs()  # one store for all: frames are decoded once for every target (masks are keyed by target)
         for seq in seqs:
