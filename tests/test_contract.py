@@ -207,6 +207,7 @@ def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp
 
 def test_an_interrupted_run_leaves_the_earlier_output_and_no_staging(seq_copy, tmp_path, monkeypatch):
     import hoi.amodal.pipeline as pipeline
+    import hoi.amodal.targets  # noqa: F401  imported before the patch: it binds complete_frames by name, for good
     from hoi.cli import main
 
     out = tmp_path / "out"
@@ -273,3 +274,34 @@ def test_sigterm_mid_run_exits_130_and_leaves_the_earlier_output(tmp_path):
     assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
     assert not list(tmp_path.glob(".out.partial-*"))
+
+
+def test_the_writer_leaves_a_failed_manifest_on_error_and_the_earlier_output_on_interrupt(tmp_path):
+    """OutputWriter as the context of a run (run_sequence and the multi-target run_input alike)."""
+    from hoi.contract import OutputWriter
+
+    out, frame = tmp_path / "out", (np.zeros((4, 4, 4), np.uint8), np.zeros((4, 4), bool), np.zeros((4, 4), bool))
+    with OutputWriter(out, targets=["a", "b"], source=tmp_path / "in") as w:
+        w.write_frame(0, *frame, target="a")
+        w.write_frame(0, *frame, target="b")
+        w.manifest["status"] = "succeeded"
+        w.finish(5.0)
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    assert json.loads((out / "manifest.json").read_text()) == {"status": "succeeded", "input": str(tmp_path / "in")}
+
+    with pytest.raises(KeyboardInterrupt), OutputWriter(out, targets=["a", "b"]) as w:
+        w.write_frame(0, *frame, target="a")
+        raise KeyboardInterrupt
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    with OutputWriter(out) as w:  # left without finishing: as an interrupt
+        w.write_frame(0, *frame)
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert not list(tmp_path.glob(".out.partial-*"))
+
+    with pytest.raises(ValueError), OutputWriter(out) as w:
+        w.write_frame(0, *frame)
+        raise ValueError("the frame is wrong")
+    assert [p.name for p in out.iterdir()] == ["manifest.json"]
+    failed = json.loads((out / "manifest.json").read_text())
+    assert failed["status"] == "failed" and failed["error"] == "ValueError: the frame is wrong"
+    assert failed["wall_seconds"] >= 0 and not list(tmp_path.glob(".out.partial-*"))

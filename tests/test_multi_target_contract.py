@@ -139,11 +139,12 @@ def test_targets_with_dots_in_their_names_get_a_preview_each(tmp_path):
     import numpy as np
     from hoi.contract import OutputWriter
 
-    w = OutputWriter(tmp_path / "out", targets=["box.1", "box.2"])
-    for name in ("box.1", "box.2"):
-        for t in range(2):
-            w.write_frame(t, np.zeros((8, 8, 4), np.uint8), np.zeros((8, 8), bool), np.zeros((8, 8), bool),
-                          target=name)
-    w.finish({"status": "succeeded"}, 5.0)
+    with OutputWriter(tmp_path / "out", targets=["box.1", "box.2"]) as w:
+        for name in ("box.1", "box.2"):
+            for t in range(2):
+                w.write_frame(t, np.zeros((8, 8, 4), np.uint8), np.zeros((8, 8), bool), np.zeros((8, 8), bool),
+                              target=name)
+        w.manifest["status"] = "succeeded"
+        w.finish(5.0)
     assert sorted(p.name for p in (tmp_path / "out" / "completed").iterdir()) == ["box.1", "box.1.mp4", "box.2",
                                                                                  "box.2.mp4"]

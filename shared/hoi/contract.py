@@ -30,6 +30,7 @@ import shutil
 import socket
 import struct
 import tempfile
+import time
 from collections.abc import MutableMapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -743,7 +744,10 @@ def _remove_orphaned_stages(out: Path) -> None:
 
 class OutputWriter:
     """Writes an output directory atomically: everything goes to a staging directory that replaces `out`
-    only when the run finished. A failed run leaves `out/manifest.json` saying why, and nothing else."""
+    only when the run finished. Used as a context manager around the run, from the stage's first moment:
+    - an error leaves `out/manifest.json` saying why (its `manifest` with status "failed"), and nothing else;
+    - an interrupt (Ctrl-C, SIGTERM) removes the staging directory and leaves `out` as it was;
+    - `finish` writes `manifest` and puts the staging directory in place of `out`."""
 
     def __init__(self, out: str | os.PathLike, targets: list[str] | None = None,
                  source: str | os.PathLike | None = None):
@@ -755,6 +759,8 @@ class OutputWriter:
         _remove_orphaned_stages(self.out)
         self.stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(self.out)}{os.getpid()}-", dir=self.out.parent))
         self.targets = [None] if targets is None else list(targets)
+        self.started = time.time()
+        self.manifest: dict = {"status": "running", **({"input": str(source)} if source is not None else {})}
         try:
             for target in self.targets:
                 for d in output_dirs(target):
@@ -762,6 +768,20 @@ class OutputWriter:
         except BaseException:
             self.discard()
             raise
+
+    def __enter__(self) -> "OutputWriter":
+        return self
+
+    def __exit__(self, kind, error, traceback) -> bool:
+        if kind is not None and issubclass(kind, Exception):
+            self.manifest.update(status="failed", error=f"{kind.__name__}: {error}", wall_seconds=self.seconds())
+            self.fail()
+        else:  # an interrupt, or a run that left without finishing: nothing half-written stays
+            self.discard()
+        return False
+
+    def seconds(self) -> float:
+        return round(time.time() - self.started, 3)
 
     def write_frame(self, t: int, completed_rgba: np.ndarray, amodal: np.ndarray, occlusion: np.ndarray,
                     target: str | None = None) -> None:
@@ -771,12 +791,12 @@ class OutputWriter:
         (self.stage / amodal_dir / name).write_bytes(encode_png(amodal))
         (self.stage / occlusion_dir / name).write_bytes(encode_png(occlusion))
 
-    def finish(self, manifest: dict, fps: float) -> Path:
+    def finish(self, fps: float) -> Path:
         for target in self.targets:
             completed = self.stage / output_dirs(target)[0]
             # completed/<name>.mp4: not with_suffix, which would make box.1 and box.2 both box.mp4
             write_preview(sorted(completed.glob("*.png")), completed.parent / f"{completed.name}.mp4", fps)
-        (self.stage / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        (self.stage / "manifest.json").write_text(json.dumps(self.manifest, indent=2))
         # the earlier output is renamed aside, not deleted first: an interrupt while thousands of its PNGs go would
         # leave neither it nor this one. Aside, it is a staging directory of this process, removed by a later run if
         # this one is killed before it goes.
@@ -788,15 +808,15 @@ class OutputWriter:
         return self.out
 
     def discard(self) -> None:
-        """An interrupted run: the staging directory goes, `out` stays as it was."""
+        """An interrupted run: the staging directory goes (if finish has not put it in place), `out` stays as it was."""
         shutil.rmtree(self.stage, ignore_errors=True)
 
-    def fail(self, manifest: dict) -> None:
+    def fail(self) -> None:
         shutil.rmtree(self.stage, ignore_errors=True)
         if self.out.exists():
             shutil.rmtree(self.out)
         self.out.mkdir(parents=True)
-        (self.out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        (self.out / "manifest.json").write_text(json.dumps(self.manifest, indent=2))
 
 
 def preview_frame(rgba: np.ndarray) -> np.ndarray:

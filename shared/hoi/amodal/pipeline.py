@@ -542,11 +542,8 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
                  progress: bool = False) -> dict:
     """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not."""
     config = config or PipelineConfig()
-    out = Path(out)
-    writer = OutputWriter(out, source=input_dir)
-    started = time.time()
-    manifest = {"status": "running", "input": str(input_dir)}
-    try:  # from the stage's first moment: an interrupt anywhere after it removes it
+    with OutputWriter(out, source=input_dir) as writer:  # from the stage's first moment (OutputWriter: why)
+        manifest = writer.manifest
         manifest.update(config=asdict(config), versions=versions(), backends=backends(config))
         seq = load_sequence(input_dir)
         bar = None
@@ -570,14 +567,7 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
             bar.close()
         manifest.update(status="succeeded", sequence=seq.name, frames=seq.n_frames, size=[seq.height, seq.width],
                         prompt=seq.prompt, stage_seconds={k: round(v, 4) for k, v in timings.items()},
-                        self_consistency=consistency.result(), wall_seconds=round(time.time() - started, 3))
-        writer.finish(manifest, seq.fps)
-    except Exception as e:
-        manifest.update(status="failed", error=f"{type(e).__name__}: {e}", wall_seconds=round(time.time() - started, 3))
-        writer.fail(manifest)
-        raise
-    except BaseException:  # Ctrl-C or SIGTERM: nothing half-written is left, and an earlier output stays
-        writer.discard()
-        raise
+                        self_consistency=consistency.result(), wall_seconds=writer.seconds())
+        writer.finish(seq.fps)
     return manifest
 

@@ -138,11 +138,9 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
         return run_sequence(input_dir, out, config, progress)
     from ..eval.consistency import SelfConsistency
 
-    started = time.time()
     targets = list_targets(input_dir)
-    writer = OutputWriter(out, targets=[t.name for t in targets], source=input_dir)
-    manifest = {"status": "running", "input": str(input_dir)}
-    try:  # from the stage's first moment: an interrupt anywhere after it removes it
+    with OutputWriter(out, targets=[t.name for t in targets], source=input_dir) as writer:  # OutputWriter: why
+        manifest = writer.manifest
         manifest.update(config=asdict(config), versions=versions(), backends=backends(config))
         seqs = [load_sequence(input_dir, target=t.name) for t in targets]
         kept = KeptInputs()  # one store for all: frames are decoded once for every target (masks are keyed by target)
@@ -175,15 +173,8 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
         manifest.update(status="succeeded", sequence=first.name.rsplit("/", 1)[0], frames=first.n_frames,
                         size=[first.height, first.width], targets=entries,
                         stage_seconds={k: round(v, 4) for k, v in timer.seconds.items()},
-                        wall_seconds=round(time.time() - started, 3))
-        writer.finish(manifest, first.fps)
-    except Exception as e:
-        manifest.update(status="failed", error=f"{type(e).__name__}: {e}", wall_seconds=round(time.time() - started, 3))
-        writer.fail(manifest)
-        raise
-    except BaseException:  # Ctrl-C or SIGTERM: nothing half-written is left, and an earlier output stays
-        writer.discard()
-        raise
+                        wall_seconds=writer.seconds())
+        writer.finish(first.fps)
     return manifest
 
 
