@@ -30,3 +30,18 @@ def test_eval_of_a_single_target_output_is_unchanged(tiny_seq, tmp_path, capsys)
     assert main(["eval", str(tiny_seq), str(out), "--json", str(tmp_path / "s.json")]) == 0
     assert capsys.readouterr().out.startswith("IoU ")
     assert json.loads((tmp_path / "s.json").read_text())["frames"] == 16
+
+
+def test_a_targets_reconstruction_that_fails_is_in_its_entry(tmp_path, capsys):
+    """Three frames give the box one training view: the completion of both targets succeeded, the box's splat did
+    not, and the box's entry of the manifest says why (the run stops there, with the command's error)."""
+    seq, out = tmp_path / "seq", tmp_path / "out"
+    assert main(["synth", str(seq), "--targets", "object,human", "--frames", "3", "--size", "96x72"]) == 0
+    assert main(["run", str(seq), "--out", str(out), "--quiet", "--reconstruct"]) == 2
+    assert "1 training view(s)" in capsys.readouterr().err
+    manifest = json.loads((out / "manifest.json").read_text())
+    box, person = manifest["targets"]
+    assert manifest["status"] == "succeeded" and box["name"] == "box"
+    assert box["reconstruction"]["status"] == "failed" and "1 training view(s)" in box["reconstruction"]["error"]
+    assert "reconstruction" not in person and sorted(p.name for p in (out / "completed").iterdir()) == [
+        "box", "box.mp4", "person", "person.mp4"]

@@ -38,6 +38,19 @@ def test_cli_run_and_eval(tiny_seq, tmp_path):
     assert json.loads((tmp_path / "scores.json").read_text())["frames"] == 16
 
 
+def test_run_says_which_of_frames_and_video_it_reads_and_eval_refuses_an_output_of_more_frames(tiny_seq, tmp_path):
+    import shutil
+
+    seq, out = tmp_path / "in", tmp_path / "out"
+    shutil.copytree(tiny_seq, seq)
+    (seq / "video.mp4").write_bytes(b"not read")
+    r = _hoi("run", seq, "--out", out, "--quiet")
+    assert r.returncode == 0 and "both frames/ and video.mp4; reading frames/" in r.stderr
+    shutil.copy(out / "completed" / "00000.png", out / "completed" / "00016.png")  # as another, longer input's
+    r = _hoi("eval", seq, out)
+    assert r.returncode == 2 and "completed: 17 frames, but the input has 16" in r.stderr
+
+
 def test_cli_bad_input_is_a_clear_error(tmp_path):
     (tmp_path / "in").mkdir()
     r = _hoi("run", tmp_path / "in", "--out", tmp_path / "out")

@@ -146,6 +146,9 @@ def cmd_run(args) -> int:
 
         recon = recon_config(_fields_file(args.recon_config, "reconstruction", '{"iterations": 2000}'))
         _check_camera(args.input)
+    if (Path(args.input) / "frames").is_dir() and (Path(args.input) / "video.mp4").is_file():
+        print(f"hoi run: note: {args.input} has both frames/ and video.mp4; reading frames/, not the video",
+              file=sys.stderr)
     manifest = run_input(args.input, args.out, _config(args), progress=not args.quiet)
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
@@ -276,9 +279,14 @@ def cmd_eval(args) -> int:
             if seq.target is not None:
                 print(f"{seq.target}: no {missing[-1]} to score against")
             continue
+        made = Path(args.output) / output_dirs(seq.target)[0]
+        extra = sum(not p.name.startswith(".") for p in made.glob("*.png")) - seq.n_frames if made.is_dir() else 0
+        if extra > 0:  # fewer are named below, as the first one missing
+            raise InputError(f"{made}: {seq.n_frames + extra} frames, but the input has {seq.n_frames}: an output "
+                             "of another input?")
         scorer = SequenceScorer(seq)
         for t in range(seq.n_frames):
-            path = Path(args.output) / output_dirs(seq.target)[0] / frame_name(t)
+            path = made / frame_name(t)
             img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             if img is None or img.ndim != 3 or img.shape[2] != 4:
                 raise InputError(f"{path}: missing or not an RGBA image")

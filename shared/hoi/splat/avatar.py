@@ -46,6 +46,7 @@ from .reconstruction import (
     _carry_optimizer,
     optimization,
     _seed,
+    check_views,
     full_frame_camera,
     make_view,
     masked_scores,
@@ -399,9 +400,7 @@ def reconstruct_avatar(frames: Callable[[int], np.ndarray], body, K: np.ndarray,
     if train_t is None or held is None:
         train_t, held = split_frames(body.n_frames, fps, cfg)
     views, verts = avatar_views(frames, train_t, K, body, cfg.crop)
-    if len(views) < 2:
-        raise ValueError(f"{name}: {len(views)} training view(s) with a visible target; need at least 2 "
-                         "(a longer clip, or more of its frames with the target in view)")
+    check_views(views, name)
     bar = None
     if progress:
         from tqdm import tqdm

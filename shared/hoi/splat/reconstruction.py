@@ -308,6 +308,13 @@ def split_frames(n_frames: int, fps: float, cfg: ReconConfig) -> tuple[list[int]
     return train_t, held
 
 
+def check_views(views: list, name: str) -> None:
+    """A splat (or an avatar) is fitted to at least two views of the target."""
+    if len(views) < 2:
+        raise ValueError(f"{name}: {len(views)} training view(s) with a visible target; need at least 2 "
+                         "(a longer clip, or more of its frames with the target in view)")
+
+
 class Stopped(Exception):
     """Training was stopped by its should_stop callback."""
 
@@ -320,9 +327,7 @@ def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarra
     `reference(t) -> (rgb, mask)` (ground truth where there is some, else the completed frames themselves)."""
     train_t, held = split_frames(n_frames, fps, cfg)
     views = [v for v in (make_view(t, frames(t), K, poses[t], cfg.crop) for t in train_t) if v is not None]
-    if len(views) < 2:
-        raise ValueError(f"{name}: {len(views)} training view(s) with a visible target; need at least 2 "
-                         "(a longer clip, or more of its frames with the target in view)")
+    check_views(views, name)
     bar = None
     if progress:
         from tqdm import tqdm
