@@ -316,10 +316,10 @@ def cmd_bench_amodal(args) -> int:
         shared_data,
     )
 
-    if args.suite == "real" and not args.data and shared_data() is None:
-        print("hoi bench amodal --suite real: skipped: ../shared/data (or HOI_SHARED_DATA) is not here")
+    if args.suite != "synthetic" and not args.data and shared_data() is None:
+        print(f"hoi bench amodal --suite {args.suite}: skipped: ../shared/data (or HOI_SHARED_DATA) is not here")
         return 0
-    rows = REAL_ROWS if args.suite == "real" else AMODAL_ROWS
+    rows = AMODAL_ROWS if args.suite == "synthetic" else REAL_ROWS
     if args.row:
         unknown = [r for r in args.row if r not in rows]
         if unknown:
@@ -525,9 +525,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="procedural object: points/ with an estimator's errors (scale, offset, noise, a missing part; "
                    "the exact ones go to gt/points/) (default), or exact; procedural human: body.npz likewise (scale, "
                    "offset, per-frame jitter; the exact one in gt/body.npz)")
-    s.add_argument("--occluder", choices=("bars", "hand"), default="bars",
-                   help="with --from-video: 'bars', the articulated figure sweeping across the target (default), or "
-                   "'hand', a hand that grips the target, moves with it and slides slowly across it")
+    s.add_argument("--occluder", choices=("bars", "hand", "grip"), default="bars",
+                   help="with --from-video: 'bars', the articulated figure sweeping across the target (default); "
+                   "'hand', a hand that grips the target, moves with it and slides slowly across it; 'grip', the "
+                   "hand holding it at one place for the whole clip, so a part is never seen")
     s.set_defaults(func=cmd_synth)
 
     e = sub.add_parser("eval", help="score an output directory against the input's ground truth")
@@ -539,9 +540,10 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
     ba = b.add_parser("amodal", help="ablation table on the synthetic suite or given sequences")
     ba.add_argument("--data", action="append", help="sequence directory with gt/ (repeatable; default: the suite's)")
-    ba.add_argument("--suite", choices=("synthetic", "real"), default="synthetic",
+    ba.add_argument("--suite", choices=("synthetic", "real", "grip"), default="synthetic",
                     help="synthetic: procedural sequences (default); real: the DAVIS sequences of ../shared/data with "
-                    "the bars and the hand occluder, no points (skipped when ../shared is not there)")
+                    "the bars and the hand occluder, no points (skipped when ../shared is not there); grip: the same "
+                    "held by a hand that never moves off them")
     ba.add_argument("--row", action="append", help="run only this row (repeatable; default: every row of the suite)")
     ba.add_argument("--work", help="where the suite's sequences, and the copies some rows need (a segmenter's noisy "
                     "masks), are made and kept (default: a temporary directory)")

@@ -2,6 +2,7 @@ import numpy as np
 from hoi.amodal.btf_warping import WarpedSupport
 from hoi.amodal.occlusion import (
     alpha_shape_mask,
+    boundary_fill,
     identify_occlusion,
     mesh_mask,
     project_points,
@@ -135,3 +136,33 @@ def test_the_silhouette_is_closed_across_the_occluder_as_over_the_whole_frame():
             np.testing.assert_array_equal(silhouette_closure(visible, occluder, max_radius), expected)
             bridged += int(expected.any())
     assert bridged > 20  # most cases close something across the bar
+
+
+def test_a_wide_occluder_is_filled_from_its_edge():
+    """A palm of 120 px over the middle of a car is filled (the closure bridges 80 px at most); the fingers that reach
+    past the car's roof, with background round them, are not; where the palm's edge is half car, half background,
+    the filled part ends between them."""
+    import cv2
+    from hoi.amodal.btf_warping import dilate
+
+    H, W = 240, 400
+    car = np.zeros((H, W), bool)
+    car[80:200, 40:360] = True
+    palm = np.zeros((H, W), np.uint8)
+    cv2.ellipse(palm, (200, 140), (60, 50), 0, 0, 360, 1, -1)
+    for x in (170, 200, 230):
+        cv2.line(palm, (x, 100), (x, 40), 1, 14)  # the fingers reach 40 px past the roof
+    occluder = palm > 0
+    visible = car & ~occluder
+    assert not silhouette_closure(visible, occluder)[140, 200]  # too wide to bridge
+    filled = boundary_fill(visible, occluder)
+    assert not (filled & ~occluder).any()
+    hidden = car & occluder
+    assert (filled & hidden).sum() > 0.97 * hidden.sum()  # the palm's part of the car
+    assert (filled & ~car).sum() < 0.1 * (occluder & ~car).sum()  # the fingers above the roof stay background
+    # the car's end under the palm: target to its left, background to its right
+    end = car.copy()
+    end[:, 200:] = False
+    got = boundary_fill(end & ~occluder, occluder)
+    assert got[140, 170] and not got[140, 230]
+    assert not dilate(boundary_fill(np.zeros((H, W), bool), occluder), 1).any()  # no target anywhere: nothing

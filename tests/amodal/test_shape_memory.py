@@ -122,7 +122,43 @@ def test_memory_is_kept_only_under_the_grown_occluder():
                                 lambda k: (still, still), occluder_dilation=3)
     for t in range(1, n):
         grown = dilate(occluders[t], 3)
-        shape, colour, has = memory.project(t, (0, H, 0, W))
+        shape, observed, colour, has = memory.project(t, (0, H, 0, W))
         assert shape[grown].any() and has[grown].any()  # the bar hides target that other frames saw
-        for kept in (shape, colour, has):
+        assert observed[grown].all() and not (shape & ~observed).any()  # every point under it was seen earlier
+        for kept in (shape, observed, colour, has):
             assert not kept[~grown].any()
+
+
+def test_a_part_no_frame_saw_is_filled_from_the_occluders_edge(tmp_path, monkeypatch):
+    """A palm wider and taller than the closure bridges (2 x 40 px) holds the middle of a box for the whole clip, its fingers
+    reaching past the box's top: no frame saw what it hides, so the box's edge all round the palm tells."""
+    import cv2
+    import hoi.amodal.pipeline as pipeline
+
+    rng = np.random.default_rng(1)
+    n, h, w = 12, 190, 300
+    texture = (rng.uniform(0, 1, (130, 220, 3)) * 255).astype(np.uint8)
+    for t in range(n):
+        x0, y0 = 20 + 2 * t, 30
+        frame = np.full((h, w, 3), 70, np.uint8)
+        frame[y0:y0 + 130, x0:x0 + 220] = texture
+        amodal = np.zeros((h, w), bool)
+        amodal[y0:y0 + 130, x0:x0 + 220] = True
+        palm = np.zeros((h, w), np.uint8)
+        cv2.ellipse(palm, (x0 + 110, y0 + 70), (60, 45), 0, 0, 360, 1, -1)
+        for dx in (-24, 0, 24):
+            cv2.line(palm, (x0 + 110 + dx, y0 + 40), (x0 + 110 + dx, 4), 1, 12)
+        occ = palm > 0
+        composite = frame.copy()
+        composite[occ] = (200, 170, 140)
+        _write(tmp_path / "seq" / "frames" / frame_name(t), composite)
+        _write(tmp_path / "seq" / "masks" / "target" / frame_name(t), amodal & ~occ)
+        _write(tmp_path / "seq" / "masks" / "occluder" / frame_name(t), occ)
+        _write(tmp_path / "seq" / "gt" / "amodal" / frame_name(t), amodal)
+        _write(tmp_path / "seq" / "gt" / "target_rgb" / frame_name(t), frame)
+    (tmp_path / "seq" / "meta.json").write_text(json.dumps({"prompt": "a box", "fps": 10}))
+    seq = load_sequence(tmp_path / "seq")
+    ours = _score(seq, range(n))
+    assert ours["coverage"] > 95 and ours["iou"] > 97  # the fingers above the box are not claimed
+    monkeypatch.setattr(pipeline, "boundary_fill", lambda visible, occluder: np.zeros_like(visible))
+    assert _score(seq, range(n))["coverage"] < 50  # without it: the closure alone does not reach across the palm

@@ -10,6 +10,8 @@ def test_real_suite_skips_cleanly_without_shared_data(monkeypatch, capsys):
     monkeypatch.setattr(amodal, "shared_data", lambda: None)
     assert main(["bench", "amodal", "--suite", "real"]) == 0
     assert "skipped" in capsys.readouterr().out
+    assert main(["bench", "amodal", "--suite", "grip"]) == 0
+    assert "--suite grip: skipped" in capsys.readouterr().out
 
 
 def test_real_rows_run_on_a_given_sequence(tiny_seq, tmp_path, capsys):
@@ -62,6 +64,8 @@ def test_a_seed_draws_the_real_suite_with_new_occluders(tmp_path):
         sa, sb = load_sequence(a), load_sequence(b)
         np.testing.assert_array_equal(sa.gt_amodal(3), sb.gt_amodal(3))  # the same target
         assert (sa.occluder_mask(3) != sb.occluder_mask(3)).any()  # behind another occluder
+    grip = amodal.real_suite(tmp_path / "w", tmp_path / "data", occluders=("grip",))
+    assert [d.name for d in grip] == ["car-roundabout-grip"] and load_sequence(grip[0]).occluder_mask(3).any()
 
 
 def test_seed_is_for_the_suites_own_sequences(tiny_seq, capsys):

@@ -81,17 +81,22 @@ def test_noisy_masks_differ_keep_the_layout_and_never_overlap(tiny_seq, tmp_path
     assert changed > 100
 
 
-def test_hand_occluder_grips_the_target_for_many_frames(tmp_path):
-    """A target drifting right; the hand follows it, so the same side stays hidden for most of the clip."""
-    H, W, T = 90, 160, 20
+def _drifting_target(src, H, W, T):
+    """frames/ and masks/ of a red box drifting right by 2 px a frame, at rows 30-70, columns 30 + 2t .. 90 + 2t."""
     for t in range(T):
         frame = np.full((H, W, 3), 90, np.uint8)
         mask = np.zeros((H, W), bool)
         mask[30:70, 30 + 2 * t:90 + 2 * t] = True
         frame[mask] = (200, 60, 60)
         for d, img in (("frames", frame), ("masks", mask)):
-            (tmp_path / "src" / d).mkdir(parents=True, exist_ok=True)
-            (tmp_path / "src" / d / frame_name(t)).write_bytes(encode_png(img))
+            (src / d).mkdir(parents=True, exist_ok=True)
+            (src / d / frame_name(t)).write_bytes(encode_png(img))
+
+
+def test_hand_occluder_grips_the_target_for_many_frames(tmp_path):
+    """A target drifting right; the hand follows it, so the same side stays hidden for most of the clip."""
+    H, W, T = 90, 160, 20
+    _drifting_target(tmp_path / "src", H, W, T)
     out = synth_from_video(tmp_path / "src" / "frames", tmp_path / "src" / "masks", tmp_path / "out", occluder="hand")
     seq = load_sequence(out)
     ratios = json.loads((out / "meta.json").read_text())["occlusion_ratio"]
@@ -101,3 +106,21 @@ def test_hand_occluder_grips_the_target_for_many_frames(tmp_path):
         np.testing.assert_array_equal(seq.gt_amodal(t), seq.target_mask(t) | (seq.gt_amodal(t) & seq.occluder_mask(t)))
     m = hand_mask(80, 45, 30, 0.0, H, W)
     assert m[45, 80] and not m[0, 0] and 0.05 < m.mean() < 0.3
+
+
+def test_grip_holds_one_part_of_the_target_hidden_for_the_whole_clip(tmp_path):
+    """The grip follows the target and never slides: in the target's own coordinates some of it is hidden in every
+    frame. The sliding hand leaves nothing hidden in all of them."""
+    H, W, T = 90, 160, 20
+    _drifting_target(tmp_path / "src", H, W, T)
+    never = {}
+    for occluder in ("grip", "hand"):
+        out = synth_from_video(tmp_path / "src" / "frames", tmp_path / "src" / "masks", tmp_path / occluder,
+                               occluder=occluder)
+        seq = load_sequence(out)
+        hidden = np.ones((40, 60), bool)  # the target's own pixels, hidden in every frame so far
+        for t in range(T):
+            assert not (seq.target_mask(t) & seq.occluder_mask(t)).any()
+            hidden &= seq.occluder_mask(t)[30:70, 30 + 2 * t:90 + 2 * t]
+        never[occluder] = hidden.mean()
+    assert never["grip"] > 0.05 and never["hand"] == 0

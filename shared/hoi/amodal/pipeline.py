@@ -38,6 +38,7 @@ from .fusion_attention import LOCAL_WINDOW, fuse
 from .fusion_attention import MODES as ATTENTION_MODES
 from .occlusion import (
     alpha_shape_mask,
+    boundary_fill,
     identify_occlusion,
     mesh_mask,
     project_points,
@@ -321,13 +322,13 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         body_shape = True
     if config.masks == "gt":
         gt_amodal = seq.gt_amodal(t)
-    remembered = None
+    remembered = observed = None
     if win.memory is not None and gt_amodal is None and not (body_shape and config.motion == "target"):
         # the memory's shape, kept where the grown occluder is: the part of the target no frame of the window may show.
         # Not for a person whose mesh is the shape and moves the layer: a map carried for dozens of frames along a
         # mesh's piecewise motion tears where an arm passes the torso (IoU 95.1 -> 91.4% on the synthetic human);
         # its colour still fills what no neighbour saw
-        remembered = win.memory.project(t, (0, H, 0, W))[0]
+        remembered, observed = win.memory.project(t, (0, H, 0, W))[:2]
     timer.add("occlusion", t0)
     roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
                [bbox(m) for m in (projected_full, gt_amodal, remembered) if m is not None], H, W, config.roi_margin)
@@ -356,11 +357,15 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         projected = projected_full[sl].copy() if projected_full is not None else np.zeros_like(vis_r)
         if box is not None:  # None: no occluder in the roi, nothing hidden
             b = np.s_[box[0] - roi[0]:box[1] - roi[0], box[2] - roi[2]:box[3] - roi[2]]
-            # where no neighbour of the window observed a point: the clip's memory, and the silhouette closed
-            # across the occluder for what no frame showed (closed over the roi: it bridges from up to 2 x 40 px)
+            # where no neighbour of the window observed a point: the clip's memory; the silhouette closed across the
+            # occluder (closed over the roi: it bridges from up to 2 x 40 px), which only adds where the target shows
+            # on both sides, so it stands even where the memory saw background (the memory's sightings of a thin
+            # target drift: bmx-trees-hand IoU 81.5 -> 75.3% without it there); and, where no frame of the clip
+            # observed a point at all, the occluder's edge carried inwards, for what is too wide to bridge
             unobserved = silhouette_closure(vis_r, occ_dilated)[b]
             if remembered is not None:
-                unobserved |= remembered[box[0]:box[1], box[2]:box[3]]
+                kept = np.s_[box[0]:box[1], box[2]:box[3]]
+                unobserved |= remembered[kept] | (boundary_fill(vis_r, occ_dilated)[b] & ~observed[kept])
             projected[b] |= temporal_projected_mask(support, vis_r[b], occ_r[b],
                                                     occluder_dilation=config.occluder_dilation, unobserved=unobserved)
         union, occl = identify_occlusion(vis_r, occ_r, projected, config.occluder_dilation)
@@ -397,7 +402,7 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
     t0 = timer.add("fusion_attention", t0)
     memory_rgb = memory_valid = None
     if win.memory is not None:
-        _, memory_rgb, memory_valid = win.memory.project(t, masks.roi)
+        _, _, memory_rgb, memory_valid = win.memory.project(t, masks.roi)
     req = CompletionRequest(
         frame=frame[sl], occludee=frame[sl] * union[..., None], occlusion_mask=occl,
         occluder_mask=dilate(win.occluder[t][sl], config.occluder_dilation), union_mask=union,

@@ -15,7 +15,8 @@ the window's vote weights its neighbours), so a frame whose motion went astray h
 passes' evidence is added: the last sighting before t and the first after it.
 
 The result is kept only where it is used, over the box of frame t's grown occluder: the shape (the memory's
-M_projected, where no points/ exist) and the colour (for hidden points that no neighbour of the window saw), a few
+M_projected, where no points/ exist), whether any frame observed the point at all (where none did, a shape prior
+decides: occlusion.boundary_fill) and the colour (for hidden points that no neighbour of the window saw), a few
 KB a frame compressed. A job-level step: it reads every frame's masks and colours, holds one canvas per pass and the
 per-frame results, and depends on the whole clip and nothing else, so every chunk of a job sees the same memory and
 the output does not depend on the chunking.
@@ -42,7 +43,7 @@ class ShapeMemory:
     grown occluder only (what frame t may not show; zero elsewhere)."""
 
     boxes: np.ndarray  # int64 [T, 4]; y0 == y1 where nothing is kept
-    packed: list[bytes]  # zlib of [h, w, 5] uint8: shape, R, G, B, has_colour
+    packed: list[bytes]  # zlib of [h, w, 5] uint8: shape (0 never observed, 1 background, 2 target), R, G, B, has_colour
     # the last frame unpacked: occlusion identification and completion each read frame t's memory in turn
     _last: tuple = field(default=(None, None), repr=False, compare=False)
 
@@ -63,25 +64,28 @@ class ShapeMemory:
         return cls(np.asarray(a["boxes"], np.int64),
                    [data[e - s:e] for s, e in zip(a["sizes"].tolist(), ends.tolist())])
 
-    def project(self, t: int, roi: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(shape bool [h, w], colour uint8 [h, w, 3], has_colour bool [h, w]) of frame t over roi = (y0, y1, x0, x1):
-        nothing outside the kept box."""
+    def project(self, t: int, roi: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(shape bool [h, w], observed bool [h, w], colour uint8 [h, w, 3], has_colour bool [h, w]) of frame t over
+        roi = (y0, y1, x0, x1): nothing outside the kept box. Observed: some frame saw the point, as target or as
+        background."""
         y0, y1, x0, x1 = roi
         shape = np.zeros((y1 - y0, x1 - x0), bool)
+        observed = np.zeros_like(shape)
         colour = np.zeros((y1 - y0, x1 - x0, 3), np.uint8)
         has = np.zeros((y1 - y0, x1 - x0), bool)
         b0, b1, c0, c1 = self.boxes[t].tolist()
         iy0, iy1, ix0, ix1 = max(y0, b0), min(y1, b1), max(x0, c0), min(x1, c1)
         if iy0 >= iy1 or ix0 >= ix1:
-            return shape, colour, has
+            return shape, observed, colour, has
         last, kept = self._last  # read once: two threads may share the memory
         if last != t:
             kept = np.frombuffer(zlib.decompress(self.packed[t]), np.uint8).reshape(b1 - b0, c1 - c0, 5)
             self._last = (t, kept)
         src = kept[iy0 - b0:iy1 - b0, ix0 - c0:ix1 - c0]
         dst = np.s_[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0]
-        shape[dst], colour[dst], has[dst] = src[..., 0] > 0, src[..., 1:4], src[..., 4] > 0
-        return shape, colour, has
+        shape[dst], observed[dst] = src[..., 0] > 1, src[..., 0] > 0
+        colour[dst], has[dst] = src[..., 1:4], src[..., 4] > 0
+        return shape, observed, colour, has
 
 
 class _Pass:
@@ -234,7 +238,7 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
         back = np.frombuffer(zlib.decompress(kept.pop(t)), np.float16).reshape(-1, 5 if colours else 2)
         target, seen = target[inside] + back[:, 0], seen[inside] + back[:, 1]
         out = np.zeros((y1 - y0, x1 - x0, 5), np.uint8)
-        out[inside, 0] = (seen > 1e-6) & (target >= MIN_SHARE * seen)
+        out[inside, 0] = (seen > 1e-6) * (1 + (target >= MIN_SHARE * seen))
         if colours:
             colour = colour[inside] + back[:, 2:5]
             out[inside, 1:4] = np.clip(np.rint(colour / np.maximum(target, 1e-6)[:, None] * 255), 0, 255)

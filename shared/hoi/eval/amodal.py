@@ -1,7 +1,8 @@
 """The amodal benchmark (a command, not a timed test): `hoi bench amodal`, the ablation table.
 
-Two suites. "synthetic": procedural sequences with exact ground truth (the default). "real": the DAVIS sequences of
+Three suites. "synthetic": procedural sequences with exact ground truth (the default). "real": the DAVIS sequences of
 ../shared/data, each with both composited occluders (bars, hand), without points/: what a user's footage gives.
+"grip": the same sequences held by a hand that never moves off them, so a part is never seen (synth.from_video).
 Every (method, sequence) pair runs in a fresh child process, so its peak memory is its own. Only this benchmark and
 `hoi eval` read gt/, apart from the rows named as upper bounds, oracles or ceilings.
 """
@@ -65,7 +66,8 @@ REAL_ROWS: dict[str, dict] = {
     "ceiling: hidden shape from t±1's true masks, registered in-sample": {ADJACENT_TRUTH: True},
 }
 REAL_SEQUENCES = ("bmx-trees", "car-roundabout", "drift-chicane", "blackswan")
-OCCLUDERS = ("bars", "hand")
+# the occluders composited over the DAVIS sequences, by suite
+SUITE_OCCLUDERS = {"real": ("bars", "hand"), "grip": ("grip",)}
 
 
 def shared_data() -> Path | None:
@@ -78,7 +80,8 @@ def shared_data() -> Path | None:
     return None
 
 
-def real_suite(root: Path, data: Path, seed: int = 0) -> list[Path]:
+def real_suite(root: Path, data: Path, seed: int = 0,
+               occluders: tuple[str, ...] = SUITE_OCCLUDERS["real"]) -> list[Path]:
     """The DAVIS sequences of `data` with each occluder composited, made once under root. The occluders' tracks and
     textures are drawn from `seed`: 0 is the development suite, the one every constant was chosen on."""
     from ..synth.from_video import synth_from_video
@@ -88,7 +91,7 @@ def real_suite(root: Path, data: Path, seed: int = 0) -> list[Path]:
         src = data / f"davis-{name}"
         if not src.is_dir():
             continue
-        for occ in OCCLUDERS:
+        for occ in occluders:
             d = root / (f"{name}-{occ}" if seed == 0 else f"{name}-{occ}-seed{seed}")
             if not (d / "meta.json").is_file():
                 synth_from_video(src / "frames", src / "masks", d, seed=seed, occluder=occ)
@@ -253,20 +256,20 @@ def _variant(d: Path, cfg: dict, work: Path) -> Path | None:
 def bench_amodal(data: list[Path] | None = None, rows: dict[str, dict] | None = None, progress: bool = True,
                  suite: str = "synthetic", work: Path | None = None, seed: int = 0) -> dict:
     """The table of `rows` over the sequences `data`, or over the suite's own, made under `work` (default a temporary
-    directory) with the copies some rows need. The real suite needs ../shared/data: ValueError when it is not there.
-    `seed` draws the suite's own sequences: the real suite's occluders, the synthetic scenes 3 seed .. 3 seed + 2.
+    directory) with the copies some rows need. The real and grip suites need ../shared/data: ValueError when it is not
+    there. `seed` draws the suite's own sequences: their occluders, the synthetic scenes 3 seed .. 3 seed + 2.
     Seed 0 is the development suite; any other gives sequences no constant was chosen on."""
-    rows = rows or (REAL_ROWS if suite == "real" else AMODAL_ROWS)
+    rows = rows or (AMODAL_ROWS if suite == "synthetic" else REAL_ROWS)
     tmp = None
     if work is None:
         tmp = tempfile.TemporaryDirectory(prefix="hoi-bench-")
         work = Path(tmp.name)
     if not data:
-        if suite == "real":
+        if suite != "synthetic":
             shared = shared_data()
             if shared is None:
-                raise ValueError("the real suite needs ../shared/data (or HOI_SHARED_DATA); it is not here")
-            data = real_suite(Path(work), shared, seed)
+                raise ValueError(f"the {suite} suite needs ../shared/data (or HOI_SHARED_DATA); it is not here")
+            data = real_suite(Path(work), shared, seed, SUITE_OCCLUDERS[suite])
         else:
             data = synthetic_suite(Path(work), seeds=tuple(3 * seed + i for i in range(3)))
     results = {}

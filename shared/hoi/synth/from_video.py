@@ -1,11 +1,13 @@
 """Real footage with a target mask, plus a synthetic occluder composited over the target, so the hidden pixels are
 known (they are the original frame).
 
-Two occluders, for the two ways a target is hidden in human-object interaction:
+Three occluders, for the ways a target is hidden in human-object interaction:
 - "bars": the articulated figure of scene.py sweeping back and forth across the target (limbs like bars); every part
   of the target is seen again within a few frames.
 - "hand": a palm with fingers that grips the target, moves with it, and slides slowly across it over the clip, so
   a part stays hidden for dozens of frames (what a hand holding an object does).
+- "grip": the same hand holding the target at one place for the whole clip (from its middle to its edge, drawn from
+  the seed), so a part is never seen: only a shape prior can tell it.
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ from .scene import (
     render,
 )
 
-OCCLUDERS = ("bars", "hand")
+OCCLUDERS = ("bars", "hand", "grip")
 
 
 def hand_mask(cx: float, cy: float, size: float, angle: float, height: int, width: int) -> np.ndarray:
@@ -83,18 +85,20 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
     ph = rng.uniform(0, 2 * np.pi, 3)
     z = 3.0
     stats = []
-    if occluder == "hand":  # skin with texture that moves with the hand, so flow can follow it
+    if occluder in ("hand", "grip"):  # skin with texture that moves with the hand, so flow can follow it
         skin = procedural_texture(rng, 256, base=rng.uniform((0.55, 0.35, 0.25), (0.9, 0.7, 0.55)), stripes=True)
         yy, xx = np.mgrid[:H, :W].astype(np.float32)
         side = rng.choice((-1.0, 1.0))  # which way it slides
         grip = rng.uniform(-0.15, 0.15)  # where across the target's height it holds
+        # where along the target's width it is, as a share of the width from the middle: sliding, or held there
+        held = rng.uniform(0.0, 0.42) if occluder == "grip" else None
     for t in range(T):
         cy, cx, bh, bw = boxes[t]
         s = t / max(T - 1, 1)
         frame = cv2.cvtColor(cv2.imread(str(frame_files[t])), cv2.COLOR_BGR2RGB)
-        if occluder == "hand":
+        if occluder in ("hand", "grip"):
             size = 0.45 * min(bw, 1.6 * bh)
-            hx, hy = cx + side * (0.3 - 0.6 * s) * bw, cy + grip * bh
+            hx, hy = cx + side * ((0.3 - 0.6 * s) if held is None else held) * bw, cy + grip * bh
             angle = 0.35 * np.sin(2 * np.pi * s + ph[0]) + (0 if side > 0 else np.pi / 8)
             occ = hand_mask(hx, hy, size, angle, H, W)
             ca, sa = np.cos(angle), np.sin(angle)
