@@ -547,7 +547,8 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
                  progress: bool = False) -> dict:
     """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not."""
     config = config or PipelineConfig()
-    with OutputWriter(out, source=input_dir) as writer:  # from the stage's first moment (OutputWriter: why)
+    # from the stage's first moment: OutputWriter says what an error or an interrupt leaves
+    with OutputWriter(out, source=input_dir) as writer:
         manifest = writer.manifest
         manifest.update(config=asdict(config), versions=versions(), backends=backends(config))
         seq = load_sequence(input_dir)

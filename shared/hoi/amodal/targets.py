@@ -139,7 +139,8 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
     from ..eval.consistency import SelfConsistency
 
     targets = list_targets(input_dir)
-    with OutputWriter(out, targets=[t.name for t in targets], source=input_dir) as writer:  # OutputWriter: why
+    # from the stage's first moment: OutputWriter says what an error or an interrupt leaves
+    with OutputWriter(out, targets=[t.name for t in targets], source=input_dir) as writer:
         manifest = writer.manifest
         manifest.update(config=asdict(config), versions=versions(), backends=backends(config))
         seqs = [load_sequence(input_dir, target=t.name) for t in targets]
