@@ -62,7 +62,37 @@ def test_video_input_matches_frames(seq_copy, tmp_path):
     shutil.rmtree(seq_copy / "frames")
     seq = load_sequence(seq_copy)
     assert (seq.n_frames, seq.height, seq.width) == (16, h, w)
-    assert seq.frame(5).shape == (h, w, 3) and seq.frame(2).shape == (h, w, 3)  # a backwards seek reopens
+    assert seq.frame(5).shape == (h, w, 3) and seq.frame(2).shape == (h, w, 3)
+
+
+def test_a_video_read_backwards_is_decoded_twice_not_once_per_step(seq_copy, monkeypatch):
+    """The shape memory's backward pass reads the clip last to first: past the reader's cache the video is decoded
+    once more into a raw copy, not from the start again for every step back (quadratic in the clip's length)."""
+    from hoi import contract
+    from conftest import video_clip
+
+    clip = video_clip(seq_copy, seq_copy.parent / "clip", 16)
+    decodes, VideoCapture = [], cv2.VideoCapture
+
+    class Counted:  # not a subclass: a Python subclass of cv2.VideoCapture crashed a later test when collected
+        def __init__(self, path):
+            self.cap = VideoCapture(path)
+
+        def read(self):
+            decodes.append(1)
+            return self.cap.read()
+
+        def release(self):
+            self.cap.release()
+
+    monkeypatch.setattr(contract.cv2, "VideoCapture", Counted)
+    reader = contract._VideoReader(clip / "video.mp4", keep=2)
+    forward = [reader.read(t) for t in range(16)]
+    backward = [reader.read(t) for t in range(15, -1, -1)][::-1]
+    assert all(np.array_equal(a, b) for a, b in zip(forward, backward))
+    assert len(decodes) <= 2 * 16 + 1  # one failed read ends the copy
+    with pytest.raises(InputError, match="cannot decode frame 16"):
+        reader.read(16)
 
 
 def test_failed_run_leaves_only_a_manifest(seq_copy, tmp_path):

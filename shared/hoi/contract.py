@@ -210,7 +210,7 @@ class Sequence:
     def frame(self, t: int) -> np.ndarray:
         """RGB uint8 [H, W, 3]."""
         if self.frame_files is None:
-            return self._video.read(t)
+            return self._keep("frames", t, lambda: self._video.read(t))
         return self._keep("frames", t, lambda: _read_image(self.frame_files[t], self.height, self.width))
 
     def target_mask(self, t: int) -> np.ndarray:
@@ -312,7 +312,11 @@ def read_mask(path: Path, height: int | None = None, width: int | None = None) -
 
 
 class _VideoReader:
-    """Sequential decoder with a small cache; seeking backwards reopens, because container seeks are not exact."""
+    """The frames of a video.mp4, in any order. Read forwards, it decodes in sequence and keeps the last `keep`
+    frames. The first read further back decodes the whole video once more into an unnamed temporary file of raw
+    frames (frames x H x W x 3 bytes of disk, gone when the reader is), and every later read comes from there.
+    Container seeks are not exact, and decoding from the start again for each step back (what this did before)
+    made the shape memory's backward pass quadratic in the clip's length: 5 decodes a frame at 288 frames."""
 
     def __init__(self, path: Path, keep: int = 32):
         self.path = path
@@ -320,15 +324,24 @@ class _VideoReader:
         self._cap = None
         self._next = 0
         self._cache: dict[int, np.ndarray] = {}
+        self._spill = None  # the temporary file, once a read went back past the cache
+        self._spilled = 0  # frames in it
+        self._shape: tuple[int, int, int] | None = None
 
     def _open(self):
+        if self._cap is not None:
+            self._cap.release()
         self._cap = cv2.VideoCapture(str(self.path))
         self._next = 0
 
     def read(self, t: int) -> np.ndarray:
-        if t in self._cache:
+        if self._spill is None and t in self._cache:
             return self._cache[t]
-        if self._cap is None or t < self._next:
+        if self._spill is None and self._cap is not None and t < self._next:
+            self._spill_all()
+        if self._spill is not None:
+            return self._from_spill(t)
+        if self._cap is None:
             self._open()
         while self._next <= t:
             ok, img = self._cap.read()
@@ -339,6 +352,37 @@ class _VideoReader:
             for old in [k for k in self._cache if k < self._next - self.keep]:
                 del self._cache[old]
         return self._cache[t]
+
+    def _spill_all(self) -> None:
+        spill = tempfile.TemporaryFile(prefix="hoi-video-")
+        try:
+            self._open()
+            while True:
+                ok, img = self._cap.read()
+                if not ok:
+                    break
+                rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+                if self._shape is None:
+                    self._shape = rgb.shape
+                elif rgb.shape != self._shape:  # raw frames are found by their index: one size for all
+                    raise InputError(f"{self.path}: frame {self._next} is {rgb.shape[1]}x{rgb.shape[0]}, "
+                                     f"frame 0 {self._shape[1]}x{self._shape[0]}")
+                spill.write(rgb.tobytes())
+                self._next += 1
+        except BaseException:
+            spill.close()
+            raise
+        self._spill, self._spilled = spill, self._next
+        self._cap.release()
+        self._cap, self._cache = None, {}
+
+    def _from_spill(self, t: int) -> np.ndarray:
+        if not 0 <= t < self._spilled:
+            raise InputError(f"{self.path}: cannot decode frame {t}")
+        rgb = np.empty(self._shape, np.uint8)
+        self._spill.seek(t * rgb.nbytes)
+        self._spill.readinto(memoryview(rgb).cast("B"))
+        return rgb
 
 
 def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> tuple[int, int, int, float]:

@@ -187,9 +187,8 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
     uint8 (None: shape only), motions(k) -> the target layer's pair motions k -> k+1 and k+1 -> k.
 
     The backward pass runs first and keeps its evidence over each frame's box (compressed); the forward pass adds it
-    and keeps the result. The backward pass reads frames last to first: a data-contract directory of frames (what the
-    service stores) reads in any order; a video.mp4 is decoded again from the start for each step back past its
-    reader's cache."""
+    and keeps the result. The backward pass reads frames last to first (a video.mp4 is then read from a raw copy of its
+    frames: contract._VideoReader)."""
     H, W = size
     padding = (int(round(pad * H)), int(round(pad * W)))
     margin = max(8, int(round(margin * max(H, W))))
