@@ -219,11 +219,16 @@ def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp
     theirs = tmp_path / "thesis"
     theirs.mkdir()
     (theirs / "chapter1.tex").write_text("mine too")
+    web_app = tmp_path / "app"  # a manifest.json that is not a run's
+    web_app.mkdir()
+    (web_app / "manifest.json").write_text('{"name": "my app", "start_url": "/"}')
     for out, said in ((a_file, "is a file"), (theirs, "not empty and not an earlier output"),
+                      (web_app, "not an earlier output"),
                       (seq_copy, "holds the input"), (seq_copy.parent, "holds the input")):
         with pytest.raises(InputError, match=said):
             run_sequence(seq_copy, out)
     assert a_file.read_text() == "mine" and (theirs / "chapter1.tex").read_text() == "mine too"
+    assert json.loads((web_app / "manifest.json").read_text())["name"] == "my app"
     assert load_sequence(seq_copy).n_frames == 16 and not list(tmp_path.glob(".*.partial-*"))
     link = tmp_path / "link"
     link.symlink_to(theirs)

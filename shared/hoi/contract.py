@@ -758,10 +758,19 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
         src, dst = Path(source).resolve(), out.resolve()
         if dst == src or dst in src.parents:
             raise InputError(f"{out}: holds the input {source}; writing the output there would replace it")
-    if (out.is_dir() and not (out / "manifest.json").is_file()
-            and any(not p.name.startswith(".") for p in out.iterdir())):
-        raise InputError(f"{out}: not empty and not an earlier output (it has no manifest.json); the output replaces "
-                         "its directory whole, so name a new or empty one")
+    if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()) and not _earlier_output(out):
+        raise InputError(f"{out}: not empty and not an earlier output (it has no manifest.json of a run's); the "
+                         "output replaces its directory whole, so name a new or empty one")
+
+
+def _earlier_output(out: Path) -> bool:
+    """Whether out/manifest.json is a run's: a JSON object whose status is one a run or a job writes. A web app's or a
+    package's manifest.json is common, and taking it for ours would replace the folder that holds it."""
+    try:
+        manifest = json.loads((out / "manifest.json").read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(manifest, dict) and manifest.get("status") in ("succeeded", "failed", "cancelled")
 
 
 def _stage_prefix(out: Path) -> str:
