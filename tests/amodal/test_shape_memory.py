@@ -97,6 +97,9 @@ def test_memory_is_bounded_by_its_canvas_and_round_trips(held_seq):
     again = ShapeMemory.unpack(packed)
     for a, b in zip(memory.project(20, (0, H, 0, W)), again.project(20, (0, H, 0, W))):
         np.testing.assert_array_equal(a, b)
+    older = {k: v for k, v in packed.items() if k != "format"}  # as a worker of format 1 stored it
+    with pytest.raises(ValueError, match="format 1, this code reads format 2"):
+        ShapeMemory.unpack(older)
     assert clip_memory(seq, PipelineConfig(memory=False), stored.__getitem__) is None
     assert clip_memory(seq, PipelineConfig(motion="flow"), stored.__getitem__) is None
 

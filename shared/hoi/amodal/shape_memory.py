@@ -32,6 +32,10 @@ import numpy as np
 
 from .btf_warping import PairMotion, bbox, dilate
 
+# what pack() writes, stored by a job's memory stage and read by its masking and inpainting workers: a new meaning of
+# the packed bytes gets a new number, so that a worker of another version refuses it instead of misreading it
+# (format 2: the shape channel says never observed / background / target; format 1 was a bool)
+FORMAT = 2
 MIN_SHARE = 0.5  # a point is target when at least this weighted share of the evidence there saw target
 FORGET = 0.3  # share of the old evidence that a new observation of a point replaces
 
@@ -55,11 +59,15 @@ class ShapeMemory:
 
     def pack(self) -> dict[str, np.ndarray]:
         sizes = np.array([len(p) for p in self.packed], np.int64)
-        return {"boxes": self.boxes, "sizes": sizes,
+        return {"format": np.array(FORMAT), "boxes": self.boxes, "sizes": sizes,
                 "data": np.frombuffer(b"".join(self.packed), np.uint8) if self.packed else np.zeros(0, np.uint8)}
 
     @classmethod
     def unpack(cls, a: dict[str, np.ndarray]) -> "ShapeMemory":
+        made = int(a["format"]) if "format" in a else 1  # format 1 had no number
+        if made != FORMAT:
+            raise ValueError(f"shape memory of format {made}, this code reads format {FORMAT}: it was made by "
+                             "another version of hoi (a job whose workers run different versions)")
         data, ends = a["data"].tobytes(), np.cumsum(a["sizes"])
         return cls(np.asarray(a["boxes"], np.int64),
                    [data[e - s:e] for s, e in zip(a["sizes"].tolist(), ends.tolist())])
