@@ -62,6 +62,22 @@ def _whole(least: int, what: str):
 _count, _seed = _whole(1, "a count"), _whole(0, "a seed")
 
 
+def _fps(text: str) -> float:
+    try:
+        fps = float(text)
+    except ValueError:
+        fps = math.nan
+    if not math.isfinite(fps) or fps <= 0:
+        raise argparse.ArgumentTypeError(f"a frame rate is a number > 0 such as 30, not {text!r}")
+    return fps
+
+
+def _text(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty prompt; say what the target is, such as 'a car'")
+    return text.strip()
+
+
 def _fields_file(path, what: str, example: str) -> dict:
     """The JSON object of `what` fields in file `path` ({} without one), or an error that names the file."""
     if not path:
@@ -246,7 +262,9 @@ def cmd_synth(args) -> int:
     if args.from_video:
         frames, masks = args.from_video
         out = synth_from_video(frames, masks, args.out, seed=args.seed, max_frames=args.frames,
-                               occluder=args.occluder)
+                               occluder=args.occluder, prompt=args.prompt or "the target", fps=args.fps or 30.0)
+    elif args.prompt is not None or args.fps is not None:
+        raise ValueError("--prompt and --fps go with --from-video (a procedural sequence has its own)")
     elif args.targets:
         from .synth.multi import synth_targets
 
@@ -529,6 +547,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --from-video: 'bars', the articulated figure sweeping across the target (default); "
                    "'hand', a hand that grips the target, moves with it and slides slowly across it; 'grip', the "
                    "hand holding it at one place for the whole clip, so a part is never seen")
+    s.add_argument("--prompt", type=_text, help="with --from-video: what the target is, for meta.json (default 'the "
+                   "target'; a diffusion completer is steered by it)")
+    s.add_argument("--fps", type=_fps, help="with --from-video: the footage's frame rate, for meta.json (default 30)")
     s.set_defaults(func=cmd_synth)
 
     e = sub.add_parser("eval", help="score an output directory against the input's ground truth")

@@ -124,3 +124,28 @@ def test_grip_holds_one_part_of_the_target_hidden_for_the_whole_clip(tmp_path):
             hidden &= seq.occluder_mask(t)[30:70, 30 + 2 * t:90 + 2 * t]
         never[occluder] = hidden.mean()
     assert never["grip"] > 0.05 and never["hand"] == 0
+
+
+def test_synth_from_video_writes_the_prompt_and_frame_rate_it_is_given(tmp_path):
+    import subprocess
+    import sys
+
+    _drifting_target(tmp_path / "src", 90, 160, 4)
+
+    def synth(*args):
+        return subprocess.run([sys.executable, "-m", "hoi.cli", "synth", *map(str, args)], capture_output=True,
+                              text=True)
+
+    frames, masks = tmp_path / "src" / "frames", tmp_path / "src" / "masks"
+    r = synth("--from-video", frames, masks, tmp_path / "out", "--prompt", "a red box", "--fps", "25")
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((tmp_path / "out" / "meta.json").read_text())
+    assert (meta["prompt"], meta["fps"]) == ("a red box", 25.0)
+    r = synth("--from-video", frames, masks, tmp_path / "out2", "--fps", "0")
+    assert r.returncode == 2 and "a frame rate is a number > 0" in r.stderr and not (tmp_path / "out2").exists()
+    r = synth(tmp_path / "out3", "--prompt", "a box")
+    assert r.returncode == 2 and "--prompt and --fps go with --from-video" in r.stderr
+    assert not (tmp_path / "out3").exists()
+    defaults = synth_from_video(frames, masks, tmp_path / "out4")
+    meta = json.loads((defaults / "meta.json").read_text())
+    assert (meta["prompt"], meta["fps"]) == ("the target", 30.0)

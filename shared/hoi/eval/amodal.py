@@ -65,7 +65,8 @@ REAL_ROWS: dict[str, dict] = {
     "propagation, flow on occluder-free frames (oracle)": {ORACLE_FLOW: True},
     "ceiling: hidden shape from t±1's true masks, registered in-sample": {ADJACENT_TRUTH: True},
 }
-REAL_SEQUENCES = ("bmx-trees", "car-roundabout", "drift-chicane", "blackswan")
+REAL_SEQUENCES = {"bmx-trees": "a person riding a bicycle", "car-roundabout": "a car", "drift-chicane": "a car",
+                  "blackswan": "a swan"}  # the DAVIS sequences of ../shared/data, and what each one's target is
 # the occluders composited over the DAVIS sequences, by suite
 SUITE_OCCLUDERS = {"real": ("bars", "hand"), "grip": ("grip",)}
 
@@ -87,14 +88,14 @@ def real_suite(root: Path, data: Path, seed: int = 0,
     from ..synth.from_video import synth_from_video
 
     dirs = []
-    for name in REAL_SEQUENCES:
+    for name, prompt in REAL_SEQUENCES.items():
         src = data / f"davis-{name}"
         if not src.is_dir():
             continue
         for occ in occluders:
             d = root / (f"{name}-{occ}" if seed == 0 else f"{name}-{occ}-seed{seed}")
             if not (d / "meta.json").is_file():
-                synth_from_video(src / "frames", src / "masks", d, seed=seed, occluder=occ)
+                synth_from_video(src / "frames", src / "masks", d, seed=seed, occluder=occ, prompt=prompt, fps=24.0)
             dirs.append(d)
     return dirs
 

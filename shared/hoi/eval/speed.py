@@ -38,7 +38,7 @@ def bench_speed_real(sequences=("car-roundabout", "drift-chicane", "blackswan"),
     """The same on the real 854x480 sequences of ../shared/data with a composited occluder ([] when it is absent):
     real footage costs more than the procedural scene (larger targets, more mask registration, the memory)."""
     from ..synth.from_video import synth_from_video
-    from .amodal import shared_data
+    from .amodal import REAL_SEQUENCES, shared_data
 
     shared = shared_data()
     if shared is None:
@@ -48,6 +48,7 @@ def bench_speed_real(sequences=("car-roundabout", "drift-chicane", "blackswan"),
         for name in sequences:
             src = shared / f"davis-{name}"
             if src.is_dir():
-                d = synth_from_video(src / "frames", src / "masks", Path(tmp) / name, occluder=occluder)
+                d = synth_from_video(src / "frames", src / "masks", Path(tmp) / name, occluder=occluder,
+                                     prompt=REAL_SEQUENCES.get(name, "the target"), fps=24.0)
                 rows.append({"sequence": f"{name}-{occluder}", **bench_speed(data=d, config=config)})
     return rows

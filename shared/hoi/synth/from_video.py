@@ -52,10 +52,10 @@ def hand_mask(cx: float, cy: float, size: float, angle: float, height: int, widt
 
 
 def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | Path, seed: int = 0,
-                     prompt: str = "a person riding a bicycle", max_frames: int | None = None,
-                     occluder: str = "bars") -> Path:
-    """Composite an occluder ("bars" or "hand", see above) over real footage's target; hidden pixels keep their
-    true values."""
+                     prompt: str = "the target", max_frames: int | None = None, occluder: str = "bars",
+                     fps: float = 30.0) -> Path:
+    """Composite an occluder ("bars", "hand" or "grip", see above) over real footage's target; hidden pixels keep
+    their true values. prompt and fps go to meta.json: what the target is, and the footage's frame rate."""
     if occluder not in OCCLUDERS:
         raise ValueError(f"occluder {occluder!r}; expected one of {', '.join(OCCLUDERS)}")
     frames_dir, masks_dir = Path(frames_dir), Path(masks_dir)
@@ -124,6 +124,6 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
         _write_png(out / "gt" / "target_rgb" / name, frame)
         stats.append(float((masks[t] & occ).sum() / max(masks[t].sum(), 1)))
     name = f"{frames_dir.parent.name}-{occluder}{seed}"
-    (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": 24, "name": name,
+    (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": fps, "name": name,
                                                "occlusion_ratio": [round(r, 4) for r in stats]}))
     return out
