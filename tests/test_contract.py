@@ -94,6 +94,30 @@ def test_a_video_read_backwards_is_decoded_twice_not_once_per_step(seq_copy, mon
     with pytest.raises(InputError, match="cannot decode frame 16"):
         reader.read(16)
 
+    # a disk that fills up while the copy is made: an error that says where, and a reader that still reads right
+    TemporaryFile = contract.tempfile.TemporaryFile
+
+    class Full:
+        def __init__(self, *a, **kw):
+            self.file, self.writes = TemporaryFile(*a, **kw), 0
+
+        def write(self, data):
+            self.writes += 1
+            if self.writes > 3:
+                raise OSError(28, "No space left on device")
+            return self.file.write(data)
+
+        def close(self):
+            self.file.close()
+
+    monkeypatch.setattr(contract.tempfile, "TemporaryFile", Full)
+    reader = contract._VideoReader(clip / "video.mp4", keep=2)
+    assert all(np.array_equal(reader.read(t), forward[t]) for t in range(10))
+    with pytest.raises(RuntimeError, match="video.mp4: cannot keep a raw copy .* set TMPDIR"):
+        reader.read(1)
+    monkeypatch.setattr(contract.tempfile, "TemporaryFile", TemporaryFile)
+    assert all(np.array_equal(reader.read(t), forward[t]) for t in [10, 11, 15, 3, 0])
+
 
 def test_failed_run_leaves_only_a_manifest(seq_copy, tmp_path):
     out = tmp_path / "out"
@@ -229,6 +253,13 @@ def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp
             run_sequence(seq_copy, out)
     assert a_file.read_text() == "mine" and (theirs / "chapter1.tex").read_text() == "mine too"
     assert json.loads((web_app / "manifest.json").read_text())["name"] == "my app"
+    from hoi.contract import check_output_dir
+
+    fetched = tmp_path / "fetched"  # what the service client fetched of a job that had not ended
+    fetched.mkdir()
+    (fetched / "manifest.json").write_text('{"status": "queued", "id": "abc"}')
+    (fetched / "completed.tar").write_bytes(b"")
+    check_output_dir(fetched)  # an earlier output: replaced by the next
     assert load_sequence(seq_copy).n_frames == 16 and not list(tmp_path.glob(".*.partial-*"))
     link = tmp_path / "link"
     link.symlink_to(theirs)

@@ -31,6 +31,7 @@ import socket
 import struct
 import tempfile
 import time
+import weakref
 from collections.abc import MutableMapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -329,10 +330,27 @@ class _VideoReader:
         self._shape: tuple[int, int, int] | None = None
 
     def _open(self):
-        if self._cap is not None:
-            self._cap.release()
+        self._close_capture()
         self._cap = cv2.VideoCapture(str(self.path))
         self._next = 0
+
+    def _close_capture(self):
+        if self._cap is not None:
+            self._cap.release()
+        self._cap = None
+
+    def _decode(self) -> np.ndarray | None:
+        """The next frame (None at the end); the frame number it is counts only once it is returned."""
+        ok, img = self._cap.read()
+        if not ok:
+            return None
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        if self._shape is None:
+            self._shape = rgb.shape
+        elif rgb.shape != self._shape:  # raw frames are found by their index: one size for all
+            raise InputError(f"{self.path}: frame {self._next} is {rgb.shape[1]}x{rgb.shape[0]}, frame 0 "
+                             f"{self._shape[1]}x{self._shape[0]}")
+        return rgb
 
     def read(self, t: int) -> np.ndarray:
         if self._spill is None and t in self._cache:
@@ -344,37 +362,36 @@ class _VideoReader:
         if self._cap is None:
             self._open()
         while self._next <= t:
-            ok, img = self._cap.read()
-            if not ok:
+            rgb = self._decode()
+            if rgb is None:
                 raise InputError(f"{self.path}: cannot decode frame {self._next}")
-            self._cache[self._next] = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            self._cache[self._next] = rgb
             self._next += 1
             for old in [k for k in self._cache if k < self._next - self.keep]:
                 del self._cache[old]
         return self._cache[t]
 
     def _spill_all(self) -> None:
-        spill = tempfile.TemporaryFile(prefix="hoi-video-")
+        spill = None
         try:
+            spill = tempfile.TemporaryFile(prefix="hoi-video-")
             self._open()
-            while True:
-                ok, img = self._cap.read()
-                if not ok:
-                    break
-                rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-                if self._shape is None:
-                    self._shape = rgb.shape
-                elif rgb.shape != self._shape:  # raw frames are found by their index: one size for all
-                    raise InputError(f"{self.path}: frame {self._next} is {rgb.shape[1]}x{rgb.shape[0]}, "
-                                     f"frame 0 {self._shape[1]}x{self._shape[0]}")
+            while (rgb := self._decode()) is not None:
                 spill.write(rgb.tobytes())
                 self._next += 1
-        except BaseException:
-            spill.close()
+        except BaseException as e:
+            if spill is not None:
+                spill.close()
+            self._close_capture()  # the next read starts again from frame 0; the cache still holds
+            if isinstance(e, OSError):  # a full disk, most likely: say which video and where
+                raise RuntimeError(f"{self.path}: cannot keep a raw copy of its frames (to read it backwards) in "
+                                   f"{tempfile.gettempdir()}, at frame {self._next}; set TMPDIR to a disk with "
+                                   f"room: {e}") from None
             raise
         self._spill, self._spilled = spill, self._next
-        self._cap.release()
-        self._cap, self._cache = None, {}
+        weakref.finalize(self, spill.close)
+        self._close_capture()
+        self._cache = {}
 
     def _from_spill(self, t: int) -> np.ndarray:
         if not 0 <= t < self._spilled:
@@ -770,7 +787,9 @@ def _earlier_output(out: Path) -> bool:
         manifest = json.loads((out / "manifest.json").read_text())
     except (OSError, UnicodeDecodeError, ValueError):
         return False
-    return isinstance(manifest, dict) and manifest.get("status") in ("succeeded", "failed", "cancelled")
+    # a job's states too: the service client fetches a job's manifest whatever its state
+    return isinstance(manifest, dict) and manifest.get("status") in ("queued", "running", "succeeded", "failed",
+                                                                     "cancelled")
 
 
 def _stage_prefix(out: Path) -> str:

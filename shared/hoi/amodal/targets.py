@@ -145,8 +145,8 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
         manifest.update(config=asdict(config), versions=versions(), backends=backends(config))
         seqs = [load_sequence(input_dir, target=t.name) for t in targets]
         kept = KeptInputs()  # one store for all: frames are decoded once for every target (masks are keyed by target)
-        for seq in seqs:
-            seq.decoded = kept
+        for seq in seqs:  # and one video reader: a video read backwards is copied once, not once a target
+            seq.decoded, seq._video = kept, seqs[0]._video
         bar = None
         if progress:
             from tqdm import tqdm
