@@ -38,6 +38,14 @@ def test_cli_run_and_eval(tiny_seq, tmp_path):
     assert json.loads((tmp_path / "scores.json").read_text())["frames"] == 16
 
 
+def test_run_shows_the_progress_of_each_stage(tiny_seq, tmp_path):
+    """The flow and the memory come before the first completed frame: each has its bar, not a bar standing at 0."""
+    r = _hoi("run", tiny_seq, "--out", tmp_path / "out")
+    assert r.returncode == 0, r.stderr
+    for shown in ("flow: 100%", "15/15", "memory: 100%", "32/32", "completing: 100%", "16/16"):
+        assert shown in r.stderr, shown
+
+
 def test_run_says_which_of_frames_and_video_it_reads_and_eval_refuses_an_output_of_more_frames(tiny_seq, tmp_path):
     import shutil
 

@@ -438,14 +438,20 @@ def pair_motions(seq: Sequence, config: PipelineConfig, pairs: range,
     return dict(timer.seconds)
 
 
-def clip_memory(seq: Sequence, config: PipelineConfig, motions: MotionSource) -> ShapeMemory | None:
+# progress(stage, total): one step of a stage of `total` steps is done (a progress bar; see StageBar)
+Progress = Callable[[str, int], None]
+
+
+def clip_memory(seq: Sequence, config: PipelineConfig, motions: MotionSource,
+                progress: Progress | None = None, stage: str = "memory") -> ShapeMemory | None:
     """The job-level step between flow and masking: the shape memory of the whole clip, from every frame's masks and
     colours and every pair motion (None when config.memory is off or the motion is raw flow)."""
     if not config.memory or config.motion == "flow" or seq.n_frames < 2:
         return None
     return build_shape_memory(seq.n_frames, (seq.height, seq.width),
                               lambda t: (seq.target_mask(t), seq.occluder_mask(t)), seq.frame, motions,
-                              config.occluder_dilation)
+                              config.occluder_dilation,
+                              on_step=None if progress is None else lambda: progress(stage, 2 * seq.n_frames))
 
 
 class KeptInputs(dict):
@@ -464,7 +470,8 @@ class KeptInputs(dict):
 
 
 def _in_process(seq: Sequence, config: PipelineConfig, timer: StageTimer, motions: MotionSource | None,
-                memory: ShapeMemory | None) -> tuple[Sequence, MotionSource | None, ShapeMemory | None]:
+                memory: ShapeMemory | None, progress: Progress | None = None
+                ) -> tuple[Sequence, MotionSource | None, ShapeMemory | None]:
     """In-process (no motions handed in: the whole clip is ours), the pair motions of the whole clip first, then its
     shape memory; a chunk of a job gets both from the job's flow and memory stages. The sequence comes back reading
     through a KeptInputs when it kept nothing itself (each frame would be decoded four times)."""
@@ -473,12 +480,17 @@ def _in_process(seq: Sequence, config: PipelineConfig, timer: StageTimer, motion
     if seq.decoded is None:
         seq = replace(seq, decoded=KeptInputs())
     found: dict[int, tuple[PairMotion, PairMotion]] = {}
-    for stage, seconds in pair_motions(seq, config, range(seq.n_frames - 1),
-                                       lambda k, f, b: found.__setitem__(k, (f, b))).items():
+
+    def keep(k: int, forward: PairMotion, backward: PairMotion) -> None:
+        found[k] = (forward, backward)
+        if progress is not None:
+            progress("flow", seq.n_frames - 1)
+
+    for stage, seconds in pair_motions(seq, config, range(seq.n_frames - 1), keep).items():
         if stage != "write":  # handing a pair to `found` is not a stage of the method
             timer.seconds[stage] += seconds
     t0 = time.perf_counter()
-    memory = clip_memory(seq, config, found.__getitem__)
+    memory = clip_memory(seq, config, found.__getitem__, progress)
     timer.add("memory", t0)
     return seq, found.__getitem__, memory
 
@@ -502,16 +514,18 @@ def identify_frames(seq: Sequence, config: PipelineConfig, core: range, on_frame
 def complete_frames(seq: Sequence, config: PipelineConfig, core: range | None = None,
                     on_frame: Callable[[FrameResult], None] | None = None,
                     should_stop: Callable[[], bool] | None = None, motions: MotionSource | None = None,
-                    masks: Callable[[int], FrameMasks] | None = None, memory: ShapeMemory | None = None) -> dict:
+                    masks: Callable[[int], FrameMasks] | None = None, memory: ShapeMemory | None = None,
+                    progress: Progress | None = None) -> dict:
     """Run the method on core frames `core` (default: all) and hand each FrameResult to on_frame, in order.
-    Returns per-stage seconds. `should_stop` is checked at every frame boundary (cancellation).
+    Returns per-stage seconds. `should_stop` is checked at every frame boundary (cancellation); `progress` hears of
+    each step of the in-process flow and memory stages (completed frames are on_frame's).
 
     In-process, every step runs here. A chunked job passes what its earlier stages stored: `motions` (flow stage),
     `memory` (memory stage) and `masks` (masking stage); the result is the same bytes either way.
     """
     _check(seq, config)
     timer = StageTimer()
-    seq, motions, memory = _in_process(seq, config, timer, motions, memory)
+    seq, motions, memory = _in_process(seq, config, timer, motions, memory, progress)
     win = _Window(seq, config, timer, motions, memory)
     from ..models.backends import make_completer
 
@@ -543,6 +557,28 @@ def backends(config: PipelineConfig) -> dict:
             "attention": config.attention, "motion": config.motion}
 
 
+class StageBar:
+    """A run's progress, a bar for each stage in turn: "flow" (pairs), "memory" (the clip's two passes, frame by
+    frame), "completing" (frames). A Progress. The flow and the memory come before the first completed frame and
+    take about a third of a run: with one bar for the frames alone, it stood at 0 all that time."""
+
+    def __init__(self):
+        self.stage, self.bar = None, None
+
+    def __call__(self, stage: str, total: int) -> None:
+        if stage != self.stage:
+            from tqdm import tqdm
+
+            self.close()
+            self.stage, self.bar = stage, tqdm(total=total, desc=stage, unit="pair" if stage == "flow" else "frame")
+        self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.stage, self.bar = None, None
+
+
 def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig | None = None,
                  progress: bool = False) -> dict:
     """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not."""
@@ -552,11 +588,7 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
         manifest = writer.manifest
         manifest.update(config=asdict(config), versions=versions(), backends=backends(config))
         seq = load_sequence(input_dir)
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=seq.n_frames, unit="frame", desc="completing")
+        bar = StageBar() if progress else None
 
         from ..eval.consistency import SelfConsistency
 
@@ -566,9 +598,9 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
             writer.write_frame(r.t, r.completed, r.amodal, r.occlusion)
             consistency.add(r.completed)
             if bar is not None:
-                bar.update(1)
+                bar("completing", seq.n_frames)
 
-        timings = complete_frames(seq, config, on_frame=on_frame)
+        timings = complete_frames(seq, config, on_frame=on_frame, progress=bar)
         if bar is not None:
             bar.close()
         manifest.update(status="succeeded", sequence=seq.name, frames=seq.n_frames, size=[seq.height, seq.width],

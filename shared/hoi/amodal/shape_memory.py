@@ -190,9 +190,11 @@ class _Pass:
 def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[int], tuple[np.ndarray, np.ndarray]],
                        frame: Callable[[int], np.ndarray] | None,
                        motions: Callable[[int], tuple[PairMotion, PairMotion]], occluder_dilation: int = 3,
-                       pad: float = 0.25, margin: float = 0.05) -> ShapeMemory:
+                       pad: float = 0.25, margin: float = 0.05,
+                       on_step: Callable[[], None] | None = None) -> ShapeMemory:
     """The memory of a clip of n_frames of size (H, W): masks(t) -> (visible, occluder) bool [H, W], frame(t) -> RGB
-    uint8 (None: shape only), motions(k) -> the target layer's pair motions k -> k+1 and k+1 -> k.
+    uint8 (None: shape only), motions(k) -> the target layer's pair motions k -> k+1 and k+1 -> k; on_step is called
+    after each frame of each pass (2 x n_frames calls: a progress bar).
 
     The backward pass runs first and keeps its evidence over each frame's box (compressed); the forward pass adds it
     and keeps the result. The backward pass reads frames last to first (a video.mp4 is then read from a raw copy of its
@@ -226,6 +228,8 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
             inside = occ[box[0]:box[1], box[2]:box[3]]
             kept[t] = zlib.compress(np.column_stack([target[inside], seen[inside]]
                                                     + ([colour[inside]] if colours else [])).astype(np.float16), 1)
+        if on_step is not None:
+            on_step()
     forward = _Pass(size, padding, margin, colours)
     packed = []
     for t in range(n_frames):
@@ -236,6 +240,8 @@ def build_shape_memory(n_frames: int, size: tuple[int, int], masks: Callable[[in
         if step is not None:
             step.forget()
         forward.observe(visible, ok, frame(t) if colours else None)
+        if on_step is not None:
+            on_step()
         if t not in kept:
             packed.append(b"")
             continue

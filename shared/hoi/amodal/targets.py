@@ -27,6 +27,8 @@ from .pipeline import (
     FrameResult,
     KeptInputs,
     PipelineConfig,
+    Progress,
+    StageBar,
     StageTimer,
     _check,
     _each,
@@ -100,7 +102,8 @@ def _camera(cameras: dict, seq: Sequence, j: int, masks: dict, t: int) -> np.nda
     return cameras[j, t]
 
 
-def prepass(seqs: list[Sequence], config: PipelineConfig, timer: StageTimer) -> list[tuple]:
+def prepass(seqs: list[Sequence], config: PipelineConfig, timer: StageTimer,
+            progress: Progress | None = None) -> list[tuple]:
     """In-process, the job-level steps before masking for every target: the pair motions of the whole clip (one flow
     per pair for all targets) and each target's shape memory. Returns (motions, memory) per target, what
     complete_frames takes from a job's flow and memory stages. With raw flow as the motion (an ablation) nothing is
@@ -112,6 +115,8 @@ def prepass(seqs: list[Sequence], config: PipelineConfig, timer: StageTimer) -> 
     def keep(k, motions):
         for j, m in enumerate(motions):
             found[j][k] = m
+        if progress is not None:
+            progress("flow", seqs[0].n_frames - 1)
 
     for stage, seconds in shared_pair_motions(seqs, config, range(seqs[0].n_frames - 1), keep).items():
         if stage != "write":
@@ -119,7 +124,7 @@ def prepass(seqs: list[Sequence], config: PipelineConfig, timer: StageTimer) -> 
     out = []
     for seq, motions in zip(seqs, found):
         t0 = time.perf_counter()
-        memory = clip_memory(seq, config, motions.__getitem__)
+        memory = clip_memory(seq, config, motions.__getitem__, progress, stage=f"memory of {seq.target}")
         timer.add("memory", t0)
         out.append((motions.__getitem__, memory))
     return out
@@ -147,21 +152,17 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
         kept = KeptInputs()  # one store for all: frames are decoded once for every target (masks are keyed by target)
         for seq in seqs:  # and one video reader: a video read backwards is copied once, not once a target
             seq.decoded, seq._video = kept, seqs[0]._video
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=seqs[0].n_frames * len(seqs), unit="frame", desc="completing")
+        bar = StageBar() if progress else None
         timer = StageTimer()
         entries = []
-        for seq, (motions, memory) in zip(seqs, prepass(seqs, config, timer)):
+        for seq, (motions, memory) in zip(seqs, prepass(seqs, config, timer, bar)):
             consistency = SelfConsistency()
 
             def on_frame(r: FrameResult, target=seq.target, consistency=consistency):
                 writer.write_frame(r.t, r.completed, r.amodal, r.occlusion, target=target)
                 consistency.add(r.completed)
                 if bar is not None:
-                    bar.update(1)
+                    bar("completing", seq.n_frames * len(seqs))
 
             for stage, seconds in complete_frames(seq, config, on_frame=on_frame, motions=motions,
                                                   memory=memory).items():
