@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 from pathlib import Path
 
 JOB_ID = "local"
@@ -103,19 +104,33 @@ def make_app(out: str | Path):
             raise HTTPException(404, f"{path}: not in {out}")
         return FileResponse(target)
 
+    # the input, loaded once while it stays as it was: loading a video.mp4 decodes all of it to count its frames,
+    # and its reader is kept for the next frame (one request at a time: the reader decodes in sequence)
+    loaded: dict = {}
+    one_at_a_time = threading.Lock()
+
+    def input_sequence(source):
+        root = Path(source)
+        stamp = [(p.stat().st_mtime_ns, p.stat().st_size) for p in (root / "frames", root / "video.mp4")
+                 if p.exists()]
+        if loaded.get("key") != (source, stamp):
+            loaded.update(key=(source, stamp), seq=load_sequence(source, check_masks=False, masks=False))
+        return loaded["seq"]
+
     @app.get("/v1/jobs/{job_id}/input/frames/{t}")
     def input_frame(job_id: str, t: int):
         job_or_404(job_id)
         source = json.loads((out / "manifest.json").read_text()).get("input")
-        try:
-            seq = load_sequence(source, check_masks=False, masks=False)
-        except Exception as e:
-            raise HTTPException(404, f"the input {source!r} this output was made from can't be read: {e}") from None
-        if not 0 <= t < seq.n_frames:
-            raise HTTPException(404, f"the input has frames 0..{seq.n_frames - 1}, not {t}")
-        if seq.frame_files is not None:
-            return browser_image(seq.frame_files[t].name, seq.frame_files[t].read_bytes())
-        return Response(encode_png(seq.frame(t)), media_type="image/png")
+        with one_at_a_time:
+            try:
+                seq = input_sequence(source)
+            except Exception as e:
+                raise HTTPException(404, f"the input {source!r} this output was made from can't be read: {e}") from None
+            if not 0 <= t < seq.n_frames:
+                raise HTTPException(404, f"the input has frames 0..{seq.n_frames - 1}, not {t}")
+            if seq.frame_files is not None:
+                return browser_image(seq.frame_files[t].name, seq.frame_files[t].read_bytes())
+            return Response(encode_png(seq.frame(t)), media_type="image/png")
 
     return app
 

@@ -832,7 +832,9 @@ class OutputWriter:
         self.stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(self.out)}{os.getpid()}-", dir=self.out.parent))
         self.targets = [None] if targets is None else list(targets)
         self.started = time.time()
-        self.manifest: dict = {"status": "running", **({"input": str(source)} if source is not None else {})}
+        # the input as an absolute path: `hoi view` reads its frames from wherever it is started
+        self.manifest: dict = {"status": "running",
+                               **({"input": str(Path(source).resolve())} if source is not None else {})}
         try:
             for target in self.targets:
                 for d in output_dirs(target):
