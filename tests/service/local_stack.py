@@ -21,6 +21,34 @@ def hoi(*args, env=None, timeout=240):
 
 
 @contextmanager
+def hoi_view(out, cwd=None):
+    """`hoi view OUT` as a process, once it answers: yields (its page's URL, the base URL of its routes)."""
+    import time
+
+    import httpx
+
+    view = subprocess.Popen([sys.executable, "-m", "hoi.cli", "view", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True, cwd=cwd)
+    try:
+        line = view.stdout.readline()
+        assert line.startswith("hoi view: ") and "http://127.0.0.1:" in line, line
+        url = line.split(" at ")[1].split()[0]
+        base = url.split("/#")[0]
+        deadline = time.time() + 30
+        while True:
+            try:
+                httpx.get(base + "/v1/jobs/local", timeout=2).raise_for_status()
+                break
+            except httpx.HTTPError:
+                assert time.time() < deadline, "hoi view did not answer"
+                time.sleep(0.2)
+        yield url, base
+    finally:
+        os.killpg(view.pid, 15)
+        view.wait(20)
+
+
+@contextmanager
 def running_stack(tmp_path_factory, name: str, redis_db: int, env: dict | None = None, workers: str | None = None):
     import redis
 

@@ -1,14 +1,12 @@
 """`hoi view` serves the input frames of a run from a video.mp4: right in any order, and under concurrent requests
 (the input is loaded once and its reader decodes in sequence, one request at a time)."""
-import subprocess
-import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import httpx
 import numpy as np
 from conftest import video_clip
+from local_stack import hoi_view
 from hoi.amodal.pipeline import run_sequence
 from hoi.contract import load_sequence
 
@@ -21,21 +19,7 @@ def test_view_serves_a_video_inputs_frames_in_any_order_and_at_once(tiny_seq, tm
     assert manifest["status"] == "succeeded" and manifest["input"] == str(clip.resolve())
     seq = load_sequence(clip)
     expected = [seq.frame(t).copy() for t in range(16)]
-    view = subprocess.Popen([sys.executable, "-m", "hoi.cli", "view", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True, cwd="/")
-    try:
-        line = view.stdout.readline()
-        assert line.startswith("hoi view: ") and "http://127.0.0.1:" in line, line
-        base = line.split(" at ")[1].split()[0].split("/#")[0]
-        deadline = time.time() + 30
-        while True:
-            try:
-                httpx.get(base + "/v1/jobs/local", timeout=2).raise_for_status()
-                break
-            except httpx.HTTPError:
-                assert time.time() < deadline, "hoi view did not answer"
-                time.sleep(0.2)
-
+    with hoi_view(out, cwd="/") as (_, base):
         def frame(t: int) -> np.ndarray:
             r = httpx.get(f"{base}/v1/jobs/local/input/frames/{t}", timeout=30)
             r.raise_for_status()
@@ -57,6 +41,3 @@ def test_view_serves_a_video_inputs_frames_in_any_order_and_at_once(tiny_seq, tm
         assert again.n_frames == 8 and np.array_equal(frame(3), again.frame(3))
         r = httpx.get(f"{base}/v1/jobs/local/input/frames/10", timeout=30)
         assert r.status_code == 404 and "frames 0..7" in r.json()["detail"]
-    finally:
-        view.terminate()
-        view.wait(20)

@@ -20,7 +20,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from local_stack import running_stack
+from local_stack import hoi_view, running_stack
 from hoi.eval.consistency import SelfConsistency
 
 REDIS_DB = 10  # this module's own database on a shared Redis (test_service uses 13, the benchmark 14)
@@ -427,21 +427,7 @@ def test_hoi_view_serves_a_run_output(stack, browser, local_run, shots):
     if splat is None:
         pytest.skip("no job on this stack has a splat: run the module whole (test_submit_watch_result_and_3d trains one)")
     (out / "object.splat").write_bytes(splat)
-    view = subprocess.Popen([sys.executable, "-m", "hoi.cli", "view", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    try:
-        line = view.stdout.readline()
-        assert line.startswith("hoi view: ") and "http://127.0.0.1:" in line, line
-        url = line.split(" at ")[1].split()[0]
-        base = url.split("/#")[0]
-        deadline = time.time() + 30
-        while True:
-            try:
-                httpx.get(base + "/v1/jobs/local", timeout=2).raise_for_status()
-                break
-            except httpx.HTTPError:
-                assert time.time() < deadline, "hoi view did not answer"
-                time.sleep(0.2)
+    with hoi_view(out) as (url, base):
         d = _fresh(browser)
         d.get(url)
         _wait(d, lambda d: d.find_element(By.ID, "job-state").text == "succeeded", 20, "the run's state")
@@ -455,9 +441,6 @@ def test_hoi_view_serves_a_run_output(stack, browser, local_run, shots):
         # submitting is the gateway's job: refused with a message saying so
         r = httpx.post(base + "/v1/jobs")
         assert r.status_code == 405 and "hoi stack up" in r.json()["detail"]
-    finally:
-        os.killpg(view.pid, 15)
-        view.wait(20)
 
 
 def test_a_multi_target_job_shows_each_target(stack, browser, shots, tmp_path):
