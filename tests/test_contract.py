@@ -2,6 +2,7 @@ import json
 import os
 import re
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -371,3 +372,65 @@ def test_the_writer_leaves_a_failed_manifest_on_error_and_the_earlier_output_on_
     failed = json.loads((out / "manifest.json").read_text())
     assert failed["status"] == "failed" and failed["error"] == "ValueError: the frame is wrong"
     assert failed["wall_seconds"] >= 0 and not list(tmp_path.glob(".out.partial-*"))
+
+
+DATA = Path(__file__).parent / "data"  # small videos made with ffmpeg (tests/data/README.md)
+
+
+def _masks_for(root: Path, n: int, h: int, w: int) -> None:
+    for kind in ("target", "occluder"):
+        (root / "masks" / kind).mkdir(parents=True)
+        for t in range(n):
+            m = np.zeros((h, w), np.uint8)
+            m[h // 4:h // 2, w // 4:w // 2] = 255 if kind == "target" else 0
+            m[h // 2:3 * h // 4, w // 4:w // 2] = 255 if kind == "occluder" else 0
+            cv2.imwrite(str(root / "masks" / kind / f"{t:05d}.png"), m)
+    (root / "meta.json").write_text('{"prompt": "a green box"}')
+
+
+def test_a_rotated_video_is_read_as_shown_and_masks_drawn_on_it_as_stored_are_refused_saying_why(tmp_path):
+    import subprocess
+    import sys
+
+    stored = tmp_path / "stored"  # 64x48 masks: the video's frames as stored, before its rotation
+    stored.mkdir()
+    shutil.copy(DATA / "rotated_90.mp4", stored / "video.mp4")
+    _masks_for(stored, 16, 48, 64)
+    with pytest.raises(InputError, match="270° display rotation.*masks must be 48x64 as the video is shown, not 64x48"):
+        load_sequence(stored)
+    shown = tmp_path / "shown"
+    shown.mkdir()
+    shutil.copy(DATA / "rotated_90.mp4", shown / "video.mp4")
+    _masks_for(shown, 16, 64, 48)
+    seq = load_sequence(shown)
+    assert (seq.width, seq.height) == (48, 64) and seq.frame(3).shape == (64, 48, 3)
+    r = subprocess.run([sys.executable, "-m", "hoi.cli", "run", str(shown), "--out", str(tmp_path / "out"),
+                        "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "carries a 270° display rotation" in r.stderr and "orientation it is shown in" in r.stderr
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["fps"] == 10.0  # the container's: meta.json gives none
+
+
+def test_a_truncated_or_empty_video_says_so_not_only_that_the_masks_do_not_pair(tmp_path):
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    shutil.copy(DATA / "truncated_6_of_16.mp4", cut / "video.mp4")
+    _masks_for(cut, 16, 48, 64)
+    with pytest.raises(InputError, match="16 masks for 6 frames.*decoded 6 of the 16 frames its container lists"):
+        load_sequence(cut)
+    (cut / "video.mp4").write_bytes(b"")
+    with pytest.raises(InputError, match=r"video.mp4: an empty file \(0 bytes\)"):
+        load_sequence(cut)
+
+
+def test_the_preview_of_an_odd_sized_clip_keeps_every_pixel(tmp_path):
+    """The mp4v writer drops an odd size's last row or column: the preview is padded to even sides."""
+    from hoi.synth.scene import synth_sequence
+
+    seq = synth_sequence(tmp_path / "odd", frames=4, seed=1, size=(97, 129))
+    run_sequence(seq, tmp_path / "out")
+    cap = cv2.VideoCapture(str(tmp_path / "out" / "completed.mp4"))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and frame.shape == (98, 130, 3)

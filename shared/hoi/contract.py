@@ -34,6 +34,7 @@ import time
 import weakref
 from collections.abc import MutableMapping
 from dataclasses import dataclass, field
+from typing import NamedTuple
 from pathlib import Path
 
 import cv2
@@ -402,15 +403,38 @@ class _VideoReader:
         return rgb
 
 
-def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> tuple[int, int, int, float]:
-    """(frame count, height, width, fps) by decoding the whole video once; an undecodable video is an InputError.
+class VideoProbe(NamedTuple):
+    frames: int  # as decoded
+    height: int  # of the decoded frames: rotated as the video's display rotation says
+    width: int
+    fps: float
+    listed: int  # the frame count the container states (0: none), which a truncated file decodes fewer of
+    rotation: int  # the display rotation OpenCV applied, degrees clockwise (0, 90, 180, 270)
+
+
+def video_rotation(path: Path) -> int:
+    """The display rotation of a video (degrees clockwise), which OpenCV applies as it decodes; 0 if none."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        return int(cap.get(cv2.CAP_PROP_ORIENTATION_META)) % 360 if cap.isOpened() else 0
+    finally:
+        cap.release()
+
+
+def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> VideoProbe:
+    """Frame count, size and fps by decoding the whole video once; an undecodable video is an InputError.
     The frame size is checked from the container before the first frame is decoded, the count as it is reached."""
+    if path.is_file() and path.stat().st_size == 0:
+        raise InputError(f"{path}: an empty file (0 bytes)")
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise InputError(f"{path}: cannot open video")
     try:
         fps = cap.get(cv2.CAP_PROP_FPS)
         fps = fps if math.isfinite(fps) and fps > 0 else 30.0
+        listed = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+        listed = int(listed) if math.isfinite(listed) and listed > 0 else 0
+        rotation = int(cap.get(cv2.CAP_PROP_ORIENTATION_META)) % 360
         w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         if limits.max_frame_pixels is not None and w * h > limits.max_frame_pixels:
             raise InputError(f"{path}: video frames are {w}x{h} = {w * h} pixels, over the limit of "
@@ -433,7 +457,7 @@ def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> tuple[int, int, 
         cap.release()
     if n == 0:
         raise InputError(f"{path}: video has no decodable frames")
-    return n, shape[0], shape[1], float(fps)
+    return VideoProbe(n, shape[0], shape[1], float(fps), listed, rotation)
 
 
 def _check_fps(fps, where: Path) -> float:
@@ -594,7 +618,7 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
         raise InputError(f"{meta_path}: field 'name' must be a string of at most {MAX_NAME_CHARS} characters")
 
     frames_dir, video = root / "frames", root / "video.mp4"
-    video_reader = None
+    video_reader = probe = None
     if frames_dir.is_dir():
         frame_files = _list_images(frames_dir)
         if not frame_files:
@@ -610,8 +634,9 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
         fps = _check_fps(meta.get("fps", 30.0), meta_path)
     elif video.is_file():
         frame_files = None
-        n, h, w, vfps = probe_video(video, limits)
-        fps = _check_fps(meta.get("fps", vfps), meta_path)
+        probe = probe_video(video, limits)
+        n, h, w = probe.frames, probe.height, probe.width
+        fps = _check_fps(meta.get("fps", probe.fps), meta_path)
         video_reader = _VideoReader(video)
     else:
         raise InputError(f"{root}: neither frames/ nor video.mp4 found")
@@ -629,7 +654,9 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
                 raise InputError(f"{d}: missing mask directory")
             files = _list_images(d)
             if len(files) != n:
-                raise InputError(f"{d}: {len(files)} masks for {n} frames; frames and masks must pair up")
+                cut = (f" ({video} decoded {n} of the {probe.listed} frames its container lists: a truncated or "
+                       "damaged file?)" if probe is not None and probe.listed > n else "")
+                raise InputError(f"{d}: {len(files)} masks for {n} frames; frames and masks must pair up{cut}")
             if frame_files is not None:
                 for f, m in zip(frame_files, files):
                     if f.stem != m.stem:
@@ -637,11 +664,18 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
             if t is chosen:
                 mask_lists[kind == "occluder"] = files
     if check_masks:
-        for files in mask_lists:
-            for f in files:
-                if f.is_file():
-                    check_image_header(f, limits, h, w, what="mask")
-                read_mask(f, h, w)
+        try:
+            for files in mask_lists:
+                for f in files:
+                    if f.is_file():
+                        check_image_header(f, limits, h, w, what="mask")
+                    read_mask(f, h, w)
+        except InputError as e:
+            if probe is None or probe.rotation not in (90, 270):
+                raise
+            raise InputError(f"{e}; {video} carries a {probe.rotation}° display rotation, which OpenCV applies as it "
+                             f"decodes, so the masks must be {w}x{h} as the video is shown, not {h}x{w} as it is "
+                             "stored (rotate them, or take the rotation off the video)") from None
 
     camera = None
     cam_path = root / camera_file(chosen.name)
@@ -894,7 +928,9 @@ class OutputWriter:
 
 
 def preview_frame(rgba: np.ndarray) -> np.ndarray:
-    """RGBA over a grey checkerboard, as BGR for the video writer."""
+    """RGBA over a grey checkerboard, as BGR for the video writer; padded to even sides (the mp4v writer drops an odd
+    size's last row or column)."""
+    rgba = np.pad(rgba, ((0, rgba.shape[0] % 2), (0, rgba.shape[1] % 2), (0, 0)), mode="edge")
     h, w = rgba.shape[:2]
     yy, xx = np.mgrid[:h, :w]
     board = np.where(((yy // 16 + xx // 16) % 2)[..., None] == 0, 96, 160).astype(np.float32)
@@ -907,10 +943,10 @@ def write_preview(pngs: list[Path], path: Path, fps: float) -> None:
     """Stream the completed frames into an mp4 (mp4v, which every OpenCV build can write)."""
     writer = None
     for p in pngs:
-        rgba = cv2.cvtColor(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGBA)
+        frame = preview_frame(cv2.cvtColor(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGBA))
         if writer is None:
-            h, w = rgba.shape[:2]
+            h, w = frame.shape[:2]
             writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        writer.write(preview_frame(rgba))
+        writer.write(frame)
     if writer is not None:
         writer.release()

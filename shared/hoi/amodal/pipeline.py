@@ -604,7 +604,7 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
         if bar is not None:
             bar.close()
         manifest.update(status="succeeded", sequence=seq.name, frames=seq.n_frames, size=[seq.height, seq.width],
-                        prompt=seq.prompt, stage_seconds={k: round(v, 4) for k, v in timings.items()},
+                        fps=seq.fps, prompt=seq.prompt, stage_seconds={k: round(v, 4) for k, v in timings.items()},
                         self_consistency=consistency.result(), wall_seconds=writer.seconds())
         writer.finish(seq.fps)
     return manifest

@@ -173,7 +173,7 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
             bar.close()
         first = seqs[0]
         manifest.update(status="succeeded", sequence=first.name.rsplit("/", 1)[0], frames=first.n_frames,
-                        size=[first.height, first.width], targets=entries,
+                        size=[first.height, first.width], fps=first.fps, targets=entries,
                         stage_seconds={k: round(v, 4) for k, v in timer.seconds.items()},
                         wall_seconds=writer.seconds())
         writer.finish(first.fps)

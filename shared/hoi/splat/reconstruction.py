@@ -267,7 +267,7 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
     from ..contract import preview_frame
 
     h, w = frames[0].shape[:2]
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w + w % 2, h + h % 2))  # preview_frame's
     for f in frames:
         rgba = f.copy()
         a = rgba[..., 3:4].astype(np.float32) / 255
