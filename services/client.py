@@ -470,6 +470,10 @@ def cmd_submit(args) -> int:
         except ValueError as e:
             raise ValueError(f"{args.config}: not valid JSON ({e})") from None
     progress = not args.quiet
+    from hoi.contract import input_notes
+
+    for note in input_notes(args.input):
+        print(f"hoi submit: note: {note}", file=sys.stderr)
     with Client(args.url, args.key) as c:
         try:
             job = c.submit(args.input, masks=args.masks, prompt=args.prompt, config=config, chunk_size=args.chunk_size,

@@ -407,7 +407,12 @@ def test_a_rotated_video_is_read_as_shown_and_masks_drawn_on_it_as_stored_are_re
     r = subprocess.run([sys.executable, "-m", "hoi.cli", "run", str(shown), "--out", str(tmp_path / "out"),
                         "--quiet"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "carries a 270° display rotation" in r.stderr and "orientation it is shown in" in r.stderr
+    assert "hoi run: note:" in r.stderr and "carries a 270° display rotation" in r.stderr
+    from hoi.contract import input_notes  # what hoi submit says too
+
+    assert input_notes(shown) == [f"{shown / 'video.mp4'} carries a 270° display rotation, which is applied as it "
+                                  "is read: its masks must be in the orientation it is shown in"]
+    assert input_notes(stored.parent / "no such input") == []
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
     assert manifest["fps"] == 10.0  # the container's: meta.json gives none
 

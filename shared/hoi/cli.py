@@ -10,7 +10,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .contract import InputError, video_rotation
+from .contract import InputError, input_notes
 from .models.hub import MODELS
 
 
@@ -162,14 +162,8 @@ def cmd_run(args) -> int:
 
         recon = recon_config(_fields_file(args.recon_config, "reconstruction", '{"iterations": 2000}'))
         _check_camera(args.input)
-    video = Path(args.input) / "video.mp4"
-    if (Path(args.input) / "frames").is_dir() and video.is_file():
-        print(f"hoi run: note: {args.input} has both frames/ and video.mp4; reading frames/, not the video",
-              file=sys.stderr)
-    elif video.is_file() and (rotation := video_rotation(video)):
-        # a 180-degree turn leaves the size as it was: nothing else would show masks drawn on the stored frames
-        print(f"hoi run: note: {video} carries a {rotation}° display rotation, which is applied as it is read: its "
-              "masks must be in the orientation it is shown in", file=sys.stderr)
+    for note in input_notes(args.input):
+        print(f"hoi run: note: {note}", file=sys.stderr)
     manifest = run_input(args.input, args.out, _config(args), progress=not args.quiet)
     stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
     print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")

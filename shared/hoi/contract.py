@@ -421,6 +421,19 @@ def video_rotation(path: Path) -> int:
         cap.release()
 
 
+def input_notes(root: str | os.PathLike) -> list[str]:
+    """What to tell a user, before it runs, about how an input directory will be read (hoi run, hoi submit)."""
+    root = Path(root)
+    video = root / "video.mp4"
+    if (root / "frames").is_dir() and video.is_file():
+        return [f"{root} has both frames/ and video.mp4; reading frames/, not the video"]
+    if video.is_file() and (rotation := video_rotation(video)):
+        # a 180-degree turn leaves the size as it was: nothing else would show masks drawn on the stored frames
+        return [f"{video} carries a {rotation}° display rotation, which is applied as it is read: its masks must be "
+                "in the orientation it is shown in"]
+    return []
+
+
 def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> VideoProbe:
     """Frame count, size and fps by decoding the whole video once; an undecodable video is an InputError.
     The frame size is checked from the container before the first frame is decoded, the count as it is reached."""
