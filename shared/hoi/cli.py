@@ -261,7 +261,8 @@ def cmd_synth(args) -> int:
     if args.from_video:
         frames, masks = args.from_video
         out = synth_from_video(frames, masks, args.out, seed=args.seed, max_frames=args.frames,
-                               occluder=args.occluder, prompt=args.prompt or "the target", fps=args.fps or 30.0)
+                               occluder=args.occluder,  # synth_from_video's defaults where not given
+                               **{k: v for k, v in (("prompt", args.prompt), ("fps", args.fps)) if v is not None})
     elif args.prompt is not None or args.fps is not None:
         raise ValueError("--prompt and --fps go with --from-video (a procedural sequence has its own)")
     elif args.targets:

@@ -412,11 +412,16 @@ class VideoProbe(NamedTuple):
     rotation: int  # the display rotation OpenCV applied, degrees clockwise (0, 90, 180, 270)
 
 
+def _rotation(cap: cv2.VideoCapture) -> int:
+    """The display rotation of an open video (degrees clockwise), which OpenCV applies as it decodes; 0 if none."""
+    return int(cap.get(cv2.CAP_PROP_ORIENTATION_META)) % 360
+
+
 def video_rotation(path: Path) -> int:
-    """The display rotation of a video (degrees clockwise), which OpenCV applies as it decodes; 0 if none."""
+    """The same, of a video file (0 where it cannot be opened)."""
     cap = cv2.VideoCapture(str(path))
     try:
-        return int(cap.get(cv2.CAP_PROP_ORIENTATION_META)) % 360 if cap.isOpened() else 0
+        return _rotation(cap) if cap.isOpened() else 0
     finally:
         cap.release()
 
@@ -447,7 +452,7 @@ def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> VideoProbe:
         fps = fps if math.isfinite(fps) and fps > 0 else 30.0
         listed = cap.get(cv2.CAP_PROP_FRAME_COUNT)
         listed = int(listed) if math.isfinite(listed) and listed > 0 else 0
-        rotation = int(cap.get(cv2.CAP_PROP_ORIENTATION_META)) % 360
+        rotation = _rotation(cap)
         w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         if limits.max_frame_pixels is not None and w * h > limits.max_frame_pixels:
             raise InputError(f"{path}: video frames are {w}x{h} = {w * h} pixels, over the limit of "
