@@ -120,6 +120,37 @@ def test_a_video_read_backwards_is_decoded_twice_not_once_per_step(seq_copy, mon
     assert all(np.array_equal(reader.read(t), forward[t]) for t in [10, 11, 15, 3, 0])
 
 
+def test_a_video_opened_again_is_not_decoded_again_until_it_changes(seq_copy, monkeypatch):
+    """A run opens its input once per target, and again to reconstruct; counting a video's frames decodes all of
+    them, so that is done once while the file stays as it was."""
+    from hoi import contract
+    from conftest import video_clip
+
+    clip = video_clip(seq_copy, seq_copy.parent / "clip", 12)
+    decodes, VideoCapture = [], cv2.VideoCapture
+
+    class Counted:
+        def __init__(self, path):
+            self.cap = VideoCapture(path)
+
+        def read(self):
+            decodes.append(1)
+            return self.cap.read()
+
+        def __getattr__(self, name):
+            return getattr(self.cap, name)
+
+    monkeypatch.setattr(contract.cv2, "VideoCapture", Counted)
+    assert [load_sequence(clip).n_frames for _ in range(3)] == [12, 12, 12]
+    assert len(decodes) == 13  # 12 frames and the read that finds the end
+    other = video_clip(seq_copy, seq_copy.parent / "other", 10)  # another video, written over the first
+    for kind in ("target", "occluder"):
+        for t in (10, 11):
+            (clip / "masks" / kind / contract.frame_name(t)).unlink()
+    (other / "video.mp4").replace(clip / "video.mp4")
+    assert load_sequence(clip).n_frames == 10
+
+
 def test_failed_run_leaves_only_a_manifest(seq_copy, tmp_path):
     out = tmp_path / "out"
     out.mkdir()

@@ -21,6 +21,7 @@ Output directory:
 """
 from __future__ import annotations
 
+import functools
 import glob
 import json
 import math
@@ -441,8 +442,16 @@ def input_notes(root: str | os.PathLike) -> list[str]:
 
 def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> VideoProbe:
     """Frame count, size and fps by decoding the whole video once; an undecodable video is an InputError.
-    The frame size is checked from the container before the first frame is decoded, the count as it is reached."""
-    if path.is_file() and path.stat().st_size == 0:
+    The frame size is checked from the container before the first frame is decoded, the count as it is reached.
+    The answer is kept while the file stays as it was: a run opens its input once per target and again to
+    reconstruct, and each probe decodes every frame."""
+    stat = path.stat() if path.is_file() else None
+    return _probe_video(path, None if stat is None else (stat.st_size, stat.st_mtime_ns), limits)
+
+
+@functools.lru_cache(maxsize=8)
+def _probe_video(path: Path, stamp: tuple[int, int] | None, limits: Limits) -> VideoProbe:
+    if stamp is not None and stamp[0] == 0:
         raise InputError(f"{path}: an empty file (0 bytes)")
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
