@@ -463,14 +463,10 @@ def cmd_submit(args) -> int:
         from hoi.contract import check_output_dir
 
         check_output_dir(Path(args.out))
-    config = None
-    if args.config:
-        try:
-            config = json.loads(Path(args.config).read_text())
-        except ValueError as e:
-            raise ValueError(f"{args.config}: not valid JSON ({e})") from None
+    from hoi.contract import fields_file, input_notes
+
+    config = fields_file(args.config, "pipeline config", '{"window": 7}') or None
     progress = not args.quiet
-    from hoi.contract import input_notes
 
     for note in input_notes(args.input):
         print(f"hoi submit: note: {note}", file=sys.stderr)

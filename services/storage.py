@@ -175,13 +175,6 @@ class Store:
         head = self.client.head_object(Bucket=self.bucket, Key=key)
         return head["ContentLength"], head.get("Metadata", {}).get("sha256", "")
 
-    def exists(self, key: str) -> bool:
-        try:
-            self.client.head_object(Bucket=self.bucket, Key=key)
-            return True
-        except ClientError:
-            return False
-
     def get_many(self, keys: list[str]) -> dict[str, bytes]:
         with ThreadPoolExecutor(self.s.transfer_threads) as pool:
             return dict(zip(keys, pool.map(self.get, keys)))
@@ -216,8 +209,14 @@ class Store:
     def delete_prefix(self, prefix: str) -> None:
         keys = [o["Key"] for o in self.list(prefix)]
         for i in range(0, len(keys), 1000):
-            self.client.delete_objects(Bucket=self.bucket,
-                                       Delete={"Objects": [{"Key": k} for k in keys[i:i + 1000]], "Quiet": True})
+            done = self.client.delete_objects(Bucket=self.bucket,
+                                              Delete={"Objects": [{"Key": k} for k in keys[i:i + 1000]], "Quiet": True})
+            # a quiet delete answers 200 and lists only the keys it could not remove: that is a failure too, so the
+            # caller (worker.settle) leaves the removal to the reaper instead of believing it done
+            if done.get("Errors"):
+                e = done["Errors"][0]
+                raise RuntimeError(f"S3 kept {len(done['Errors'])} of the objects under {prefix} it was asked to "
+                                   f"delete (first: {e.get('Key')}: {e.get('Code')} {e.get('Message')})")
 
     def presign(self, key: str) -> tuple[str, str]:
         """(URL, expiry time in ISO 8601 UTC)."""

@@ -13,8 +13,9 @@ import json
 import threading
 from pathlib import Path
 
+from .jobs import STAGES  # the page draws a row for each of the service's stages
+
 JOB_ID = "local"
-STAGES = ("flow", "masking", "inpainting", "reconstruction")
 
 
 def _job(out: Path) -> dict:

@@ -407,12 +407,6 @@ def chunk_failed(task, stage: str, job_id: str, index: int, attempt: int, e: Exc
                   job_id, message, e2)
 
 
-def discard_partial(job_id: str) -> None:
-    st = store()
-    st.delete_prefix(job_prefix(job_id) + "work/")
-    st.delete_prefix(job_prefix(job_id) + "output/")
-
-
 def settle(job_id: str, discard: bool, manifest: bool = True, **extra) -> bool:
     """The S3 side of a job that ended: its intermediates removed (with `discard`, its outputs too) and its manifest
     written. When S3 is unreachable this is left to the reaper (hoi:cleanup), so the job ends in Redis now and its

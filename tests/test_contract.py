@@ -470,3 +470,26 @@ def test_the_preview_of_an_odd_sized_clip_keeps_every_pixel(tmp_path):
     ok, frame = cap.read()
     cap.release()
     assert ok and frame.shape == (98, 130, 3)
+
+
+def test_masks_made_for_a_video_are_named_as_the_contract_reads_them(seq_copy):
+    """hoi segment writes masks/ beside the frames: for video.mp4 input they are 00000.png ... (they were
+    00000.png.png), and load_sequence pairs them with the video's frames."""
+    from conftest import video_clip
+    from hoi.models.segmentation import Prompt, segment_sequence
+
+    class Boxes:  # the segmenter's interface (SAM 2's is tested with its weights), a fixed box per role
+        def segment(self, jpeg_dir, n_frames, frame, prompts, on_frame):
+            for t in range(n_frames):
+                first = cv2.imread(str(jpeg_dir / f"{t:05d}.jpg"))
+                target, occluder = np.zeros(first.shape[:2], bool), np.zeros(first.shape[:2], bool)
+                target[10:40, 10:60], occluder[20:30, 30:50] = True, True
+                on_frame(t, target & ~occluder, occluder)
+
+    clip = video_clip(seq_copy, seq_copy.parent / "clip", 6)
+    shutil.rmtree(clip / "masks")
+    prompts = {"target": Prompt(box=(10, 10, 60, 40)), "occluder": Prompt(points=[(40, 25)])}
+    segment_sequence(clip, Boxes(), 0, prompts, progress=False)
+    assert sorted(p.name for p in (clip / "masks" / "target").iterdir()) == [f"{t:05d}.png" for t in range(6)]
+    seq = load_sequence(clip)
+    assert seq.target_mask(3)[15, 15] and not seq.target_mask(3)[25, 40] and seq.occluder_mask(3)[25, 40]

@@ -120,3 +120,34 @@ def test_from_video_keeps_the_hidden_pixels(tmp_path):
     t = 3
     hidden = seq.gt_amodal(t) & seq.occluder_mask(t)
     assert hidden.any() and not (seq.target_mask(t) & seq.occluder_mask(t)).any()
+
+
+def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq, tmp_path, capsys):
+    """Each of these printed a traceback (StopIteration, a numpy buffer error, TypeError, IndexError) before."""
+    from hoi.cli import main
+
+    no_count = tmp_path / "no_count.ply"
+    no_count.write_bytes(b"ply\nformat binary_little_endian 1.0\nproperty float x\nend_header\n")
+    cut = tmp_path / "cut.ply"
+    cut.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nend_header\n1234")
+    scalar = tmp_path / "body.npz"
+    np.savez(scalar, vertices=np.float32(1), faces=np.zeros((1, 3), np.int64))
+    bad_config = tmp_path / "config.json"
+    bad_config.write_text('{"occluder_dilation": "3"}')
+    cam = tiny_seq / "camera.json"
+    cases = [
+        (["render", no_count, "--poses", cam, "--out", tmp_path / "a.mp4"], "no_count.ply: no 'element vertex'"),
+        (["render", cut, "--poses", cam, "--out", tmp_path / "a.mp4"], "cut.ply: 4 bytes of data for 10 splats"),
+        (["render", scalar, "--object", cut, "--out", tmp_path / "a.mp4"], "--object needs --poses"),
+        (["run", tiny_seq, "--out", tmp_path / "out", "--config", bad_config], "'occluder_dilation' = '3'"),
+        (["run", tiny_seq, "--out", tmp_path / "out", "--config", tmp_path], "not a readable JSON file"),
+    ]
+    for argv, message in cases:
+        assert main([str(a) for a in argv]) == 2, argv
+        assert message in capsys.readouterr().err, argv
+    assert not (tmp_path / "out").exists() and not (tmp_path / "a.mp4").exists()
+    from hoi.body import load_body
+    from hoi.contract import InputError
+
+    with pytest.raises(InputError, match=r"body.npz: 'vertices' has shape \(\); expected \[T, V, 3\]"):
+        load_body(scalar, 16)

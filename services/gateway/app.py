@@ -229,6 +229,8 @@ def _job_or_404(job_id: str, tenant: auth.Tenant | None = None) -> dict:
             raise HTTPException(404, f"job {job_id!r} not found") from None
         finally:
             _S3_LOOKUPS.release()
+        if manifest.get("tenant") != tenant.name:  # checked first: another tenant's GET must not set it running
+            raise HTTPException(404, f"job {job_id!r} not found")
         jobs.restore(job_id, manifest)  # one that had not ended runs again (the reaper queues it)
         job = jobs.get(job_id)
     if job is None or job.get("tenant") != tenant.name:

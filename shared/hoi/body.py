@@ -81,6 +81,8 @@ def load_body(path: str | Path, n_frames: int | None = None, check_all: bool = T
     try:
         shapes = _npz_shapes(path)
         v_shape, f_shape = shapes.get("vertices", (0,)), shapes.get("faces", ())
+        if "vertices" in shapes and (len(v_shape) != 3 or v_shape[2] != 3):
+            raise InputError(f"{path}: 'vertices' has shape {v_shape}; expected [T, V, 3]")
         if n_frames is not None and v_shape[0] != n_frames:
             raise InputError(f"{path}: 'vertices' has {v_shape[0]} frames for {n_frames} frames of the sequence")
         _check_sizes(path, int(np.prod(v_shape[1:])) // 3, int(np.prod(f_shape)) // 3)

@@ -10,7 +10,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .contract import InputError, input_notes
+from .contract import InputError, fields_file, input_notes
 from .models.hub import MODELS
 
 
@@ -78,23 +78,10 @@ def _text(text: str) -> str:
     return text.strip()
 
 
-def _fields_file(path, what: str, example: str) -> dict:
-    """The JSON object of `what` fields in file `path` ({} without one), or an error that names the file."""
-    if not path:
-        return {}
-    try:
-        fields = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"{path}: not a readable JSON file of {what} fields ({e})") from None
-    if not isinstance(fields, dict):
-        raise InputError(f"{path}: expected a JSON object of {what} fields, such as {example}")
-    return fields
-
-
 def _config(args):
     from .amodal.pipeline import PipelineConfig
 
-    fields = _fields_file(args.config, "pipeline config", '{"window": 7}')
+    fields = fields_file(args.config, "pipeline config", '{"window": 7}')
     for name in ("window", "flow", "attention", "motion", "completer"):
         value = getattr(args, name, None)
         if value is not None:
@@ -160,7 +147,7 @@ def cmd_run(args) -> int:
     if args.reconstruct:
         from .splat.reconstruction import recon_config
 
-        recon = recon_config(_fields_file(args.recon_config, "reconstruction", '{"iterations": 2000}'))
+        recon = recon_config(fields_file(args.recon_config, "reconstruction", '{"iterations": 2000}'))
         _check_camera(args.input)
     for note in input_notes(args.input):
         print(f"hoi run: note: {note}", file=sys.stderr)
@@ -216,6 +203,8 @@ def cmd_render(args) -> int:
     if path.suffix == ".npz":
         from .splat.avatar import render_avatar_command
 
+        if args.object and not args.poses:
+            raise ValueError("--object needs --poses camera.json: the object splat's poses in the avatar's scene")
         k_file = args.camera or args.poses
         obj = (_read_splat_file(Path(args.object)), _camera_file(args.poses)) if args.object else None
         print(render_avatar_command(path, args.body, _camera_file(k_file) if k_file else None, obj, Path(args.out),

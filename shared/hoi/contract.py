@@ -108,6 +108,20 @@ def read_json_file(path: Path, limits: Limits = DEFAULT_LIMITS):
     return loads_bounded(text, str(path), limits)
 
 
+def fields_file(path, what: str, example: str) -> dict:
+    """The JSON object of `what` fields in file `path` ({} without one), or an error that names the file: the
+    --config and --recon-config of hoi run and hoi submit."""
+    if not path:
+        return {}
+    try:
+        fields = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: not a readable JSON file of {what} fields ({e})") from None
+    if not isinstance(fields, dict):
+        raise InputError(f"{path}: expected a JSON object of {what} fields, such as {example}")
+    return fields
+
+
 _PNG = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 

@@ -110,6 +110,20 @@ def test_another_tenant_can_not_read_list_cancel_or_fetch_a_job(secure_stack, ti
     assert httpx.delete(f"{gw}/v1/jobs/{job}", headers=_h(st, "alice")).status_code == 202
 
 
+def test_another_tenants_get_does_not_bring_back_a_job_redis_lost(secure_stack, tiny_seq):
+    """After Redis lost a job, the owner's GET rebuilds it from its S3 manifest (and it runs again, unfinished);
+    another tenant's GET of the same id is a 404 that restores nothing."""
+    st = secure_stack
+    job = _submit(st, "alice", _tar(tiny_seq, tiny_seq.name)).json()["id"]
+    r = redis.Redis.from_url(st.env["HOI_REDIS_URL"])
+    r.delete(f"hoi:job:{job}", f"hoi:job:{job}:chunks")
+    assert httpx.get(f"{st.gateway_url}/v1/jobs/{job}", headers=_h(st, "bob")).status_code == 404
+    assert not r.exists(f"hoi:job:{job}")
+    mine = httpx.get(f"{st.gateway_url}/v1/jobs/{job}", headers=_h(st, "alice"))
+    assert mine.status_code == 200 and mine.json()["id"] == job and r.exists(f"hoi:job:{job}")
+    assert httpx.delete(f"{st.gateway_url}/v1/jobs/{job}", headers=_h(st, "alice")).status_code == 202
+
+
 def test_s3_input_is_confined_to_the_tenants_own_prefixes(secure_stack, tiny_seq):
     st = secure_stack
     store = st.store()

@@ -76,8 +76,10 @@ class PipelineConfig:
         def bad(field_name, allowed):
             raise ValueError(f"config field {field_name!r} = {getattr(self, field_name)!r}; expected one of {allowed}")
 
-        if not isinstance(self.window, int) or self.window < 1:
-            raise ValueError(f"config field 'window' = {self.window!r}; expected an integer >= 1")
+        for name, least in (("window", 1), ("occluder_dilation", 0), ("roi_margin", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:  # a bool is an int
+                raise ValueError(f"config field {name!r} = {value!r}; expected an integer >= {least}")
         if self.motion not in ("target", "rigid", "flow"):
             bad("motion", ("target", "rigid", "flow"))
         if self.attention not in ATTENTION_MODES:

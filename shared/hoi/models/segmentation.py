@@ -143,7 +143,8 @@ def segment_sequence(root: str | Path, segmenter: SAM2Segmenter, frame: int, pro
 
     seq = check_request(root, frame, prompts, force)
     root, masks_dir = seq.root, seq.root / "masks"
-    names = [f.stem for f in seq.frame_files] if seq.frame_files else [frame_name(t) for t in range(seq.n_frames)]
+    names = ([f.name for f in seq.frame_files] if seq.frame_files else [frame_name(t) for t in range(seq.n_frames)])
+    names = [Path(n).stem + ".png" for n in names]  # a mask is a PNG whatever its frame is (00000.jpg: 00000.png)
     with tempfile.TemporaryDirectory(prefix="hoi-segment-", dir=root) as tmp:
         tmp = Path(tmp)
         jpegs = tmp / "jpeg"
@@ -158,7 +159,7 @@ def segment_sequence(root: str | Path, segmenter: SAM2Segmenter, frame: int, pro
 
         def write(t, target, occluder):
             for role, m in zip(ROLES, (target, occluder)):
-                (staged / role / f"{names[t]}.png").write_bytes(encode_png(m))
+                (staged / role / names[t]).write_bytes(encode_png(m))
             bar.update()
 
         segmenter.segment(jpegs, seq.n_frames, frame, prompts, write)

@@ -45,12 +45,20 @@ def read_ply(path: str | Path) -> Gaussians:
     end = raw.find(b"end_header\n")
     if not raw.startswith(b"ply") or end < 0:
         raise ValueError(f"{path}: not a PLY file")
-    lines = raw[:end].decode("ascii").splitlines()
+    try:
+        lines = raw[:end].decode("ascii").splitlines()
+        n = next((int(l.split()[2]) for l in lines if l.startswith("element vertex")), None)
+        props = [l.split()[2] for l in lines if l.startswith("property float")]
+    except (UnicodeDecodeError, ValueError, IndexError):
+        raise ValueError(f"{path}: a PLY header that does not parse") from None
     if "format binary_little_endian 1.0" not in lines:
         raise ValueError(f"{path}: expected binary_little_endian PLY")
-    n = next(int(l.split()[2]) for l in lines if l.startswith("element vertex"))
-    props = [l.split()[2] for l in lines if l.startswith("property float")]
-    data = np.frombuffer(raw[end + len(b"end_header\n"):], "<f4", count=n * len(props)).reshape(n, len(props))
+    if n is None:
+        raise ValueError(f"{path}: no 'element vertex' line in the PLY header")
+    body = raw[end + len(b"end_header\n"):]
+    if n < 0 or len(body) < 4 * n * len(props):
+        raise ValueError(f"{path}: {len(body)} bytes of data for {n} splats of {len(props)} floats: a truncated file?")
+    data = np.frombuffer(body, "<f4", count=n * len(props)).reshape(n, len(props))
     col = {p: i for i, p in enumerate(props)}
     n_rest = sum(p.startswith("f_rest_") for p in props)
     degree = int(round(np.sqrt(n_rest // 3 + 1))) - 1
