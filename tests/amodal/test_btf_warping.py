@@ -4,7 +4,6 @@ from hoi.amodal.btf_warping import (
     compose_positions,
     fit_target_motion,
     register_masks,
-    sample_at,
     support_set,
     warp_support,
 )
@@ -86,13 +85,6 @@ def test_warp_support_brings_neighbours_into_frame_t():
     for i in range(2):
         np.testing.assert_allclose(sup.features[i][inner], frames[1][inner], atol=1e-5)
     assert sup.visible[:, :, 2:-2].all()
-
-
-def test_sample_at_rescales_positions_to_the_feature_grid():
-    feat = np.arange(16, dtype=np.float32).reshape(4, 4)
-    x = np.array([[1.5, 5.5]], np.float32)  # image pixel centres that fall on feature cells 0 and 2 at scale 1/2
-    y = np.array([[1.5, 1.5]], np.float32)
-    np.testing.assert_allclose(sample_at(feat, x, y, scale=0.5), [[2.5, 4.5]], atol=1e-5)
 
 
 def _bicycle(h, w, H):

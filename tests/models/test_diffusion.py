@@ -66,7 +66,7 @@ def test_vae_encoder_latent_grid_and_padding(tiny_sd):
     cells = enc.latent(rgb)
     assert cells.shape == (4, 5, 4)  # ceil(29/8) x ceil(37/8), 4 channels
     z = enc.encode(rgb)  # at image resolution, each pixel carrying its cell's latent
-    assert z.shape == (29, 37, 4) and enc.scale == 1.0
+    assert z.shape == (29, 37, 4)
     np.testing.assert_array_equal(z[8:16, 16:24], np.broadcast_to(cells[1, 2], (8, 8, 4)))
     np.testing.assert_array_equal(z[24:, 32:], np.broadcast_to(cells[3, 4], (5, 5, 4)))  # the padded corner cell
     assert enc.decode(z).shape == (29, 37, 3)  # padded and cropped back
@@ -170,7 +170,7 @@ def test_latent_round_trip_is_the_identity_at_an_odd_roi_origin(tiny_sd, tiny_se
     fwd, bwd = {t - 1: eye, t: PairMotion.parametric(shift, (H, W))}, {t - 1: eye, t: eye}
     ones = {k: np.ones((H, W), np.float32) for k in (t - 1, t, t + 1)}
     sup = warp_support(t, [t - 1, t + 1], roi, (H, W), fwd, bwd, {k: enc.encode(rgb) for k in ones}, ones,
-                       {k: 0 * v for k, v in ones.items()}, feature_scale=enc.scale)
+                       {k: 0 * v for k, v in ones.items()})
     round_trip = _to_latent_grid(pad8(sup.features[0], True))  # tau = t - 1: identity motion
     np.testing.assert_allclose(round_trip, cells, atol=1e-5)
     moved = _to_latent_grid(pad8(sup.features[1], True))[:-1, :-1]  # tau = t + 1; the last row, column: neighbours

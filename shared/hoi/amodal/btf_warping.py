@@ -96,15 +96,13 @@ def fit_parametric(src: np.ndarray, flow: np.ndarray, model: str = "similarity")
     """3x3 motion of points src [N, 2] displaced by flow [N, 2], fitted with RANSAC.
 
     Few degrees of freedom extrapolate best from the small visible part of a heavily occluded target, so the default
-    is a similarity (rotation, scale, translation); "affine" and "homography" are there for larger visible parts.
+    is a similarity (rotation, scale, translation); "affine" is the other candidate of choose_motion.
     OpenCV's RANSAC seeds its own generator with a constant, so every fit is repeatable run to run.
     """
     H = np.eye(3)
     dst = src + flow
     if len(src) >= 12:
-        if model == "homography":
-            M, _ = cv2.findHomography(src, dst, cv2.RANSAC, 1.5, maxIters=500, confidence=0.995)
-        elif model == "affine":
+        if model == "affine":
             M, _ = cv2.estimateAffine2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.5, maxIters=500)
         else:
             M, _ = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.5, maxIters=500)
@@ -118,7 +116,6 @@ def fit_parametric(src: np.ndarray, flow: np.ndarray, model: str = "similarity")
 
 def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np.ndarray,
                       dst_visible: np.ndarray | None = None, dst_occluder: np.ndarray | None = None,
-                      model: str = "similarity", stride: int = 4, edge: int = 6,
                       frames: tuple[np.ndarray, np.ndarray] | None = None) -> PairMotion:
     """Target-layer motion of one frame pair, from its dense flow, the source frame's masks and, when given, the
     destination frame's masks.
@@ -131,13 +128,14 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     when no pixel is trusted: the masks are all there is then). With the two frames (source, destination) as well,
     an affine fit of the flow is the other candidate (choose_motion).
     """
-    trusted = erode(target_visible, 2) & ~dilate(occluder, edge)
+    stride = 4  # every 4th pixel each way: RANSAC needs no more
+    trusted = erode(target_visible, 2) & ~dilate(occluder, 6)
     ys, xs = np.nonzero(trusted[::stride, ::stride])
     ys, xs = ys * stride, xs * stride
     if len(xs) == 0 and dst_visible is None:
         return PairMotion(flow)
     src, moved = np.stack([xs, ys], 1).astype(np.float32), flow[ys, xs]
-    H = fit_parametric(src, moved, model)
+    H = fit_parametric(src, moved)
     if dst_visible is None:
         return PairMotion.parametric(H, flow.shape[:2])
     H = register_masks(H, target_visible, occluder, dst_visible, dst_occluder)
@@ -383,14 +381,10 @@ def compose_positions(steps: list[PairMotion], checks: list[PairMotion], x: np.n
         yield x, y, ok.copy()
 
 
-def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray, scale: float = 1.0,
-              interpolation: int = cv2.INTER_LINEAR, out: np.ndarray | None = None) -> np.ndarray:
-    """Sample a (feature) image at image-pixel positions; features at scale s (e.g. 1/8 for a VAE latent)
-    are looked up at the rescaled positions, which rescales the flow in size and magnitude. `out`: where to write
-    (a slice of the caller's stack, saving a copy)."""
-    if scale != 1.0:
-        x = (x + 0.5) * scale - 0.5
-        y = (y + 0.5) * scale - 0.5
+def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: int = cv2.INTER_LINEAR,
+              out: np.ndarray | None = None) -> np.ndarray:
+    """Sample an image (or features at image resolution) at pixel positions; `out`: where to write (a slice of the
+    caller's stack, saving a copy)."""
     return cv2.remap(img, np.asarray(x, np.float32), np.asarray(y, np.float32), interpolation, dst=out,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -398,7 +392,7 @@ def sample_at(img: np.ndarray, x: np.ndarray, y: np.ndarray, scale: float = 1.0,
 def warp_support(t: int, taus: list[int], roi: tuple[int, int, int, int], size: tuple[int, int],
                  forward: dict[int, PairMotion], backward: dict[int, PairMotion],
                  features: dict[int, np.ndarray] | None, visible: dict[int, np.ndarray],
-                 occluder: dict[int, np.ndarray], feature_scale: float = 1.0, use_flow: bool = True,
+                 occluder: dict[int, np.ndarray], use_flow: bool = True,
                  fb_check: bool = True) -> WarpedSupport:
     """Warp every neighbour in S(t) into frame t over roi = (y0, y1, x0, x1); features=None warps the masks only.
 
@@ -435,7 +429,7 @@ def warp_support(t: int, taus: list[int], roi: tuple[int, int, int, int], size: 
     for i, tau in enumerate(taus):  # each sample written straight into its stack
         x, y, ok = positions[tau]
         if feats is not None:
-            sample_at(features[tau].astype(np.float32, copy=False), x, y, feature_scale, out=feats[i])
+            sample_at(features[tau].astype(np.float32, copy=False), x, y, out=feats[i])
         sample_at(np.asarray(visible[tau], np.float32), x, y, out=sample)  # no copy when the caller keeps float32
         np.logical_and(sample > 0.5, ok, out=vis[i], casting="unsafe")
         sample_at(np.asarray(occluder[tau], np.float32), x, y, out=sample)

@@ -1,5 +1,6 @@
 """The feature encoder E of BTF warping: z = E(I). The default is the identity on RGB (pixel space), which needs
-no weights; a diffusion VAE (latent at 1/8 resolution) plugs in behind the same three members."""
+no weights; a diffusion VAE (models/diffusion.py: its 1/8-resolution latent handed over at image resolution, each
+pixel carrying its cell's latent) plugs in behind the same members."""
 from __future__ import annotations
 
 from typing import Protocol
@@ -8,8 +9,7 @@ import numpy as np
 
 
 class Encoder(Protocol):
-    name: str
-    scale: float  # feature resolution / image resolution
+    name: str  # features are at image resolution, so warping and attention read them as they read RGB
 
     def encode(self, rgb: np.ndarray) -> np.ndarray: ...  # uint8 [H, W, 3] -> float32 [h, w, C]
 
@@ -18,7 +18,6 @@ class Encoder(Protocol):
 
 class IdentityEncoder:
     name = "identity-rgb"
-    scale = 1.0
 
     def encode(self, rgb: np.ndarray) -> np.ndarray:
         return rgb.astype(np.float32) / 255.0

@@ -28,7 +28,6 @@ from .btf_warping import (
     bbox,
     dilate,
     fit_target_motion,
-    sample_at,
     support_set,
     warp_support,
 )
@@ -263,7 +262,7 @@ class _Window:
         t0 = time.perf_counter()
         support = warp_support(
             t, taus, roi, (seq.height, seq.width), self.forward, self.backward, z, self.visible_f, self.occluder_wide,
-            feature_scale=self.encoder.scale if features else 1.0, use_flow=cfg.warping, fb_check=cfg.fb_check,
+            use_flow=cfg.warping, fb_check=cfg.fb_check,
         )
         self.timer.add("btf_warping", t0)
         return support
@@ -391,11 +390,7 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
     frame, visible = win.frames[t], win.visible[t]
     union, occl = masks.amodal[sl], masks.occlusion[sl]
     t0 = time.perf_counter()
-    if win.encoder.scale == 1.0:
-        z_t = win.feature(t)[sl]
-    else:  # features at another resolution (a VAE latent): read at the ROI's pixels, as the neighbours were
-        gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
-        z_t = sample_at(win.feature(t), gx, gy, win.encoder.scale)
+    z_t = win.feature(t)[sl]
     # fused over the support's box; elsewhere the target is visible (or absent), and its own features are the fused
     fused, fused_valid = z_t.astype(np.float32), np.zeros(union.shape, bool)
     if box is not None:

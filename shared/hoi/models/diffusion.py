@@ -84,9 +84,7 @@ def _resize(a: np.ndarray, h: int, w: int) -> np.ndarray:
 class VAEEncoder:
     """E(I) = the Stable Diffusion VAE's latent (mean of the posterior, times the model's scaling factor), handed over
     at image resolution: every pixel carries the latent of its 8x8 cell (see the module's note on the latent grid), so
-    warping and attention work on it as on RGB (scale 1) and a cell's mean over whole cells gives the latent back."""
-
-    scale = 1.0
+    warping and attention work on it as on RGB and a cell's mean over whole cells gives the latent back."""
 
     def __init__(self, path: str | Path):
         from diffusers import AutoencoderKL
