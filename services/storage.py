@@ -5,9 +5,13 @@ jobs/{id}/input/packs/G.tar              its per-frame files (frame, masks, poin
                                          (a video arrives as frames/*.png); one object per 8 frames, not 4 per frame,
                                          because per-request cost, not bytes, dominates a local S3 endpoint
 jobs/{id}/input/sequence.json            what the gateway learned validating it: size, frame count, file names
-jobs/{id}/work/{motion,masks,completed}/C.npz   what stage chunk C hands to the next stage (removed at the end)
+jobs/{id}/work/{motion,memory,masks,completed}/C.npz   what stage chunk C hands to the next stage (the memory
+                                         task hands each chunk its own; per target in the multi-target layout;
+                                         removed at the end)
 jobs/{id}/output/                        completed.tar (completed/*.png), masks.tar (masks/amodal/*.png,
-                                         masks/occlusion/*.png), completed.mp4
+                                         masks/occlusion/*.png), completed.mp4; with a camera, object.ply,
+                                         object.splat, turntable.mp4, reconstruction.json (a person with its body:
+                                         avatar.npz, .ply, .splat, .mp4); several targets: each under splat/<name>/
 jobs/{id}/manifest.json                  the durable record of the job
 """
 from __future__ import annotations

@@ -483,7 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--reconstruct", action="store_true",
                    help="then train a 3D Gaussian splat of the completed target (needs camera.json): writes "
-                   "object.ply, object.splat, turntable.mp4, reconstruction.json")
+                   "object.ply, object.splat, turntable.mp4, reconstruction.json; a human target with body/ gets "
+                   "its animatable avatar instead: avatar.npz, avatar.ply, avatar.splat, avatar.mp4, "
+                   "reconstruction.json")
     r.add_argument("--recon-config", help="JSON file of reconstruction fields (iterations, sample_fps, crop, "
                    "sh_degree, ...)")
     r.set_defaults(func=cmd_run)

@@ -2,7 +2,7 @@
 
 Convention used everywhere: flow(src, dst) is [H, W, 2] float32 (dx, dy) such that src(p) ~ dst(p + flow(p)),
 so warping dst into src is a backward lookup at p + flow(p).
-A backend is any callable object with that signature and a `name`; learned backends (RAFT, SEA-RAFT) plug in
+A backend is any callable object with that signature and a `name`; a learned backend (RAFT) plugs in
 through `hoi.models.backends.make_flow`.
 """
 from __future__ import annotations

@@ -23,7 +23,7 @@ class ClipScorer:
             import torch  # noqa: F401
             from transformers import CLIPModel, CLIPTokenizer
         except ImportError:
-            raise ValueError("CLIP metrics need transformers: pip install 'hoi-amodal[diffusion]'") from None
+            raise ValueError("CLIP metrics need transformers: pip install 'hoi-amodal[clip]'") from None
         root = Path(path)
         if not (root / "config.json").is_file():
             raise ValueError(f"{root}: not a CLIP model directory (no config.json); weights are not downloaded")
