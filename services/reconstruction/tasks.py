@@ -17,10 +17,11 @@ A cancel stops it between two chunks' hand-offs while gathering and between two 
 import io
 import tarfile
 import time
+from functools import partial
 
 import cv2
 
-from hoi.contract import frame_name, output_dirs, write_preview
+from hoi.contract import frame_name, output_dirs, read_completed, write_preview
 from hoi.eval.consistency import SelfConsistency
 
 from .. import jobs
@@ -65,7 +66,7 @@ def work(chunk: Chunk) -> tuple[int, dict]:
         scores.append(consistency.result())
         t1 = time.perf_counter()
         preview = f"{completed_dir}.mp4"
-        write_preview([wd / completed_dir / frame_name(t) for t in range(T)], wd / preview, chunk.desc["fps"])
+        write_preview(wd / completed_dir, T, wd / preview, chunk.desc["fps"])
         steps["gather"] += t1 - t0
         steps["preview"] += time.perf_counter() - t1
         outputs += [(tars[0], "application/x-tar"), (tars[1], "application/x-tar"), (preview, "video/mp4")]
@@ -97,14 +98,12 @@ def work(chunk: Chunk) -> tuple[int, dict]:
 def splat(chunk: Chunk, target: int, completed_dir, out_dir) -> float:
     """Train the splat of the job's target number `target` on its completed frames in completed_dir; its files land
     in out_dir."""
-    import cv2
     from hoi.splat.reconstruction import recon_config, reconstruct, write_outputs
 
     t0 = time.perf_counter()
     d = chunk.desc
     seq = chunk.sequences(range(1))[target]  # its camera, and frame 0's point cloud to start from
-    frames = lambda t: cv2.cvtColor(cv2.imread(str(completed_dir / frame_name(t)), cv2.IMREAD_UNCHANGED),
-                                    cv2.COLOR_BGRA2RGBA)
+    frames = partial(read_completed, completed_dir)
     cfg = recon_config(chunk.job["recon"])
     g, stats = reconstruct(frames, d["n_frames"], seq.camera.K, seq.camera.poses, d["fps"], seq.name, cfg,
                            seq.object_points(0), should_stop=chunk.should_stop)
@@ -124,8 +123,7 @@ def avatar(chunk: Chunk, target: int, completed_dir, out_dir) -> float:
     t0 = time.perf_counter()
     d = chunk.desc
     seq = chunk.sequences(range(0))[target]
-    frames = lambda t: cv2.cvtColor(cv2.imread(str(completed_dir / frame_name(t)), cv2.IMREAD_UNCHANGED),
-                                    cv2.COLOR_BGRA2RGBA)
+    frames = partial(read_completed, completed_dir)
     cfg = recon_config(chunk.job["recon"])
     size = (d["height"], d["width"])
     body = fitted_body(seq.body, seq.camera.K, frames)

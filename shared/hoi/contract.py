@@ -944,7 +944,8 @@ class OutputWriter:
         for target in self.targets:
             completed = self.stage / output_dirs(target)[0]
             # completed/<name>.mp4: not with_suffix, which would make box.1 and box.2 both box.mp4
-            write_preview(sorted(completed.glob("*.png")), completed.parent / f"{completed.name}.mp4", fps)
+            write_preview(completed, len(list(completed.glob("*.png"))), completed.parent / f"{completed.name}.mp4",
+                          fps)
         (self.stage / "manifest.json").write_text(json.dumps(self.manifest, indent=2))
         # the earlier output is renamed aside, not deleted first: an interrupt while thousands of its PNGs go would
         # leave neither it nor this one. Aside, it is a staging directory of this process, removed by a later run if
@@ -980,14 +981,27 @@ def preview_frame(rgba: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb.astype(np.uint8), cv2.COLOR_RGB2BGR)
 
 
-def write_preview(pngs: list[Path], path: Path, fps: float) -> None:
-    """Stream the completed frames into an mp4 (mp4v, which every OpenCV build can write)."""
+def read_completed(completed: Path, t: int) -> np.ndarray:
+    """Frame t of an output's completed/ (RGBA uint8: the completed target, alpha its amodal mask), what the 3D
+    reconstruction trains on; a missing or unreadable PNG is an error naming it."""
+    path = Path(completed) / frame_name(t)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 3 or img.shape[2] != 4:
+        raise ValueError(f"{path}: missing, unreadable or not RGBA (a completed frame of hoi run's output)")
+    return cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+
+
+def write_preview(completed: Path, n_frames: int, path: Path, fps: float) -> None:
+    """Stream the completed frames 0 .. n_frames - 1 of a completed/ directory into an mp4 (mp4v, which every OpenCV
+    build can write)."""
     writer = None
-    for p in pngs:
-        frame = preview_frame(cv2.cvtColor(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGBA))
-        if writer is None:
-            h, w = frame.shape[:2]
-            writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        writer.write(frame)
-    if writer is not None:
-        writer.release()
+    try:  # released however it ends: an open writer holds the file and its encoder
+        for t in range(n_frames):
+            frame = preview_frame(read_completed(completed, t))
+            if writer is None:
+                h, w = frame.shape[:2]
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+            writer.write(frame)
+    finally:
+        if writer is not None:
+            writer.release()

@@ -430,9 +430,9 @@ def reconstruct_avatar_output(input_dir: str | Path, out: str | Path, cfg: Recon
     """`hoi run --reconstruct` of a human target with body/: avatar.npz, the splat posed at the rest frame
     (avatar.ply, avatar.splat), avatar.mp4 (the avatar along the sequence's own poses) and reconstruction.json in
     `out`, each written whole then renamed; the manifest gains a reconstruction section. K comes from camera.json."""
-    import cv2
+    from functools import partial
 
-    from ..contract import frame_name, load_sequence
+    from ..contract import load_sequence, read_completed
 
     seq = load_sequence(input_dir, check_masks=False)
     out = Path(out)
@@ -440,11 +440,7 @@ def reconstruct_avatar_output(input_dir: str | Path, out: str | Path, cfg: Recon
         raise ValueError(f"{seq.root}: the avatar needs camera.json for the intrinsics K (body/ is in the camera "
                          f"frame)")
 
-    def completed(t: int) -> np.ndarray:
-        img = cv2.imread(str(out / "completed" / frame_name(t)), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise ValueError(f"{out / 'completed' / frame_name(t)}: missing or unreadable")
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+    completed = partial(read_completed, out / "completed")
 
     reference = (lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t))) if seq.has_ground_truth() else None
     size = (seq.height, seq.width)

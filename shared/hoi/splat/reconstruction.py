@@ -268,12 +268,14 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
 
     h, w = frames[0].shape[:2]
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w + w % 2, h + h % 2))  # preview_frame's
-    for f in frames:
-        rgba = f.copy()
-        a = rgba[..., 3:4].astype(np.float32) / 255
-        rgba[..., :3] = np.where(a > 0, rgba[..., :3] / np.maximum(a, 1e-6), 0).clip(0, 255).astype(np.uint8)
-        vw.write(preview_frame(rgba))
-    vw.release()
+    try:
+        for f in frames:
+            rgba = f.copy()
+            a = rgba[..., 3:4].astype(np.float32) / 255
+            rgba[..., :3] = np.where(a > 0, rgba[..., :3] / np.maximum(a, 1e-6), 0).clip(0, 255).astype(np.uint8)
+            vw.write(preview_frame(rgba))
+    finally:
+        vw.release()
 
 
 # -- one sequence, end to end ------------------------------------------------------------------------------------
@@ -404,18 +406,16 @@ def reconstruct_output(input_dir: str | Path, out: str | Path, cfg: ReconConfig,
     section. Needs camera.json; uses points/ to initialise when present, and gt/ to score when present."""
     import json
 
-    from ..contract import frame_name, load_sequence
+    from functools import partial
+
+    from ..contract import load_sequence, read_completed
 
     seq = load_sequence(input_dir, check_masks=False)
     out = Path(out)
     if seq.camera is None:
         raise ValueError(f"{seq.root}: 3D reconstruction needs camera.json (intrinsics and per-frame poses)")
 
-    def completed(t: int) -> np.ndarray:
-        img = cv2.imread(str(out / "completed" / frame_name(t)), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise ValueError(f"{out / 'completed' / frame_name(t)}: missing or unreadable")
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+    completed = partial(read_completed, out / "completed")
 
     reference = None
     if seq.has_ground_truth():
