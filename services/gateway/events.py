@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import time
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
@@ -57,8 +57,13 @@ async def _stream(job_id: str, request: Request, first: str):
             return
         try:
             data = await run_in_threadpool(_read, job_id)
-        except Exception:  # the job vanished (its records removed): nothing more to say
-            return
+        except HTTPException as e:
+            if e.status_code == 404:  # the job vanished (its records removed): nothing more to say
+                return
+            # 503: Redis (or S3, for a job Redis lost) is unreachable; the stream waits for it, with its keep-alives,
+            # rather than end as if the job had gone (the page would say the stream ended early)
+        except jobs.UNAVAILABLE:
+            pass
 
 
 @router.get("/v1/jobs/{job_id}/events", response_class=StreamingResponse,

@@ -56,6 +56,32 @@ def test_redis_killed_and_restarted(fs, seq):
     _succeeded_identical(faults.restart_redis(fs, seq[1], seq[0], FRAMES))
 
 
+def test_the_events_stream_waits_out_a_redis_restart(fs, seq):
+    """A job's event stream that meets Redis down goes on once it is back, to the job's last event; it used to end
+    there as if the job had gone (the web page then said the stream ended early)."""
+    import threading
+
+    fs.proxy.delay = 0.05  # S3 slowed, so that the inpainting chunk is still running when Redis goes
+    try:
+        job_id = fs.submit(seq[1], faults.STAGE_CHUNK).json()["id"]
+        events = []
+
+        def follow():
+            with httpx.stream("GET", f"{fs.url}/v1/jobs/{job_id}/events", timeout=120) as r:
+                events.extend(json.loads(line[5:]) for line in r.iter_lines() if line.startswith("data:"))
+
+        follower = threading.Thread(target=follow)
+        follower.start()
+        fs.wait_running(job_id, "inpainting")
+        fs.kill_redis()
+    finally:
+        fs.proxy.delay = 0.0
+    time.sleep(8)  # longer than a Redis command's own retries (about 5 s), so the stream's read meets the outage
+    fs.start_redis()
+    follower.join(timeout=faults.BOUND)
+    assert not follower.is_alive() and events and events[-1]["state"] == "succeeded", events[-1:]
+
+
 def test_s3_cut_for_3_seconds(fs, seq):
     row = faults.cut_s3(fs, seq[1], seq[0], FRAMES, 3)
     _succeeded_identical(row)
