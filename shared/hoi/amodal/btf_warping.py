@@ -252,6 +252,13 @@ def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndar
     occluder grown by a few pixels, since a mask's edge beside the occluder is where the occluder cut it). It runs
     on the target's box shrunk to at most max_side pixels (a few ms). The refined motion is kept only where it
     correlates better than H; ECC is deterministic.
+
+    Where it is kept, the refined motion has no scale: started from H, OpenCV's Euclidean update rebuilds the matrix
+    from its angle alone, so H's scale (the flow fit's) goes, and a target that comes closer by 10% is refined only
+    where the masks fit better unscaled. Keeping H's scale (ECC on what is left after H) was measured and was worse
+    on the real suite (session 17, BENCHMARKS.md): IoU 93.2 -> 92.9%, PSNR over the hidden pixels 16.47 -> 16.29 dB.
+    The flow's scale over a small visible part is noisier than the assumption that it is 1, and choose_motion still
+    offers an affine fit where the frames' colours ask for one.
     """
     box = bbox(src_visible | dst_visible)
     if box is None:
