@@ -35,8 +35,9 @@ class Settings(BaseSettings):
     task_max_retries: int = Field(2, ge=0)
     retry_backoff: float = Field(2.0, ge=0, description="seconds before the first retry; doubles each time")
     metrics_port: int = Field(0, ge=0, description="worker metrics port; 0: none")
-    cache_dir: str | None = Field(None, description="where a worker keeps the input files it fetched; default: "
-                                  "a folder of its own under the system's temporary directory")
+    cache_dir: str | None = Field(None, description="where workers keep the input files they fetched, each process "
+                                  "in a folder of its own (hoi-cache-PID); default: the system's temporary "
+                                  "directory")
     cache_jobs: int = Field(4, ge=1, description="a worker keeps the inputs of this many recent jobs")
     decoded_cache_mb: float = Field(512, ge=0, description="memory a worker process keeps decoded input frames "
                                     "and masks in, for its next chunks (0: decode every time)")

@@ -226,8 +226,10 @@ DECODED = DecodedCache(int(settings().decoded_cache_mb * 2**20))
 
 
 def cache_base() -> Path:
-    """This process's folder of input files (HOI_CACHE_DIR, or hoi-cache-PID in the temporary directory)."""
-    return Path(settings().cache_dir or Path(tempfile.gettempdir()) / f"hoi-cache-{os.getpid()}")
+    """This process's folder of input files: hoi-cache-PID in HOI_CACHE_DIR, or in the temporary directory. Its own
+    even in a folder that several processes share: each removes its least recently used jobs, which another's
+    chunk may still be reading."""
+    return Path(settings().cache_dir or tempfile.gettempdir()) / f"hoi-cache-{os.getpid()}"
 
 
 def input_cache(job_id: str) -> Path:
@@ -262,13 +264,16 @@ def _alive(pid: int) -> bool:
 def remove_dead_dirs(root: Path | None = None) -> list[str]:
     """Remove the folders that processes which no longer run left in the temporary directory: a worker's input
     cache (hoi-cache-PID), a chunk's scratch folder (hoi-STAGE-PID-*), an upload being unpacked (hoi-upload-PID-*).
-    Called when a worker or the gateway starts, by `hoi stack down`, and by the reaper; returns what went."""
-    root = Path(root or tempfile.gettempdir())
-    gone = []
-    try:
-        entries = list(root.iterdir())
-    except OSError:
-        return gone
+    Called when a worker or the gateway starts, by `hoi stack down`, and by the reaper; returns what went. Without a
+    root: the temporary directory, and HOI_CACHE_DIR where one is set."""
+    roots = [Path(root)] if root else [Path(tempfile.gettempdir())] + (
+        [Path(settings().cache_dir)] if settings().cache_dir else [])
+    gone, entries = [], []
+    for r in roots:
+        try:
+            entries += list(r.iterdir())
+        except OSError:
+            pass
     for d in entries:
         m = _PID_DIR.match(d.name)
         if m and d.is_dir() and not d.is_symlink() and not _alive(int(m.group(1))):

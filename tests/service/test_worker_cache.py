@@ -29,3 +29,26 @@ def test_a_sequence_decodes_each_file_once_and_hands_out_read_only_arrays(tiny_s
         first[0, 0] = 0
     seq.target_mask(3), seq.occluder_mask(3), seq.points(3)
     assert {k[0] for k in view} == {"frames", "target", "occluder", "points"}
+
+
+def test_workers_sharing_a_cache_dir_each_keep_a_folder_of_their_own(tmp_path, monkeypatch):
+    """HOI_CACHE_DIR shared by several worker processes: each keeps its inputs in hoi-cache-PID there (each removes
+    its least recently used jobs, which another's chunk could still be reading), and what a dead process left
+    there is removed as it is in the temporary directory."""
+    import os
+    import subprocess
+
+    from services import worker
+    from services.settings import settings
+
+    monkeypatch.setenv("HOI_CACHE_DIR", str(tmp_path))
+    settings.cache_clear()
+    try:
+        assert worker.input_cache("j1") == tmp_path / f"hoi-cache-{os.getpid()}" / "j1" / "input"
+        dead = subprocess.Popen(["true"])
+        dead.wait()
+        (tmp_path / f"hoi-cache-{dead.pid}" / "j0" / "input").mkdir(parents=True)
+        assert f"hoi-cache-{dead.pid}" in worker.remove_dead_dirs()  # (the temporary directory's dead go too)
+        assert sorted(p.name for p in tmp_path.iterdir()) == [f"hoi-cache-{os.getpid()}"]
+    finally:
+        settings.cache_clear()
