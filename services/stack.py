@@ -75,9 +75,11 @@ class Stack:
 
     def start(self, name: str, argv: list[str], env: dict | None = None) -> dict:
         log = self.state_dir / f"{name}.log"
-        proc = subprocess.Popen(argv, stdout=log.open("wb"), stderr=subprocess.STDOUT, start_new_session=True,
-                                env={**os.environ, **self.env, **(env or {})}, cwd=self.state_dir)
-        entry = {"name": name, "pid": proc.pid, "log": str(log), "argv": argv, **({"env": env} if env else {})}
+        with log.open("wb") as out:  # the child has its own copy of the descriptor
+            proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                                    env={**os.environ, **self.env, **(env or {})}, cwd=self.state_dir)
+        entry = {"name": name, "pid": proc.pid, "started": _started(proc.pid), "log": str(log), "argv": argv,
+                 **({"env": env} if env else {})}
         self.processes.append(entry)
         self.save()
         return entry
@@ -209,8 +211,11 @@ def _start_services(stack: Stack, workers: dict, generalists: int, redis_db: int
             stack.start_worker(f"{stage}{i + 1}", f"services.{stage}.tasks", [stage])
     for i in range(generalists):
         stack.start_worker(f"worker{i + 1}", "services.all_tasks", list(STAGES))
-    _wait("gateway", lambda: urllib.request.urlopen(stack.gateway_url + "/readyz", timeout=2).status == 200,
-          timeout, [stack.state_dir / "gateway.log"])
+    def ready() -> bool:
+        with urllib.request.urlopen(stack.gateway_url + "/readyz", timeout=2) as r:
+            return r.status == 200
+
+    _wait("gateway", ready, timeout, [stack.state_dir / "gateway.log"])
     stack.wait_for_workers(timeout)
 
 
@@ -218,6 +223,15 @@ def _settings_kwargs(env: dict) -> dict:
     return {"redis_url": env["HOI_REDIS_URL"], "s3_endpoint_url": env["HOI_S3_ENDPOINT_URL"],
             "s3_bucket": env["HOI_S3_BUCKET"], "s3_access_key": env["AWS_ACCESS_KEY_ID"],
             "s3_secret_key": env["AWS_SECRET_ACCESS_KEY"]}
+
+
+def _started(pid: int) -> int | None:
+    """When a process started (clock ticks since boot, from /proc), None where that can't be read (no /proc, or no
+    such process): with its pid it names the process, which a pid alone stops doing once the pid is reused."""
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _kill(pids: list[int], grace: float = 10) -> None:
@@ -255,8 +269,15 @@ def down(state_dir: str | os.PathLike = ".hoi-stack") -> list[str]:
     if not path.exists():
         return []
     stack = Stack.load(path.parent)
-    last = [p for p in reversed(stack.processes) if p["name"] in ("s3", "redis")]
-    first = [p for p in reversed(stack.processes) if p not in last]
+    # a pid is ours only while its process is the one `up` started: after a reboot it may name another's. One that
+    # is gone is still signalled: its group (a worker's pool) may outlive it
+    def is_ours(p: dict) -> bool:
+        now = _started(p["pid"])
+        return now is None or p.get("started") in (None, now)
+
+    ours = [p for p in stack.processes if is_ours(p)]
+    last = [p for p in reversed(ours) if p["name"] in ("s3", "redis")]
+    first = [p for p in reversed(ours) if p not in last]
     for group in (first, last):  # the workers and the gateway together, then the stores they use
         _kill([p["pid"] for p in group])
     path.unlink()
