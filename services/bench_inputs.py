@@ -166,7 +166,7 @@ def zero_tar_gz(total: int) -> bytes:
     return buf.getvalue()
 
 
-def chunked_post(url: str, headers: dict, content_type: str, prefix: bytes, filler: int, total: int,
+def chunked_post(url: str, headers: dict, content_type: str, prefix: bytes, total: int,
                  suffix: bytes = b"") -> tuple[int, str]:
     """POST with Transfer-Encoding: chunked (no Content-Length), up to `total` bytes, stopping as soon as the
     server answers; what an attacker's client does to a server that only checks Content-Length."""
@@ -378,11 +378,11 @@ def cases(ctx: Ctx) -> list[Case]:
     add("body over the upload limit (chunked, no Content-Length)", 413, "HOI_MAX_UPLOAD_MB",
         lambda x: chunked_post(x.url + "/v1/jobs", x.headers, "multipart/form-data; boundary=XX",
                                b'--XX\r\nContent-Disposition: form-data; name="archive"; filename="a.tgz"\r\n\r\n',
-                               0, int(up_mb * MIB * 3)))
+                               int(up_mb * MIB * 3)))
     add("JSON body over its limit (Content-Length)", 413, "HOI_MAX_JSON_MB",
         lambda x: x.json_job('{"input": "' + "a" * int(s.max_json_mb * MIB + 10) + '"}'))
     add("JSON body over its limit (chunked, no Content-Length)", 413, "HOI_MAX_JSON_MB",
-        lambda x: chunked_post(x.url + "/v1/jobs", x.headers, "application/json", b'{"input": "', 0,
+        lambda x: chunked_post(x.url + "/v1/jobs", x.headers, "application/json", b'{"input": "',
                                int(s.max_json_mb * MIB * 3), b'"}'))
     add("form field over its limit (a huge prompt)", 413, "HOI_MAX_FIELD_KB",
         lambda x: _video_upload(x, _video(x), _masks_zip(x), "a" * int(s.max_field_kb * 1024 + 1)))

@@ -420,13 +420,13 @@ def _each(frames: Iterable[int], should_stop: Callable[[], bool] | None):
 
 
 def pair_motions(seq: Sequence, config: PipelineConfig, pairs: range,
-                 on_pair: Callable[[int, PairMotion, PairMotion], None],
-                 should_stop: Callable[[], bool] | None = None) -> dict:
-    """The flow stage: motions k -> k+1 and back for each k in `pairs`, handed to on_pair. Per-stage seconds."""
+                 on_pair: Callable[[int, PairMotion, PairMotion], None]) -> dict:
+    """The flow stage in-process: motions k -> k+1 and back for each k in `pairs`, handed to on_pair (a job's flow
+    chunks run targets.shared_pair_motions, which also stops when the job ends). Per-stage seconds."""
     _check(seq, config)
     timer = StageTimer()
     win = _Window(seq, config, timer)
-    for k in _each(pairs, should_stop):
+    for k in pairs:
         win.evict_before(k)
         win.pair(k)
         t0 = time.perf_counter()

@@ -29,7 +29,7 @@ def _pose_distance(body, frames: list[int], train_t: list[int]) -> float:
     return float(np.mean([np.linalg.norm(train - body.vertices(t), axis=2).mean(1).min() for t in frames]))
 
 
-def bench_recon_human(frames: int = 64, views: int = 16, iterations: int = 500, seed: int = 0, crop: int = 128,
+def bench_recon_human(frames: int = 64, views: int = 16, iterations: int = 600, seed: int = 0, crop: int = 128,
                       size: tuple[int, int] = (240, 320), initial: int = 2000, max_gaussians: int = 6000,
                       points: str = "estimated") -> dict:
     """points: the body.npz the avatar is trained on, a body estimator's (scale, offset and per-frame errors; the

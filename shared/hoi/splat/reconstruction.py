@@ -171,7 +171,7 @@ def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray 
             with torch.no_grad():
                 new, origin, _ = density.step(Gaussians(**{k: v.detach() for k, v in params.items()},
                                                         degree=config.sh_degree), gen)
-            params = _carry_optimizer(opt, params, new, origin)
+            params = _carry_optimizer(opt, new, origin)
         if progress is not None:
             progress(it, float(loss))
     seconds = time.perf_counter() - started
@@ -192,7 +192,7 @@ def optimization(tensors: dict[str, torch.Tensor], points: np.ndarray, config: R
     return params, opt, density
 
 
-def _carry_optimizer(opt, params: dict, new: Gaussians, origin: torch.Tensor) -> dict:
+def _carry_optimizer(opt, new: Gaussians, origin: torch.Tensor) -> dict:
     """Swap the optimised tensors for the densified ones; Adam's moments follow each Gaussian (new ones inherit
     their parent's), so densification doesn't restart the optimiser."""
     out = {}
