@@ -202,12 +202,8 @@ def restore_unfinished() -> list[str]:
     """The jobs whose manifest says they had not ended and which Redis no longer has, restored (jobs.restore): they
     run again from their stored input, or fail if their input was never stored whole."""
     st = shared_store()
-    restored, token = [], None
-    while True:
-        kw = {"Bucket": st.bucket, "Prefix": "jobs/", "Delimiter": "/"}
-        if token:
-            kw["ContinuationToken"] = token
-        page = st.client.list_objects_v2(**kw)
+    restored = []
+    for page in st.pages("jobs/", delimiter="/"):
         for p in page.get("CommonPrefixes", []):
             job_id = p["Prefix"][len("jobs/"):].rstrip("/")
             if jobs.db().exists(f"hoi:job:{job_id}"):
@@ -219,9 +215,7 @@ def restore_unfinished() -> list[str]:
             if manifest.get("status") not in jobs.TERMINAL:
                 jobs.restore(job_id, manifest)
                 restored.append(job_id)
-        if not page.get("IsTruncated"):
-            return restored
-        token = page["NextContinuationToken"]
+    return restored
 
 
 class ReaperThread(threading.Thread):

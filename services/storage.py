@@ -198,17 +198,18 @@ class Store:
         with ThreadPoolExecutor(self.s.transfer_threads) as pool:
             list(pool.map(one, keys_to_paths.items()))
 
-    def list(self, prefix: str) -> list[dict]:
-        out, token = [], None
+    def pages(self, prefix: str, delimiter: str | None = None):
+        """The listing of `prefix`, a page (up to 1,000 objects) at a time, so a caller can stop part way."""
+        kw = {"Bucket": self.bucket, "Prefix": prefix, **({"Delimiter": delimiter} if delimiter else {})}
         while True:
-            kw = {"Bucket": self.bucket, "Prefix": prefix}
-            if token:
-                kw["ContinuationToken"] = token
             page = self.client.list_objects_v2(**kw)
-            out += page.get("Contents", [])
+            yield page
             if not page.get("IsTruncated"):
-                return out
-            token = page["NextContinuationToken"]
+                return
+            kw["ContinuationToken"] = page["NextContinuationToken"]
+
+    def list(self, prefix: str) -> list[dict]:
+        return [o for page in self.pages(prefix) for o in page.get("Contents", [])]
 
     def delete_prefix(self, prefix: str) -> None:
         keys = [o["Key"] for o in self.list(prefix)]

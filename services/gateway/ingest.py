@@ -257,12 +257,8 @@ def fetch_s3_input(url: str, dest: Path, store: Store, tenant: auth.Tenant = aut
     if bucket != store.bucket or not _granted(prefix, tenant):
         raise refusal
     max_objects, max_bytes = s.s3_input_max_objects, int(s.max_upload_mb * 2 ** 20)
-    objects, size, token = [], 0, None
-    while True:
-        kw = {"Bucket": store.bucket, "Prefix": prefix, "MaxKeys": 1000}
-        if token:
-            kw["ContinuationToken"] = token
-        page = store.client.list_objects_v2(**kw)
+    objects, size = [], 0
+    for page in store.pages(prefix):  # refused as soon as a bound is passed, before the rest is listed
         objects += page.get("Contents", [])
         size += sum(o["Size"] for o in page.get("Contents", []))
         if len(objects) > max_objects:
@@ -271,9 +267,6 @@ def fetch_s3_input(url: str, dest: Path, store: Store, tenant: auth.Tenant = aut
         if size > max_bytes:
             raise InputError(f"field 'input': {url} holds more than {s.max_upload_mb:g} MB, over the upload limit "
                              f"of {s.max_upload_mb:g} MB (HOI_MAX_UPLOAD_MB = {s.max_upload_mb:g})")
-        if not page.get("IsTruncated"):
-            break
-        token = page["NextContinuationToken"]
     rel = {o["Key"]: PurePosixPath(o["Key"][len(prefix):]) for o in objects if not o["Key"].endswith("/")}
     rel = {k: r for k, r in rel.items() if r.parts and ".." not in r.parts and not r.is_absolute()}
     if not rel:
