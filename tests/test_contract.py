@@ -493,3 +493,39 @@ def test_masks_made_for_a_video_are_named_as_the_contract_reads_them(seq_copy):
     assert sorted(p.name for p in (clip / "masks" / "target").iterdir()) == [f"{t:05d}.png" for t in range(6)]
     seq = load_sequence(clip)
     assert seq.target_mask(3)[15, 15] and not seq.target_mask(3)[25, 40] and seq.occluder_mask(3)[25, 40]
+
+
+def test_a_target_mask_drawn_over_the_occluder_is_read_as_the_visible_part_and_said(seq_copy, tmp_path):
+    """A pixel in both masks is the occluder's (it is in front): a target mask that covers the occluder too, a common
+    mistake, gives the output of the right masks, and hoi run says so before it runs; so does an empty target."""
+    from hoi.contract import frame_name, input_notes
+
+    right = run_sequence(seq_copy, tmp_path / "right")
+    assert right["status"] == "succeeded" and input_notes(seq_copy) == []
+    for t in range(16):
+        name = frame_name(t)
+        target, occluder = (cv2.imread(str(seq_copy / "masks" / k / name), 0) for k in ("target", "occluder"))
+        cv2.imwrite(str(seq_copy / "masks" / "target" / name), np.maximum(target, occluder))
+    [note] = input_notes(seq_copy)
+    assert "masks/target overlaps" in note and "in 16 of 16 frames (up to 100% of the occluder)" in note
+    run_sequence(seq_copy, tmp_path / "over")
+    for d in ("completed", "masks/amodal", "masks/occlusion"):
+        for t in range(16):
+            assert (tmp_path / "right" / d / frame_name(t)).read_bytes() == \
+                (tmp_path / "over" / d / frame_name(t)).read_bytes(), (d, t)
+    for t in range(16):
+        cv2.imwrite(str(seq_copy / "masks" / "target" / frame_name(t)), np.zeros((96, 128), np.uint8))
+    assert [n.split(": ", 1)[1] for n in input_notes(seq_copy)] == [
+        "empty in every frame; there is no visible target to complete"]
+
+
+def test_a_mask_that_is_not_0_or_255_says_what_it_looks_like(seq_copy):
+    name = "masks/target/00003"
+    mask = cv2.imread(str(seq_copy / f"{name}.png"), 0)
+    cv2.imwrite(str(seq_copy / f"{name}.png"), (mask > 0).astype(np.uint8))
+    with pytest.raises(InputError, match="00003.png: mask is not binary .*looks like a 0/1 mask: write it times 255"):
+        load_sequence(seq_copy)
+    (seq_copy / f"{name}.png").unlink()
+    cv2.imwrite(str(seq_copy / f"{name}.jpg"), mask)
+    with pytest.raises(InputError, match="00003.jpg: mask is not binary .*JPEG's compression .* save masks as PNG"):
+        load_sequence(seq_copy)

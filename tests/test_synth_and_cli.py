@@ -1,11 +1,12 @@
 import json
+import shutil
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 from conftest import SHARED_DATA
-from hoi.contract import load_sequence
+from hoi.contract import InputError, load_sequence
 from hoi.synth.from_video import synth_from_video
 
 
@@ -78,10 +79,33 @@ def test_eval_of_one_frame_says_what_is_undefined_and_writes_valid_json(tmp_path
 def test_synth_refuses_sizes_and_counts_it_cannot_make(tmp_path):
     for args, said in ((["--frames", "0"], "--frames: a count is a whole number >= 1"),
                        (["--size", "0x0"], "--size: size must be at least 1x1"),
-                       (["--seed", "-2"], "--seed: a seed is a whole number >= 0")):
+                       (["--seed", "-2"], "--seed: a seed is a whole number >= 0"),
+                       (["--size", "10x10"], "hoi run needs at least 12 pixels")):
         r = _hoi("synth", tmp_path / "s", *args)
         assert r.returncode == 2 and said in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_synth_writes_only_into_a_new_empty_or_earlier_synthetic_folder(tmp_path):
+    """hoi synth replaced whatever OUT held: a project's folder, or the footage --from-video was to read."""
+    from hoi.synth.from_video import synth_from_video
+    from hoi.synth.scene import synth_sequence
+
+    project = tmp_path / "project"
+    project.mkdir()
+    (project / "thesis.txt").write_text("precious")
+    with pytest.raises(InputError, match="not empty and not an earlier sequence"):
+        synth_sequence(project, frames=2, size=(32, 32))
+    assert (project / "thesis.txt").read_text() == "precious"
+    earlier = synth_sequence(tmp_path / "s", frames=2, size=(32, 32))
+    assert len(list((synth_sequence(earlier, frames=3, size=(32, 32)) / "frames").iterdir())) == 3  # replaced
+    footage = tmp_path / "footage"
+    shutil.copytree(earlier / "frames", footage / "frames")
+    shutil.copytree(earlier / "masks" / "target", footage / "masks")
+    for out in (footage, footage / "frames"):
+        with pytest.raises(InputError, match="holds the footage|not empty"):
+            synth_from_video(footage / "frames", footage / "masks", out)
+    assert len(list((footage / "frames").iterdir())) == 3
 
 
 def test_a_reconstruction_that_fails_is_in_the_manifest(tmp_path):

@@ -10,7 +10,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .contract import InputError, fields_file, input_notes
+from .contract import MIN_FRAME_SIDE, InputError, fields_file, input_notes
 from .models.hub import MODELS
 
 
@@ -254,6 +254,9 @@ def cmd_synth(args) -> int:
                                **{k: v for k, v in (("prompt", args.prompt), ("fps", args.fps)) if v is not None})
     elif args.prompt is not None or args.fps is not None:
         raise ValueError("--prompt and --fps go with --from-video (a procedural sequence has its own)")
+    elif min(args.size) < MIN_FRAME_SIDE:  # a sequence hoi run would refuse
+        raise ValueError(f"--size {args.size[1]}x{args.size[0]}: hoi run needs at least {MIN_FRAME_SIDE} pixels on "
+                         "each side")
     elif args.targets:
         from .synth.multi import synth_targets
 

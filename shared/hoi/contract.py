@@ -3,7 +3,7 @@
 Input directory (see README, "Data contract"):
     frames/00000.png ... | video.mp4
     masks/target/00000.png ...      visible mask of the target (the occludee), 0/255
-    masks/occluder/00000.png ...    mask of whatever occludes it, 0/255
+    masks/occluder/00000.png ...    mask of whatever occludes it, 0/255 (a pixel in both masks is the occluder's)
     meta.json                       {"prompt": "a chair", "fps": 30}
     camera.json                     optional: {"K": 3x3, "poses": [T x 4x4 camera-from-object], "points_frame": "object"|"camera"}
     points/00000.ply ...            optional: full-shape point cloud per frame
@@ -231,7 +231,10 @@ class Sequence:
         return self._keep("frames", t, lambda: _read_image(self.frame_files[t], self.height, self.width))
 
     def target_mask(self, t: int) -> np.ndarray:
-        return self._keep("target", t, lambda: read_mask(self.target_files[t], self.height, self.width))
+        # a pixel in both masks is the occluder's: it is in front, so the target is not seen there (a target mask
+        # drawn over the occluder would otherwise paint the occluder into the target)
+        return self._keep("target", t, lambda: read_mask(self.target_files[t], self.height, self.width)
+                          & ~self.occluder_mask(t))
 
     def occluder_mask(self, t: int) -> np.ndarray:
         return self._keep("occluder", t, lambda: read_mask(self.occluder_files[t], self.height, self.width))
@@ -324,7 +327,10 @@ def read_mask(path: Path, height: int | None = None, width: int | None = None) -
     if not (on | (m == 0)).all():  # two comparisons, not a sort: masks are read for every window they are in
         values = np.unique(m)
         bad = values[~np.isin(values, (0, 255))]
-        raise InputError(f"{path}: mask is not binary (values {bad[:5].tolist()}... besides 0/255); expected 0/255")
+        why = ("; a JPEG's compression blurs a mask's edges: save masks as PNG" if path.suffix.lower() in (".jpg", ".jpeg")
+               else "; it looks like a 0/1 mask: write it times 255" if set(values.tolist()) <= {0, 1} else "")
+        raise InputError(f"{path}: mask is not binary (values {bad[:5].tolist()}... besides 0/255); expected "
+                         f"0/255{why}")
     return on
 
 
@@ -447,11 +453,44 @@ def input_notes(root: str | os.PathLike) -> list[str]:
     video = root / "video.mp4"
     if (root / "frames").is_dir() and video.is_file():
         return [f"{root} has both frames/ and video.mp4; reading frames/, not the video"]
+    notes = []
     if video.is_file() and (rotation := video_rotation(video)):
         # a 180-degree turn leaves the size as it was: nothing else would show masks drawn on the stored frames
-        return [f"{video} carries a {rotation}° display rotation, which is applied as it is read: its masks must be "
-                "in the orientation it is shown in"]
-    return []
+        notes.append(f"{video} carries a {rotation}° display rotation, which is applied as it is read: its masks "
+                     "must be in the orientation it is shown in")
+    return notes + _mask_notes(root)
+
+
+def _mask_notes(root: Path) -> list[str]:
+    """Masks that are valid but probably not what the user meant: a target mask empty in every frame, or one that
+    covers the occluder too (read as the occluder's there). Anything invalid is load_sequence's to say."""
+    try:
+        targets = list_targets(root)
+    except InputError:
+        return []
+    notes = []
+    for target in targets:
+        base = root / "masks" if target.name is None else root / "masks" / target.name
+        if not (base / "target").is_dir() or not (base / "occluder").is_dir():
+            continue
+        pairs = list(zip(_list_images(base / "target"), _list_images(base / "occluder")))
+        overlapping, most, seen = 0, 0.0, False
+        for a, b in pairs:
+            tm, om = (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in (a, b))
+            if tm is None or om is None or tm.shape != om.shape:
+                return notes
+            tm, om = tm > 127, om > 127
+            seen |= bool(tm.any())
+            if (both := int((tm & om).sum())):
+                overlapping += 1
+                most = max(most, both / om.sum())
+        if pairs and not seen:
+            notes.append(f"{base / 'target'}: empty in every frame; there is no visible target to complete")
+        elif overlapping:
+            notes.append(f"{base / 'target'} overlaps {base / 'occluder'} in {overlapping} of {len(pairs)} frames (up "
+                         f"to {most:.0%} of the occluder): a pixel in both is read as the occluder's, in front of the "
+                         "target")
+    return notes
 
 
 def probe_video(path: Path, limits: Limits = DEFAULT_LIMITS) -> VideoProbe:

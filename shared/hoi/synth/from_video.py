@@ -65,7 +65,7 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
         raise ValueError(f"{frames_dir}: no frames")
     if len(mask_files) != len(frame_files):
         raise ValueError(f"{masks_dir}: {len(mask_files)} masks for {len(frame_files)} frames")
-    out = _fresh(out)
+    out = _fresh(out, sources=(frames_dir, masks_dir))
     rng = np.random.default_rng(seed)
     first = cv2.imread(str(frame_files[0]))
     H, W = first.shape[:2]

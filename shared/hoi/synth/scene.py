@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..contract import encode_png, frame_name
+from ..contract import InputError, encode_png, frame_name
 from .zbuffer import rasterize
 
 BACKGROUND, OBJECT, SHIRT, SKIN, PANTS = range(5)
@@ -171,12 +171,31 @@ def _write_png(path: Path, img) -> None:
     path.write_bytes(encode_png(img))
 
 
-def _fresh(out: Path) -> Path:
+def _fresh(out: Path, sources: tuple[Path, ...] = ()) -> Path:
+    """`out`, made empty for a new sequence. Only a new or empty folder, or an earlier sequence of hoi synth's, is
+    taken: anything else (a project's folder, the footage --from-video reads) is refused before a file is touched."""
     out = Path(out)
-    if out.exists():
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise InputError(f"{out}: not a directory; name a new or empty one for the sequence")
+    for src in sources:
+        s, d = Path(src).resolve(), out.resolve()
+        if d == s or d in s.parents:
+            raise InputError(f"{out}: holds the footage {src}; writing the sequence there would replace it")
+    if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
+        if not _earlier_sequence(out):
+            raise InputError(f"{out}: not empty and not an earlier sequence of hoi synth's (meta.json with its "
+                             "occlusion_ratio, and gt/); the sequence replaces its folder whole, so name a new one")
         shutil.rmtree(out)
-    out.mkdir(parents=True)
+    out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+def _earlier_sequence(out: Path) -> bool:
+    try:
+        meta = json.loads((out / "meta.json").read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(meta, dict) and "occlusion_ratio" in meta and (out / "gt").is_dir()
 
 
 def sample_box_surface(size, n: int, rng: np.random.Generator) -> np.ndarray:
