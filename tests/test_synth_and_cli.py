@@ -108,6 +108,26 @@ def test_synth_writes_only_into_a_new_empty_or_earlier_synthetic_folder(tmp_path
     assert len(list((footage / "frames").iterdir())) == 3
 
 
+def test_an_interrupt_during_the_reconstruction_leaves_the_earlier_output(tiny_seq, tmp_path, monkeypatch, capsys):
+    """Ctrl-C while the splat trains: OUT is as it was (the completion had already replaced it, its manifest saying
+    succeeded, before the reconstruction was staged with it)."""
+    from hoi import cli
+
+    out = tmp_path / "out"
+    assert cli.main(["run", str(tiny_seq), "--out", str(out), "--quiet"]) == 0
+    (out / "mine.txt").write_text("an earlier output's file")  # (an earlier output is replaced whole)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+    def interrupted(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_reconstruct_one", interrupted)
+    assert cli.main(["run", str(tiny_seq), "--out", str(out), "--reconstruct", "--quiet"]) == 130
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no staging directory left
+    assert "interrupted" in capsys.readouterr().err
+
+
 def test_a_reconstruction_that_fails_is_in_the_manifest(tmp_path):
     """Three frames give one training view: the completion succeeded, the splat did not, and the manifest says both."""
     seq, out = tmp_path / "three", tmp_path / "out"

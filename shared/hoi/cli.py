@@ -151,27 +151,46 @@ def cmd_run(args) -> int:
         _check_camera(args.input)
     for note in input_notes(args.input):
         print(f"hoi run: note: {note}", file=sys.stderr)
-    manifest = run_input(args.input, args.out, _config(args), progress=not args.quiet)
-    stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
-    print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
-    if recon is not None and "targets" in manifest:  # several targets: each its own, in OUT/splat/<name>/
-        for st in reconstruct_targets(args.input, args.out, recon, _reconstruct_one, progress=not args.quiet):
-            print(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
-                  f"{st['train_seconds']:.0f}s -> {st['dir']}")
-        return 0
-    if recon is not None:
-        from .splat.avatar import wants_avatar
+    said, failed = [], []
 
-        avatar = wants_avatar(args.input)
-        with _reconstruction_recorded(args.out):
-            st = _reconstruct_one(args.input, args.out, recon, progress=not args.quiet)
-        if st is None:
-            return 0
-        h = st["held_out"]
-        score = f"; held-out PSNR-M {h['psnr_m']:.2f} dB vs {st['reference']}" if h.get("frames") else ""
-        files = "avatar.npz, avatar.ply, avatar.splat, avatar.mp4" if avatar else "object.ply, object.splat, turntable.mp4"
-        print(f"{'avatar' if avatar else 'splat'}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
-              f"{st['train_seconds']:.0f}s ({st['rasterizer']} rasterizer){score} -> {args.out}/{files}")
+    def completed(stage: Path) -> None:
+        """The completion's summary, then the reconstruction into the staging directory, before it takes OUT's
+        place: an interrupt during training leaves OUT as it was; a failure is in the manifest, beside the completed
+        frames, and then the run's error."""
+        manifest = json.loads((stage / "manifest.json").read_text())
+        stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
+        said.append(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
+        print(said[-1], flush=True)
+        if recon is None:
+            return
+        try:
+            if "targets" in manifest:  # several targets: each its own, in OUT/splat/<name>/
+                for st in reconstruct_targets(args.input, stage, recon, _reconstruct_one, progress=not args.quiet):
+                    said.append(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
+                                f"{st['train_seconds']:.0f}s -> {Path(args.out) / Path(st['dir']).relative_to(stage)}")
+                return
+            with _reconstruction_recorded(stage):
+                st = _reconstruct_one(args.input, stage, recon, progress=not args.quiet)
+        except Exception as e:
+            failed.append(e)
+            return
+        if st is not None:
+            from .splat.avatar import wants_avatar
+
+            avatar = wants_avatar(args.input)
+            h = st["held_out"]
+            score = f"; held-out PSNR-M {h['psnr_m']:.2f} dB vs {st['reference']}" if h.get("frames") else ""
+            files = ("avatar.npz, avatar.ply, avatar.splat, avatar.mp4" if avatar
+                     else "object.ply, object.splat, turntable.mp4")
+            said.append(f"{'avatar' if avatar else 'splat'}: {st['gaussians']} Gaussians, {st['iterations']} "
+                        f"iterations in {st['train_seconds']:.0f}s ({st['rasterizer']} rasterizer){score} -> "
+                        f"{args.out}/{files}")
+
+    run_input(args.input, args.out, _config(args), progress=not args.quiet, then=completed)
+    for line in said[1:]:
+        print(line)
+    if failed:
+        raise failed[0]
     return 0
 
 

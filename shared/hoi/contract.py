@@ -35,7 +35,7 @@ import time
 import weakref
 from collections.abc import MutableMapping
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 from pathlib import Path
 
 import cv2
@@ -933,7 +933,8 @@ class OutputWriter:
     only when the run finished. Used as a context manager around the run, from the stage's first moment:
     - an error leaves `out/manifest.json` saying why (its `manifest` with status "failed"), and nothing else;
     - an interrupt (Ctrl-C, SIGTERM) removes the staging directory and leaves `out` as it was;
-    - `finish` writes `manifest` and puts the staging directory in place of `out`."""
+    - `finish` writes `manifest`, lets `then` add to the staging directory (the 3D reconstruction: an interrupt
+      there, too, leaves `out` as it was), and puts the staging directory in place of `out`."""
 
     def __init__(self, out: str | os.PathLike, targets: list[str] | None = None,
                  source: str | os.PathLike | None = None):
@@ -979,13 +980,15 @@ class OutputWriter:
         (self.stage / amodal_dir / name).write_bytes(encode_png(amodal))
         (self.stage / occlusion_dir / name).write_bytes(encode_png(occlusion))
 
-    def finish(self, fps: float) -> Path:
+    def finish(self, fps: float, then: Callable[[Path], None] | None = None) -> Path:
         for target in self.targets:
             completed = self.stage / output_dirs(target)[0]
             # completed/<name>.mp4: not with_suffix, which would make box.1 and box.2 both box.mp4
             write_preview(completed, len(list(completed.glob("*.png"))), completed.parent / f"{completed.name}.mp4",
                           fps)
         (self.stage / "manifest.json").write_text(json.dumps(self.manifest, indent=2))
+        if then is not None:
+            then(self.stage)
         # the earlier output is renamed aside, not deleted first: an interrupt while thousands of its PNGs go would
         # leave neither it nor this one. Aside, it is a staging directory of this process, removed by a later run if
         # this one is killed before it goes.

@@ -577,8 +577,9 @@ class StageBar:
 
 
 def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig | None = None,
-                 progress: bool = False) -> dict:
-    """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not."""
+                 progress: bool = False, then: Callable[[Path], None] | None = None) -> dict:
+    """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not.
+    `then(stage)`: what else goes into the output (the 3D reconstruction) before it takes out's place."""
     config = config or PipelineConfig()
     # from the stage's first moment: OutputWriter says what an error or an interrupt leaves
     with OutputWriter(out, source=input_dir) as writer:
@@ -603,6 +604,6 @@ def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig 
         manifest.update(status="succeeded", sequence=seq.name, frames=seq.n_frames, size=[seq.height, seq.width],
                         fps=seq.fps, prompt=seq.prompt, stage_seconds={k: round(v, 4) for k, v in timings.items()},
                         self_consistency=consistency.result(), wall_seconds=writer.seconds())
-        writer.finish(seq.fps)
+        writer.finish(seq.fps, then)
     return manifest
 

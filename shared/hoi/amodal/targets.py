@@ -131,7 +131,7 @@ def prepass(seqs: list[Sequence], config: PipelineConfig, timer: StageTimer,
 
 
 def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | None = None,
-              progress: bool = False) -> dict:
+              progress: bool = False, then: Callable[[Path], None] | None = None) -> dict:
     """`hoi run`: the single-target layout exactly as run_sequence writes it; several targets each under its name
     (completed/<name>/, masks/<name>/amodal, masks/<name>/occlusion, completed/<name>.mp4), one manifest."""
     config = config or PipelineConfig()
@@ -140,7 +140,7 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
     except Exception:
         multi = False  # run_sequence fails on the same input and writes the failed manifest
     if not multi:
-        return run_sequence(input_dir, out, config, progress)
+        return run_sequence(input_dir, out, config, progress, then)
     from ..eval.consistency import SelfConsistency
 
     targets = list_targets(input_dir)
@@ -176,7 +176,7 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
                         size=[first.height, first.width], fps=first.fps, targets=entries,
                         stage_seconds={k: round(v, 4) for k, v in timer.seconds.items()},
                         wall_seconds=writer.seconds())
-        writer.finish(first.fps)
+        writer.finish(first.fps, then)
     return manifest
 
 
