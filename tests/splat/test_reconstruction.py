@@ -43,16 +43,25 @@ def _fit(seq, iterations, seed_name="s"):
                        lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t)))
 
 
-def test_training_fits_held_out_views_and_is_repeatable(tiny_seq):
+def test_training_fits_held_out_views_and_is_repeatable(tiny_seq, monkeypatch):
+    import hoi.splat.reconstruction as recon
+
     seq = load_sequence(tiny_seq)
-    torch.set_num_threads(1)
+    # the training runs torch on one thread, whatever the caller set, and gives the caller's count back: over
+    # several, torch's sums came out in an order that changed from run to run (at the default crop, 128 px), so
+    # `hoi run --reconstruct` twice gave two splats, and neither was the service's
+    threads, seen, train = torch.get_num_threads(), [], recon.train
+    monkeypatch.setattr(recon, "train", lambda *a, **kw: seen.append(torch.get_num_threads()) or train(*a, **kw))
+    torch.set_num_threads(4)
     g0, before = _fit(seq, 1)
+    assert torch.get_num_threads() == 4 and seen == [1]
     g, st = _fit(seq, 250)
     assert st["held_out"]["frames"] == 7 and st["rasterizer"] == "torch"
     assert st["held_out"]["psnr_m"] > before["held_out"]["psnr_m"] + 3  # it learned the target, not just noise
     assert st["gaussians"] != 400  # density control ran
     a, _ = _fit(seq, 40)  # densification included (from iteration 20)
     b, _ = _fit(seq, 40)
+    torch.set_num_threads(threads)
     for k, v in a.tensors().items():
         assert torch.equal(v, getattr(b, k)), k
 

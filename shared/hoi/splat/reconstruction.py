@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..threads import one_torch_thread
 from .gaussians import DensityControl, Gaussians
 from .rasterizer import Camera, make_rasterizer
 
@@ -321,6 +322,7 @@ class Stopped(Exception):
     """Training was stopped by its should_stop callback."""
 
 
+@one_torch_thread
 def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarray, poses: np.ndarray, fps: float,
                 name: str, cfg: ReconConfig, points: np.ndarray | None = None,
                 reference: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
@@ -367,6 +369,7 @@ def evaluate(g: Gaussians, frames: list[int], K: np.ndarray, poses: np.ndarray,
             "ssim_m": float(np.mean([r["ssim_m"] for r in rows]))}
 
 
+@one_torch_thread
 def write_outputs(g: Gaussians, stats: dict, out: Path, K: np.ndarray, poses: np.ndarray, size: tuple[int, int],
                   fps: float, rasterizer: str = "auto") -> list[Path]:
     """object.ply, object.splat, turntable.mp4 and reconstruction.json in `out` (each written whole, then renamed)."""
@@ -389,6 +392,7 @@ def write_outputs(g: Gaussians, stats: dict, out: Path, K: np.ndarray, poses: np
     return written
 
 
+@one_torch_thread
 def render_trajectory(g: Gaussians, K: np.ndarray, poses: np.ndarray, size: tuple[int, int], out: Path,
                       fps: float, rasterizer: str = "auto", progress: bool = False) -> None:
     """Re-animation: the splat along another sequence's poses, to a video."""
