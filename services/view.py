@@ -12,6 +12,7 @@ import hashlib
 import json
 import threading
 from pathlib import Path
+from urllib.parse import quote
 
 from .jobs import STAGES  # the page draws a row for each of the service's stages
 
@@ -51,12 +52,13 @@ def make_app(out: str | Path):
 
     from hoi.contract import encode_png, load_sequence
 
-    from .gateway.web import browser_image, static_file
+    from .gateway.web import browser_image, secure, static_file
 
     out = Path(out).resolve()
     _job(out)  # fail now, not on the first request
     app = FastAPI(title=f"hoi view {out}", description="A `hoi run` output directory, read-only, through the job "
-                  "service's routes (one job, 'local').")
+                  "service's routes (one job, 'local').", docs_url=None, redoc_url=None)
+    secure(app)  # its files are its own (/files/...): no storage origin
 
     def job_or_404(job_id: str) -> dict:
         if job_id != JOB_ID:
@@ -92,10 +94,12 @@ def make_app(out: str | Path):
     @app.get("/v1/jobs/{job_id}/artifacts")
     def artifacts(job_id: str):
         job = job_or_404(job_id)
-        files = sorted(p for p in out.rglob("*") if p.is_file() and not p.name.startswith("."))
+        # the output's own files: a link out of it is neither listed nor hashed (nor served, below)
+        files = sorted(p for p in out.rglob("*") if p.is_file() and not p.name.startswith(".")
+                       and out in p.resolve().parents)
         return {"id": JOB_ID, "state": job["state"], "artifacts": [
             {"name": p.relative_to(out).as_posix(), "key": p.relative_to(out).as_posix(), "size": p.stat().st_size,
-             "sha256": _sha256(p), "url": f"/files/{p.relative_to(out).as_posix()}", "expires_at": ""}
+             "sha256": _sha256(p), "url": f"/files/{quote(p.relative_to(out).as_posix())}", "expires_at": ""}
             for p in files]}
 
     @app.get("/files/{path:path}", include_in_schema=False)
@@ -103,7 +107,9 @@ def make_app(out: str | Path):
         target = (out / path).resolve()
         if out not in target.parents or not target.is_file():
             raise HTTPException(404, f"{path}: not in {out}")
-        return FileResponse(target)
+        # whatever the output holds (an .html or .svg someone put there) is data here, never a page that runs on
+        # this origin, beside the page's API key
+        return FileResponse(target, headers={"Content-Security-Policy": "sandbox; default-src 'none'"})
 
     # the input, loaded once while it stays as it was: loading a video.mp4 decodes all of it to count its frames,
     # and its reader is kept for the next frame (one request at a time: the reader decodes in sequence)

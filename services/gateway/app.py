@@ -12,8 +12,10 @@ import shutil
 import tempfile
 import threading
 import time
+from functools import lru_cache
 from pathlib import Path, PurePosixPath
 from typing import Any
+from urllib.parse import urlsplit
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -29,6 +31,9 @@ from ..storage import job_prefix, shared_store
 from . import ingest, limits, schema
 
 app = FastAPI(title="hoi job service", version=__version__,
+              # no /docs or /redoc: FastAPI's pages load their scripts from a CDN, which would run beside the page's
+              # API key; /openapi.json opens in any OpenAPI viewer
+              docs_url=None, redoc_url=None,
               description="Temporally consistent amodal completion of human-object interaction video, as jobs. "
                           "Upload a data-contract sequence, poll its state, fetch its artifacts. Every /v1 route "
                           "takes 'Authorization: Bearer KEY' (`hoi keys create`).",
@@ -406,3 +411,13 @@ def prometheus_metrics() -> Response:
 from . import events, web  # noqa: E402  (they read jobs through _job_or_404 above)
 for _router in (events.router, web.router):  # the live events stream; the web page and the input frames it shows
     app.include_router(_router)
+
+
+@lru_cache(maxsize=1)
+def _storage_origin() -> str:
+    """scheme://host[:port] of the presigned URLs (signing one needs no request to S3)."""
+    parts = urlsplit(store().presign("origin")[0])
+    return f"{parts.scheme}://{parts.netloc}"
+
+
+web.secure(app, _storage_origin)

@@ -11,6 +11,7 @@ import json
 import tarfile
 from functools import lru_cache
 from pathlib import Path, PurePosixPath
+from typing import Callable
 
 from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
@@ -22,6 +23,26 @@ STATIC = Path(__file__).with_name("static")
 router = APIRouter()
 
 IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp"}
+
+
+def secure(app, storage_origin: Callable[[], str] = lambda: "") -> None:
+    """Headers on every response of a server of the page (the gateway, `hoi view`). The page keeps the API key in
+    the browser's storage for its origin, so nothing else may run script there: scripts only from the page's own
+    files, no framing (clickjacking a cancel), no sniffing a download into HTML, no Referer carrying a presigned
+    URL. storage_origin(): where the artifacts' presigned URLs point (S3), which the page fetches and shows."""
+    @app.middleware("http")
+    async def headers(request, call_next):
+        response = await call_next(request)
+        s3 = storage_origin()
+        response.headers.setdefault(
+            "Content-Security-Policy",
+            f"default-src 'self'; img-src 'self' blob: data: {s3}; media-src 'self' blob: {s3}; "
+            f"connect-src 'self' {s3}; worker-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; "
+            "frame-ancestors 'none'")
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+        response.headers.setdefault("X-Frame-Options", "DENY")
+        response.headers.setdefault("Referrer-Policy", "no-referrer")
+        return response
 
 
 def static_file(path: str) -> FileResponse:
@@ -51,7 +72,8 @@ def browser_image(name: str, data: bytes) -> Response:
 
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         data, ctype = cv2.imencode(".png", img)[1].tobytes(), "image/png"
-    return Response(data, media_type=ctype, headers={"Cache-Control": "private, max-age=3600"})
+    # private, and per key: a shared browser must not serve one tenant's frames to the next from its cache
+    return Response(data, media_type=ctype, headers={"Cache-Control": "private, max-age=3600", "Vary": "Authorization"})
 
 
 @lru_cache(maxsize=64)

@@ -277,6 +277,11 @@ def test_listing_health_metrics_and_openapi(stack, tiny_seq):
     page = httpx.get(gw + "/v1/jobs", params={"limit": 2}).json()
     assert len(page["jobs"]) == 2 and page["total"] >= 2 and page["next"] == "/v1/jobs?offset=2&limit=2"
     assert httpx.get(gw + "/healthz").json()["status"] == "ok"
+    # the page may fetch the artifacts' presigned URLs (S3's origin) and run only its own scripts
+    csp = httpx.get(gw + "/").headers["content-security-policy"]
+    s3 = stack.env["HOI_S3_ENDPOINT_URL"].rstrip("/")
+    assert f"connect-src 'self' {s3}" in csp and "frame-ancestors 'none'" in csp, (csp, s3)
+    assert httpx.get(gw + "/docs").status_code == 404  # its page's CDN scripts would run beside the key
     ready = httpx.get(gw + "/readyz").json()
     assert ready["checks"] == {"redis": "ok", "s3": "ok"} and f"flow1@{stack.id}" in ready["workers"]
     m = httpx.get(gw + "/metrics").text

@@ -41,3 +41,25 @@ def test_view_serves_a_video_inputs_frames_in_any_order_and_at_once(tiny_seq, tm
         assert again.n_frames == 8 and np.array_equal(frame(3), again.frame(3))
         r = httpx.get(f"{base}/v1/jobs/local/input/frames/10", timeout=30)
         assert r.status_code == 404 and "frames 0..7" in r.json()["detail"]
+
+
+def test_the_page_runs_only_its_own_scripts_and_an_outputs_files_are_data(tiny_seq, tmp_path):
+    """The page keeps its API key in the browser's storage for its origin: no framing, scripts only from its own
+    files, and a file of the output served as data (an .html or .svg there would otherwise run on that origin);
+    a link out of the output is not listed; a name with '#' is a link that works."""
+    out = tmp_path / "out"
+    assert run_sequence(tiny_seq, out)["status"] == "succeeded"
+    (out / "x.html").write_text("<script>document.title = localStorage.getItem('hoi.apiKey')</script>")
+    (out / "a#b.txt").write_text("mine")
+    (out / "outside").symlink_to(tiny_seq / "meta.json")
+    with hoi_view(out) as (_, base):
+        page = httpx.get(base + "/", timeout=30)
+        csp = page.headers["content-security-policy"]
+        assert "default-src 'self'" in csp and "frame-ancestors 'none'" in csp and "'unsafe-inline'" not in csp
+        assert page.headers["x-content-type-options"] == "nosniff" and page.headers["x-frame-options"] == "DENY"
+        html = httpx.get(base + "/files/x.html", timeout=30)
+        assert html.status_code == 200 and html.headers["content-security-policy"].startswith("sandbox")
+        listed = {a["name"]: a["url"] for a in httpx.get(base + "/v1/jobs/local/artifacts", timeout=30).json()["artifacts"]}
+        assert "outside" not in listed and httpx.get(base + "/files/outside", timeout=30).status_code == 404
+        assert httpx.get(base + listed["a#b.txt"], timeout=30).text == "mine"
+        assert httpx.get(base + "/docs", timeout=30).status_code == 404
