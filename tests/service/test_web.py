@@ -473,3 +473,23 @@ def test_a_multi_target_job_shows_each_target(stack, browser, shots, tmp_path):
     d.find_element(By.ID, "tab-3d").click()
     _check_3d(d, shots, "14-multi-box-3d")
     assert _console_errors(d) == []
+
+
+def test_a_one_frame_run_shows_its_result_and_hides_what_it_has_none_of(browser, tmp_path):
+    """One frame has no consecutive pair to score (its warp error is null): the result still loads. A run with no
+    splat and one target shows no 3D tab and no target picker (CSS had overridden their hidden attribute)."""
+    from hoi.amodal.pipeline import run_sequence
+    from hoi.synth.scene import synth_sequence
+
+    out = tmp_path / "out"
+    run_sequence(synth_sequence(tmp_path / "one", frames=1, size=(96, 128)), out)
+    with hoi_view(out) as (url, _):
+        d = _fresh(browser)
+        d.get(url)
+        _wait(d, lambda d: d.find_elements(By.CSS_SELECTOR, "#figures tr"), 20, "the figures")
+        score = d.find_element(By.CSS_SELECTOR, '#figures tr[data-figure="self-consistency"] td').text
+        assert score == "no consecutive pairs to compare (one frame)", score
+        assert not d.find_element(By.ID, "notice").is_displayed()
+        assert not d.find_element(By.ID, "tab-3d").is_displayed()
+        assert not d.find_element(By.ID, "target-pick").is_displayed()
+        assert _console_errors(d) == []

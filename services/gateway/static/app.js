@@ -237,12 +237,19 @@ function showJobs() {
 
 // -- One job -----------------------------------------------------------------------------------------------------
 let current = null; // {id, job, abort, result?: {...}, viewer?}
+let viewer = null; // the page's one SplatViewer
 
 function showJob(id, tab) {
   $("#view-job").hidden = false;
   if (!current || current.id !== id) {
-    if (current) current.abort.abort();
+    if (current) {
+      current.abort.abort();
+      if (current.stopPlayer) current.stopPlayer();
+    }
     current = { id, job: null, abort: new AbortController(), events: 0 };
+    // nothing of the job shown before stays: its downloads, figures, frames and targets
+    for (const s of ["#downloads tbody", "#figures tbody", "#target"]) $(s).replaceChildren();
+    for (const s of ["#frame-label", "#frames-loaded", "#splat-info"]) $(s).textContent = "";
     $("#job-id").textContent = id;
     $("#job-name").textContent = "";
     $("#job-state").textContent = "";
@@ -255,6 +262,8 @@ function showJob(id, tab) {
   }
   current.tab = tab;
   showTab();
+  const shown = current;
+  leaveView = () => { if (shown.stopPlayer) shown.stopPlayer(); };  // no frames advancing on a view that is gone
 }
 
 async function follow(c) {
@@ -338,17 +347,22 @@ function showTab() {
 }
 
 // -- Result: artifacts, figures, the side-by-side player -----------------------------------------------------------
+// Each await may return after another job was opened: then this one's result goes nowhere (`c !== current`).
 async function loadResult(c) {
   const arts = await apiJson(`/v1/jobs/${c.id}/artifacts`);
+  if (c !== current) return {};
   const byName = Object.fromEntries(arts.artifacts.map((a) => [a.name, a]));
   c.artifacts = byName;
   $("#downloads tbody").replaceChildren(...arts.artifacts.filter((a) => !/\/\d+\.png$/.test(a.name)).map((a) =>
-    el("tr", {}, el("td", {}, el("a", { href: a.url, download: a.name.split("/").pop() }, a.name)),
+    // a presigned URL is another origin, where `download` is ignored: it opens beside the page, not over it
+    el("tr", {}, el("td", {}, el("a", { href: a.url, download: a.name.split("/").pop(),
+      ...(a.url.startsWith("/") ? {} : { target: "_blank", rel: "noopener" }) }, a.name)),
       el("td", {}, fmtBytes(a.size)), el("td", {}, el("code", {}, a.sha256.slice(0, 16))))));
   let manifest = {};
   if (byName["manifest.json"]) {
     const r = await fetch(byName["manifest.json"].url);
     if (r.ok) manifest = await r.json(); else notice(`manifest.json: HTTP ${r.status} from storage`);
+    if (c !== current) return {};
   }
   // several targets (the object and the person): one at a time, picked here; their outputs are under their names
   const targets = (manifest.targets || c.job.targets || []).map((t) => t.name);
@@ -364,13 +378,15 @@ async function loadResult(c) {
     if (byName[out.recon]) {
       const r = await fetch(byName[out.recon].url);
       if (r.ok) recon = await r.json();
+      if (c !== current) return;
     }
     const entry = (manifest.targets || []).find((t) => t.name === target);
     figures(c.job, entry ? { ...manifest, self_consistency: entry.self_consistency, prompt: entry.prompt } : manifest, recon);
     if (c.stopPlayer) c.stopPlayer();
-    player(c, await frameSources(c.id, byName, c.job.frames || manifest.frames || 0, out));
+    const sources = await frameSources(c.id, byName, c.job.frames || manifest.frames || 0, out);
+    if (c === current && c.target === target) player(c, sources);
   };
-  pick.onchange = () => show(pick.value);
+  pick.onchange = () => show(pick.value).catch((e) => notice(`target ${pick.value}: ${e.message}`));
   await show(targets[0] || null);
   return { manifest };
 }
@@ -389,14 +405,14 @@ function figures(job, m, recon) {
     ["prompt", m.prompt ?? ""], ["chunks", m.n_chunks ? `${m.n_chunks} of ${m.chunk_size} frames` : ""]];
   const sc = m.self_consistency;
   rows.push(["self-consistency (warp error ×10³, lower is steadier)",
-    sc ? `${sc.warp_err.toFixed(2)} over ${sc.pairs} consecutive pairs (${sc.flow} flow between the completed frames, no ground truth)`
-      : "not in this manifest"]);
+    sc && sc.warp_err != null ? `${sc.warp_err.toFixed(2)} over ${sc.pairs} consecutive pairs (${sc.flow} flow between the completed frames, no ground truth)`
+      : sc ? "no consecutive pairs to compare (one frame)" : "not in this manifest"]);
   if (m.wall_seconds) rows.push(["wall time", `${m.wall_seconds.toFixed(1)} s`]);
   const secs = m.stage_seconds || {};
   for (const [k, v] of Object.entries(secs)) rows.push([`seconds: ${k}`, Number(v).toFixed(2)]);
   if (recon) {
     rows.push(["splat", `${recon.gaussians} Gaussians, ${recon.iterations} iterations, ${recon.rasterizer} rasterizer`]);
-    if (recon.held_out && recon.held_out.frames) rows.push(["splat held-out PSNR-M", `${recon.held_out.psnr_m.toFixed(2)} dB on ${recon.held_out.frames} frames`]);
+    if (recon.held_out && recon.held_out.frames && recon.held_out.psnr_m != null) rows.push(["splat held-out PSNR-M", `${recon.held_out.psnr_m.toFixed(2)} dB on ${recon.held_out.frames} frames`]);
   }
   $("#figures tbody").replaceChildren(...rows.filter((r) => r[1] !== "" && r[1] !== undefined)
     .map(([k, v]) => el("tr", { "data-figure": k.split(" ")[0] }, el("th", {}, k), el("td", {}, v))));
@@ -532,21 +548,23 @@ async function show3d(c) {
   if (!c.result) return;
   await c.result;
   if (!c.artifacts) return; // the result failed to load (the notice says why)
-  if (c.viewer && c.viewer.shown === c.splatName) return;
+  if (c !== current) return;
+  if (viewer && viewer.shown === `${c.id}/${c.splatName}`) return;
   if (!c.splatName) {
     $("#splat-info").textContent = "this job has no splat of this target (3D reconstruction needs camera.json)";
     return;
   }
   const canvas = $("#splat-canvas");
-  if (!c.viewer) {
+  if (!viewer) {  // one for the page, every job's splat in turn: each viewer draws its canvas until the page goes
     try {
-      c.viewer = window.hoiViewer = new SplatViewer(canvas);
+      viewer = window.hoiViewer = new SplatViewer(canvas);
     } catch (e) {
       notice(e.message);
       return;
     }
   }
-  c.viewer.shown = c.splatName;
+  c.viewer = viewer;
+  viewer.shown = `${c.id}/${c.splatName}`;
   const turntable = $("#turntable");
   turntable.checked = true;
   turntable.onchange = () => c.viewer.setAutoplay(turntable.checked);
@@ -563,7 +581,8 @@ async function show3d(c) {
     $("#splat-info").textContent = `${n} splats`;
     canvas.dataset.splats = n;
   } catch (e) {
-    notice(e.message);
+    viewer.shown = null;  // tried again when the tab is opened again
+    notice(`${c.splatName}: ${e.message}`);
   }
 }
 
@@ -574,6 +593,11 @@ $("#key-form").addEventListener("submit", (e) => {
   const k = $("#api-key").value.trim();
   if (k) localStorage.setItem("hoi.apiKey", k); else localStorage.removeItem("hoi.apiKey");
   notice("");
+  if (current) {  // the job on screen is read again with the new key (or refused without one)
+    current.abort.abort();
+    if (current.stopPlayer) current.stopPlayer();
+    current = null;
+  }
   route();
 });
 setupSubmit();
