@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import sys
 import time
@@ -168,6 +169,20 @@ class Client:
 
     def list(self, offset: int = 0, limit: int = 20) -> dict:
         return self.request("GET", "/v1/jobs", params={"offset": offset, "limit": limit}).json()
+
+    def resolve(self, job_id: str) -> str:
+        """A job's full id from the start of it (the web page shows ten characters): the caller's one job whose id
+        starts so; a full id, or a start that no job or several share, as given (the gateway then says 404)."""
+        if re.fullmatch(r"[0-9a-f]{32}", job_id) or not re.fullmatch(r"[0-9a-f]{4,31}", job_id):
+            return job_id
+        found, offset = [], 0
+        while True:
+            page = self.list(offset, 100)
+            found += [j["id"] for j in page["jobs"] if j["id"].startswith(job_id)]
+            if not page.get("next") or len(found) > 1:
+                break
+            offset += 100
+        return found[0] if len(found) == 1 else job_id
 
     def cancel(self, job_id: str) -> dict:
         return self.request("DELETE", f"/v1/jobs/{job_id}").json()
@@ -432,6 +447,8 @@ def add_commands(sub, bench) -> None:
     s.add_argument("--chunk-size", type=int, help="core frames per chunk (default: the service's, 32)")
     s.add_argument("--no-reconstruction", action="store_true",
                    help="no 3D reconstruction (on by default when the input has camera.json)")
+    s.add_argument("--recon-config", help="JSON file of reconstruction fields (iterations, sample_fps, crop, ...; see "
+                   "`hoi run --recon-config`)")
     s.add_argument("--wait", action="store_true", help="follow the job until it ends, then fetch its output")
     s.add_argument("--out", help="with --wait: where the output goes (required with --wait)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -466,6 +483,10 @@ def cmd_submit(args) -> int:
     from hoi.contract import fields_file, input_notes
 
     config = fields_file(args.config, "pipeline config", '{"window": 7}') or None
+    if args.no_reconstruction and args.recon_config:
+        raise ValueError("--recon-config and --no-reconstruction: one or the other")
+    recon = False if args.no_reconstruction else (fields_file(args.recon_config, "reconstruction",
+                                                               '{"iterations": 2000}') or None)
     progress = not args.quiet
 
     for note in input_notes(args.input):
@@ -473,7 +494,7 @@ def cmd_submit(args) -> int:
     with Client(args.url, args.key) as c:
         try:
             job = c.submit(args.input, masks=args.masks, prompt=args.prompt, config=config, chunk_size=args.chunk_size,
-                           reconstruction=False if args.no_reconstruction else None, progress=progress)
+                           reconstruction=recon, progress=progress)
         except KeyboardInterrupt:
             print("interrupted during the upload: no job was submitted", file=sys.stderr)
             return 130
@@ -514,6 +535,8 @@ def _interrupted(c: Client, job_id: str) -> int:
 
 def cmd_jobs(args) -> int:
     with Client(args.url, args.key) as c:
+        if getattr(args, "id", None):
+            args.id = c.resolve(args.id)
         if args.jobs == "list":
             page = c.list(args.offset, args.limit)
             for j in page["jobs"]:

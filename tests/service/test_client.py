@@ -137,9 +137,16 @@ def test_jobs_list_show_fetch(stack, finished, local, tmp_path):
 
 def test_jobs_cancel(stack, tiny_seq, tmp_path):
     gw = ("--url", stack.gateway_url)
-    r = _hoi("submit", tiny_seq, *gw, "--chunk-size", 1, "--no-reconstruction")
+    (tmp_path / "recon.json").write_text('{"iterations": 5}')
+    r = _hoi("submit", tiny_seq, *gw, "--chunk-size", 1, "--recon-config", tmp_path / "recon.json")
     assert r.returncode == 0, r.stderr
     job_id = _job_id(r.stdout)
+    r = _hoi("jobs", "show", job_id[:10], *gw)  # the start of an id, as the web page shows it
+    assert r.returncode == 0 and json.loads(r.stdout)["id"] == job_id, r.stdout + r.stderr
+    import redis
+
+    record = redis.Redis.from_url(stack.env["HOI_REDIS_URL"]).hget(f"hoi:job:{job_id}", "recon")
+    assert json.loads(record)["iterations"] == 5  # the reconstruction fields went with the job
     r = _hoi("jobs", "cancel", job_id, *gw)
     assert r.returncode == 0 and f"job {job_id} cancelled" in r.stdout, r.stdout + r.stderr
     assert _state(stack, job_id) == "cancelled"
