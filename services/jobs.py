@@ -248,8 +248,8 @@ def restore(job_id: str, manifest: dict) -> None:
     """Rebuild the Redis entry of a job from its S3 manifest (Redis lost it: a restart without persistence). A job
     that had not ended comes back with no chunk done; the reaper finds its chunks in no queue and queues them
     again, so it runs again from its stored input (chunk tasks are idempotent, the output is the same bytes)."""
-    record = {k: manifest[k] for k in ("name", "frames", "height", "width", "chunk_size", "n_chunks", "config", "recon",
-                                       "prompt", "targets", "tenant") if k in manifest}
+    record = {k: manifest[k] for k in ("name", "frames", "height", "width", "fps", "chunk_size", "n_chunks", "config",
+                                       "recon", "prompt", "targets", "tenant") if k in manifest}
     now = manifest.get("created", time.time())
     fields = {**record, "id": job_id, "state": manifest["status"], "stage": manifest.get("stage", STAGES[-1]),
               "created": now, "updated": manifest.get("updated", now)}

@@ -432,10 +432,14 @@ def settle(job_id: str, discard: bool, manifest: bool = True, **extra) -> bool:
 
 def write_manifest(job_id: str, **extra) -> dict:
     job = jobs.get(job_id) or {}
-    manifest = {k: job[k] for k in ("id", "name", "state", "stage", "frames", "height", "width", "prompt", "targets",
-                                    "chunk_size", "n_chunks", "config", "recon", "backends", "versions", "created",
-                                    "updated", "error", "tenant", "self_consistency") if k in job}
+    manifest = {k: job[k] for k in ("id", "name", "state", "stage", "frames", "height", "width", "fps", "prompt",
+                                    "targets", "chunk_size", "n_chunks", "config", "recon", "backends", "versions",
+                                    "created", "updated", "error", "tenant", "self_consistency") if k in job}
     manifest["status"] = manifest.pop("state", None)
+    if "name" in manifest:  # hoi run's names for the same, so a script reads either output alike
+        manifest["sequence"] = manifest["name"]
+    if "height" in manifest:
+        manifest["size"] = [manifest["height"], manifest["width"]]
     manifest.update(extra)
     store().put(job_prefix(job_id) + "manifest.json", json.dumps(manifest, indent=2).encode(), "application/json")
     return manifest

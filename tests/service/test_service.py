@@ -110,6 +110,9 @@ def test_end_to_end_equals_hoi_run(stack, tiny_seq, local_run):
     manifest = json.loads(arts["manifest.json"])
     assert manifest["status"] == "succeeded" and manifest["n_chunks"] == 4 and manifest["frames"] == 16
     assert "inpainting.completion" in manifest["stage_seconds"] and manifest["backends"]["flow"] == "dis-medium"
+    local = json.loads((local_run / "manifest.json").read_text())  # what a script reads of hoi run's, it finds here
+    assert {k: manifest[k] for k in ("sequence", "frames", "size", "fps")} == \
+        {k: local[k] for k in ("sequence", "frames", "size", "fps")}
     assert {p: v["chunks_done"] for p, v in job["progress"].items()} == \
         {"flow": 4, "memory": 1, "masking": 4, "inpainting": 4, "reconstruction": 1}
     # intermediates are gone once the job succeeded; the input stays
