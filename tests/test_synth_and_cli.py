@@ -195,3 +195,19 @@ def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq,
 
     with pytest.raises(InputError, match=r"body.npz: 'vertices' has shape \(\); expected \[T, V, 3\]"):
         load_body(scalar, 16)
+
+
+def test_the_usual_slips_get_a_pointer(tiny_seq, tmp_path, capsys):
+    """An input's frames/ given for the input, an input without masks, hoi eval of a failed run or of nothing."""
+    from hoi.cli import main
+
+    seq = tmp_path / "seq"
+    shutil.copytree(tiny_seq, seq)
+    cases = [(["run", seq / "frames", "--out", tmp_path / "a"], f"is a folder of the input {seq}: give that")]
+    shutil.rmtree(seq / "masks")
+    cases += [(["run", seq, "--out", tmp_path / "b"], "`hoi segment` makes them"),
+              (["eval", tiny_seq, tmp_path / "b"], "that run failed, so there is nothing to score"),
+              (["eval", tiny_seq, tmp_path / "none"], "none: no such output directory")]
+    for argv, message in cases:
+        assert main([str(a) for a in argv]) == 2, argv
+        assert message in capsys.readouterr().err, argv

@@ -236,7 +236,7 @@ def cmd_render(args) -> int:
     g = _read_splat_file(path)
     cam = _camera_file(args.poses)
     n = len(cam.poses)
-    h, w = args.size or (int(round(2 * cam.K[1, 2] + 1)), int(round(2 * cam.K[0, 2] + 1)))
+    h, w = args.size or (int(round(2 * cam.K[1, 2])), int(round(2 * cam.K[0, 2])))  # as --help says
     render_trajectory(g, cam.K, cam.poses, (h, w), Path(args.out), args.fps, progress=not args.quiet)
     print(f"{n} frames of {path.name} -> {args.out}")
     return 0
@@ -300,6 +300,15 @@ def cmd_eval(args) -> int:
     from .contract import frame_name, output_dirs
     from .eval.metrics import SequenceScorer
 
+    output = Path(args.output)
+    if not output.is_dir():
+        raise InputError(f"{output}: no such output directory (hoi run INPUT --out {output} makes one)")
+    try:
+        run = json.loads((output / "manifest.json").read_text())
+    except (OSError, ValueError):
+        run = {}
+    if isinstance(run, dict) and run.get("status") == "failed":  # its frames were never written: say why instead
+        raise InputError(f"{output}: that run failed, so there is nothing to score: {run.get('error')}")
     results, missing = {}, []
     for seq in target_sequences(args.input):  # each target against its own gt/ (gt/<name>/ with several)
         if not seq.has_ground_truth():
@@ -316,7 +325,7 @@ def cmd_eval(args) -> int:
         scorer = SequenceScorer(seq)
         for t in range(seq.n_frames):
             path = made / frame_name(t)
-            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None  # no OpenCV warning
             if img is None or img.ndim != 3 or img.shape[2] != 4:
                 raise InputError(f"{path}: missing or not an RGBA image")
             if img.shape[:2] != (seq.height, seq.width):

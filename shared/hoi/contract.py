@@ -688,7 +688,9 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
 
     meta_path = root / "meta.json"
     if not meta_path.is_file():
-        raise InputError(f"{meta_path}: missing (it must hold at least {{\"prompt\": \"...\"}})")
+        inside = root.name in ("frames", "masks") and (root.parent / "meta.json").is_file()
+        raise InputError(f"{meta_path}: missing (it must hold at least {{\"prompt\": \"...\"}})"
+                         + (f"; {root} is a folder of the input {root.parent}: give that" if inside else ""))
     meta = read_json_file(meta_path, limits)
     targets = targets_of(meta, meta_path, limits)
     chosen = _choose_target(targets, target, meta_path, masks)
@@ -731,7 +733,8 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
         for kind in ("target", "occluder"):
             d = root / "masks" / kind if t.name is None else root / "masks" / t.name / kind
             if not d.is_dir():
-                raise InputError(f"{d}: missing mask directory")
+                raise InputError(f"{d}: missing mask directory" + ("" if (root / "masks").is_dir() else
+                                 " (no masks/ at all: `hoi segment` makes them with SAM 2 from a box and a point)"))
             files = _list_images(d)
             if len(files) != n:
                 cut = (f" ({video} decoded {n} of the {probe.listed} frames its container lists: a truncated or "
