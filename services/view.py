@@ -45,8 +45,9 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def make_app(out: str | Path):
-    """The FastAPI app serving OUT."""
+def make_app(out: str | Path, local: bool = False):
+    """The FastAPI app serving OUT; `local`: it answers only requests for this machine's names (a page elsewhere
+    that rebinds its own name to 127.0.0.1 could otherwise read OUT and the input through the browser)."""
     from fastapi import FastAPI, HTTPException
     from fastapi.responses import FileResponse, Response, StreamingResponse
 
@@ -59,6 +60,10 @@ def make_app(out: str | Path):
     app = FastAPI(title=f"hoi view {out}", description="A `hoi run` output directory, read-only, through the job "
                   "service's routes (one job, 'local').", docs_url=None, redoc_url=None)
     secure(app)  # its files are its own (/files/...): no storage origin
+    if local:
+        from starlette.middleware.trustedhost import TrustedHostMiddleware
+
+        app.add_middleware(TrustedHostMiddleware, allowed_hosts=["127.0.0.1", "localhost", "[::1]", "::1"])
 
     def job_or_404(job_id: str) -> dict:
         if job_id != JOB_ID:
@@ -147,7 +152,7 @@ def cmd_view(args) -> int:
 
     from .stack import free_port
 
-    app = make_app(args.out)
+    app = make_app(args.out, local=args.host in ("127.0.0.1", "localhost", "::1"))
     port = args.port or free_port()
     print(f"hoi view: {Path(args.out).resolve()} at http://{args.host}:{port}/#/jobs/{JOB_ID}  (Ctrl-C stops)",
           flush=True)

@@ -12,10 +12,11 @@ import tarfile
 from functools import lru_cache
 from pathlib import Path, PurePosixPath
 from typing import Callable
+from urllib.parse import urlsplit
 
 from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import FileResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, Response
 
 from ..storage import PACK_FRAMES, job_prefix, pack_key, shared_store
 
@@ -32,6 +33,13 @@ def secure(app, storage_origin: Callable[[], str] = lambda: "") -> None:
     URL. storage_origin(): where the artifacts' presigned URLs point (S3), which the page fetches and shows."""
     @app.middleware("http")
     async def headers(request, call_next):
+        origin = request.headers.get("origin")
+        if request.method not in ("GET", "HEAD", "OPTIONS") and origin and \
+                urlsplit(origin).netloc != request.headers.get("host"):
+            # a browser on another site posting here (a form's POST needs no CORS preflight): with keys off, as
+            # `hoi stack up` runs, it would submit or cancel jobs in the user's name. Clients that are not
+            # browsers send no Origin.
+            return JSONResponse({"detail": f"a request from the page of {origin} is refused here"}, status_code=403)
         response = await call_next(request)
         s3 = storage_origin()
         response.headers.setdefault(

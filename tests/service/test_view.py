@@ -63,3 +63,17 @@ def test_the_page_runs_only_its_own_scripts_and_an_outputs_files_are_data(tiny_s
         assert "outside" not in listed and httpx.get(base + "/files/outside", timeout=30).status_code == 404
         assert httpx.get(base + listed["a#b.txt"], timeout=30).text == "mine"
         assert httpx.get(base + "/docs", timeout=30).status_code == 404
+
+
+def test_another_sites_page_can_not_reach_hoi_view_or_post_to_it(tiny_seq, tmp_path):
+    """Bound to this machine, hoi view answers only for its names (DNS rebinding), and a browser's cross-site POST
+    is refused (the gateway's too, through the same middleware)."""
+    out = tmp_path / "out"
+    assert run_sequence(tiny_seq, out)["status"] == "succeeded"
+    with hoi_view(out) as (_, base):
+        port = base.rsplit(":", 1)[1]
+        assert httpx.get(base + "/v1/jobs/local", timeout=30).status_code == 200
+        assert httpx.get(base + "/v1/jobs/local", headers={"Host": f"evil.example:{port}"}, timeout=30).status_code == 400
+        r = httpx.post(base + "/v1/jobs", headers={"Origin": "http://evil.example"}, timeout=30)
+        assert r.status_code == 403 and "evil.example" in r.json()["detail"]
+        assert httpx.post(base + "/v1/jobs", timeout=30).status_code == 405  # not a browser: its own answer
