@@ -151,7 +151,7 @@ def cmd_run(args) -> int:
         _check_camera(args.input)
     for note in input_notes(args.input):
         print(f"hoi run: note: {note}", file=sys.stderr)
-    said, failed = [], []
+    failed = []
 
     def completed(stage: Path) -> None:
         """The completion's summary, then the reconstruction into the staging directory, before it takes OUT's
@@ -159,15 +159,14 @@ def cmd_run(args) -> int:
         frames, and then the run's error."""
         manifest = json.loads((stage / "manifest.json").read_text())
         stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
-        said.append(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
-        print(said[-1], flush=True)
+        print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})", flush=True)
         if recon is None:
             return
         try:
             if "targets" in manifest:  # several targets: each its own, in OUT/splat/<name>/
                 for st in reconstruct_targets(args.input, stage, recon, _reconstruct_one, progress=not args.quiet):
-                    said.append(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
-                                f"{st['train_seconds']:.0f}s -> {Path(args.out) / Path(st['dir']).relative_to(stage)}")
+                    print(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
+                          f"{st['train_seconds']:.0f}s -> {Path(args.out) / Path(st['dir']).relative_to(stage)}")
                 return
             with _reconstruction_recorded(stage):
                 st = _reconstruct_one(args.input, stage, recon, progress=not args.quiet)
@@ -182,13 +181,11 @@ def cmd_run(args) -> int:
             score = f"; held-out PSNR-M {h['psnr_m']:.2f} dB vs {st['reference']}" if h.get("frames") else ""
             files = ("avatar.npz, avatar.ply, avatar.splat, avatar.mp4" if avatar
                      else "object.ply, object.splat, turntable.mp4")
-            said.append(f"{'avatar' if avatar else 'splat'}: {st['gaussians']} Gaussians, {st['iterations']} "
-                        f"iterations in {st['train_seconds']:.0f}s ({st['rasterizer']} rasterizer){score} -> "
-                        f"{args.out}/{files}")
+            print(f"{'avatar' if avatar else 'splat'}: {st['gaussians']} Gaussians, {st['iterations']} "
+                  f"iterations in {st['train_seconds']:.0f}s ({st['rasterizer']} rasterizer){score} -> "
+                  f"{args.out}/{files}")
 
     run_input(args.input, args.out, _config(args), progress=not args.quiet, then=completed)
-    for line in said[1:]:
-        print(line)
     if failed:
         raise failed[0]
     return 0
