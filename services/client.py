@@ -414,11 +414,17 @@ def _unpack(tar: Path, dest: Path) -> None:
 
 
 def _draw(bars: dict, job: dict, tqdm) -> None:
-    total = job.get("frames") or 0
+    frames = job.get("frames") or 0
     for i, (stage, p) in enumerate(job.get("progress", {}).items()):
+        started = p["frames_done"] or p["chunks_done"] or any(c.get("state") not in ("pending", "queued")
+                                                               for c in p.get("per_chunk", []))
+        if stage not in bars and not started:
+            continue  # a bar from when its stage starts: its time and rate are the stage's, not the job's
+        # the flow stage counts frame pairs, as the web page does
+        total = max(frames - 1, 0) if stage == "flow" else frames
         if stage not in bars:
-            bars[stage] = tqdm(total=total, desc=f"{stage:<14}", unit="frame", position=i, file=sys.stderr,
-                               leave=True, dynamic_ncols=True)
+            bars[stage] = tqdm(total=total, desc=f"{stage:<14}", unit="pair" if stage == "flow" else "frame",
+                               position=i, file=sys.stderr, leave=True, dynamic_ncols=True)
         bar = bars[stage]
         done = total if p["chunks"] and p["chunks_done"] == p["chunks"] else min(p["frames_done"], total)
         if done != bar.n:

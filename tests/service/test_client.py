@@ -358,3 +358,31 @@ def test_bench_service_with_one_worker_count(tmp_path):
     result = json.loads(out.read_text())
     assert [row["workers"] for row in result["rows"]] == [2] and "speedup" not in result
     assert result["overhead"] is None and result["rows"][0]["fps"] > 0
+
+
+def test_a_stage_gets_its_bar_when_it_starts_and_flow_counts_pairs():
+    """Each stage's bar was made at the job's first event, so every bar ended with the whole job's time and rate;
+    and flow's counted 30 of 30 where the page says 29 pairs."""
+    from services.client import _draw
+
+    made = []
+
+    class Bar:
+        def __init__(self, total, desc, unit, **kw):
+            self.total, self.unit, self.n = total, unit, 0
+            made.append((desc.strip(), total, unit))
+
+        def update(self, k):
+            self.n += k
+
+    def job(flow, memory):
+        return {"frames": 30, "progress": {
+            "flow": {"frames_done": flow, "chunks_done": int(flow == 29), "chunks": 1, "per_chunk": [{"state": "running"}]},
+            "memory": {"frames_done": memory, "chunks_done": 0, "chunks": 1,
+                       "per_chunk": [{"state": "running" if memory else "pending"}]}}}
+
+    bars = {}
+    _draw(bars, job(5, 0), Bar)
+    assert made == [("flow", 29, "pair")] and bars["flow"].n == 5
+    _draw(bars, job(29, 3), Bar)
+    assert made == [("flow", 29, "pair"), ("memory", 30, "frame")] and bars["flow"].n == 29 and bars["memory"].n == 3
