@@ -498,6 +498,7 @@ def cases(ctx: Ctx) -> list[Case]:
         add(f"config {label}", 422, msg, lambda x, cfg=cfg: x.upload(x.valid(), config=json.dumps(cfg)))
     add("config not JSON", 422, "field 'config': not valid JSON", lambda x: x.upload(x.valid(), config="{nope"))
     add("config a list", 422, "field 'config'", lambda x: x.upload(x.valid(), config="[1]"))
+    add("config null", 422, "field 'config': expected a JSON object", lambda x: x.upload(x.valid(), config="null"))
     add("config nested deep", 422, "HOI_MAX_JSON_DEPTH", lambda x: x.upload(x.valid(), config=_deep(1000)))
     for label, v, msg in (("10^23", str(10 ** 23), "HOI_MAX_CHUNK_SIZE"), ("0", "0", "chunk_size"),
                           ("'abc'", "abc", "chunk_size"), ("-3", "-3", "chunk_size")):

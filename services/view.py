@@ -33,7 +33,8 @@ def _job(out: Path) -> dict:
             "created": path.stat().st_mtime, "updated": path.stat().st_mtime,
             "progress": {s: {"chunks_done": int(done), "chunks": 1,  # flow: the frame pairs k -> k+1
                              "frames_done": (frames - (s == "flow")) if done and frames else 0,
-                             "per_chunk": [{"state": "done" if done else "failed"}]} for s in STAGES},
+                             # a failed run's manifest does not say in which stage: none is marked, the error says why
+                             "per_chunk": [{"state": "done" if done else "pending"}]} for s in STAGES},
             "error": {"stage": "run", "chunk": 0, "message": str(error)} if error else None}
 
 

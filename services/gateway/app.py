@@ -255,8 +255,8 @@ def _json_field(value, name: str):
 def _accept(root: Path, tmp: Path, label: str, config, chunk_size, reconstruction=None,
             tenant: auth.Tenant = auth.LOCAL_TENANT) -> JobAccepted:
     s = settings()
-    config = _json_field(config, "config")
-    if config is None:
+    given, config = config, _json_field(config, "config")
+    if config is None and not (isinstance(given, str) and given.strip()):  # absent; a JSON null is not absent
         config = {}
     if not isinstance(config, dict):
         raise InputError("field 'config': expected a JSON object of pipeline config fields")

@@ -155,9 +155,11 @@ function submitForm() {
   let config = $("#config").value.trim();
   const w = $("#window").value.trim();
   if (w) {
-    let obj = {};
-    try { obj = config ? JSON.parse(config) : {}; } catch (e) { obj = null; }
-    if (obj && typeof obj === "object") config = JSON.stringify({ ...obj, window: Number(w) });
+    let obj;
+    try { obj = config ? JSON.parse(config) : {}; } catch (e) { obj = undefined; }
+    // merged into an object only: anything else (text that is not JSON, null, a list) goes as typed, for the
+    // gateway to refuse, rather than be dropped or turned into {"0": ...}
+    if (obj !== null && typeof obj === "object" && !Array.isArray(obj)) config = JSON.stringify({ ...obj, window: Number(w) });
   }
   if (config) form.append("config", config);
   if ($("#chunk-size").value.trim()) form.append("chunk_size", $("#chunk-size").value.trim());
