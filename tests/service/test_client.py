@@ -180,7 +180,7 @@ def test_bad_input_prints_the_gateways_message(stack, tiny_seq, tmp_path):
     assert "Traceback" not in r.stderr and httpx.get(stack.gateway_url + "/v1/jobs").json()["total"] == before
     (bad / "config.json").write_text("{not json")
     r = _hoi("submit", tiny_seq, "--url", stack.gateway_url, "--config", bad / "config.json")
-    assert r.returncode != 0 and "config.json: not valid JSON" in r.stderr
+    assert r.returncode != 0 and "config.json: not a readable JSON file of pipeline config fields" in r.stderr
     r = _hoi("submit", tmp_path / "absent", "--url", stack.gateway_url)
     assert r.returncode != 0 and "absent: no such file or directory" in r.stderr
     r = _hoi("submit", tiny_seq / "frames" / frame_name(0), "--url", stack.gateway_url)  # not a sequence
