@@ -164,8 +164,8 @@ def submit(root: Path, tmp: Path, label: str, config: dict | None, chunk_size: i
     objects[prefix + "sequence.json"] = json.dumps(desc).encode()
     chunks = jobs.chunk_ranges(desc["n_frames"], chunk_size)
     record = {"name": desc["name"], "frames": desc["n_frames"], "height": desc["height"], "width": desc["width"],
-              "prompt": desc["prompt"], "fps": desc["fps"], "chunk_size": chunk_size, "n_chunks": len(chunks), "config": asdict(cfg),
-              "recon": recon, "tenant": tenant.name}
+              "prompt": desc["prompt"], "fps": desc["fps"], "chunk_size": chunk_size, "n_chunks": len(chunks),
+              "config": asdict(cfg), "recon": recon, "tenant": tenant.name}
     if job_targets(desc):
         record["targets"] = job_targets(desc)
     work = desc["n_frames"] * len(seqs)  # each target's frames are work of their own

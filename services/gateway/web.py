@@ -34,8 +34,9 @@ def secure(app, storage_origin: Callable[[], str] = lambda: "") -> None:
     @app.middleware("http")
     async def headers(request, call_next):
         origin = request.headers.get("origin")
-        if request.method not in ("GET", "HEAD", "OPTIONS") and origin and \
-                urlsplit(origin).netloc != request.headers.get("host"):
+        # the name the browser used: the Host, or behind a proxy that rewrites it, the one the proxy was asked for
+        names = {request.headers.get("host"), request.headers.get("x-forwarded-host")}
+        if request.method not in ("GET", "HEAD", "OPTIONS") and origin and urlsplit(origin).netloc not in names:
             # a browser on another site posting here (a form's POST needs no CORS preflight): with keys off, as
             # `hoi stack up` runs, it would submit or cancel jobs in the user's name. Clients that are not
             # browsers send no Origin.

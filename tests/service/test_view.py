@@ -76,4 +76,8 @@ def test_another_sites_page_can_not_reach_hoi_view_or_post_to_it(tiny_seq, tmp_p
         assert httpx.get(base + "/v1/jobs/local", headers={"Host": f"evil.example:{port}"}, timeout=30).status_code == 400
         r = httpx.post(base + "/v1/jobs", headers={"Origin": "http://evil.example"}, timeout=30)
         assert r.status_code == 403 and "evil.example" in r.json()["detail"]
+        # behind a proxy that rewrites Host, the name it was asked for is the page's
+        proxied = httpx.post(base + "/v1/jobs", timeout=30, headers={"Origin": "https://hoi.example",
+                                                                    "X-Forwarded-Host": "hoi.example"})
+        assert proxied.status_code == 405
         assert httpx.post(base + "/v1/jobs", timeout=30).status_code == 405  # not a browser: its own answer
