@@ -14,6 +14,7 @@ import sys
 import tarfile
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -361,20 +362,16 @@ def test_rejected_upload_shows_the_gateways_message(stack, browser, tiny_seq, tm
     assert _console_errors(d, allow=("/v1/jobs - Failed to load resource: the server responded with a status of 422",)) == []
 
 
-def test_the_page_sends_the_api_key(stack, browser, shots, tmp_path):
-    """A second gateway on the same Redis and S3 with keys on: without a key the page says so; with the key it
-    saved, its requests (the event stream's included) are let through and see only that tenant's jobs."""
+@contextmanager
+def _second_gateway(stack, env, log_path):
+    """Another gateway on the stack's Redis and S3 with its own settings (env); yields its URL."""
     from services.stack import free_port
 
-    env = {**os.environ, **stack.env, "HOI_AUTH": "on"}
-    key = _hoi("keys", "create", f"web{os.getpid()}", env=env)
-    assert key.returncode == 0, key.stderr
-    key = key.stdout.strip().splitlines()[-1]  # the key is the last line it prints
     port = free_port()
-    log = (tmp_path / "gateway-auth.log").open("wb")
+    log = log_path.open("wb")
     gw = subprocess.Popen([sys.executable, "-m", "uvicorn", "services.gateway.app:app", "--host", "127.0.0.1", "--port",
-                           str(port), "--log-level", "warning"], env=env, stdout=log, stderr=subprocess.STDOUT,
-                          start_new_session=True)
+                           str(port), "--log-level", "warning"], env={**os.environ, **stack.env, **env}, stdout=log,
+                          stderr=subprocess.STDOUT, start_new_session=True)
     try:
         url = f"http://127.0.0.1:{port}"
         deadline = time.time() + 60
@@ -386,9 +383,24 @@ def test_the_page_sends_the_api_key(stack, browser, shots, tmp_path):
                 pass
             assert time.time() < deadline, "the second gateway did not start"
             time.sleep(0.3)
+        yield url
+    finally:
+        os.killpg(gw.pid, 15)
+        gw.wait(20)
+        log.close()
+
+
+def test_the_page_sends_the_api_key(stack, browser, shots, tmp_path, multi_job):
+    """A second gateway on the same Redis and S3 with keys on: without a key the page says so; with the key it
+    saved, its requests (the event stream's included) are let through and see only that tenant's jobs."""
+    env = {**os.environ, **stack.env, "HOI_AUTH": "on"}
+    key = _hoi("keys", "create", f"web{os.getpid()}", env=env)
+    assert key.returncode == 0, key.stderr
+    key = key.stdout.strip().splitlines()[-1]  # the key is the last line it prints
+    with _second_gateway(stack, {"HOI_AUTH": "on"}, tmp_path / "gateway-auth.log") as url:
         # the stream and the input frames check ownership as GET /v1/jobs/{id} does: another tenant's job is a
         # 404 with this key, and without a key the answer is 401
-        other = httpx.get(f"{stack.gateway_url}/v1/jobs?limit=1").json()["jobs"][0]["id"]  # the tenant 'local''s
+        other = multi_job["id"]  # the tenant 'local''s
         auth = {"Authorization": f"Bearer {key}"}
         for path in (f"/v1/jobs/{other}", f"/v1/jobs/{other}/events", f"/v1/jobs/{other}/input/frames/0"):
             assert httpx.get(url + path, headers=auth).status_code == 404, path
@@ -408,10 +420,6 @@ def test_the_page_sends_the_api_key(stack, browser, shots, tmp_path):
         assert _console_errors(d, allow=("status of 401",)) == []
         d.execute_script("localStorage.removeItem('hoi.apiKey')")
         d.get("about:blank")  # before its gateway goes: the jobs list polls
-    finally:
-        os.killpg(gw.pid, 15)
-        gw.wait(20)
-        log.close()
 
 
 def test_hoi_view_serves_a_run_output(stack, browser, local_run, shots):
@@ -443,18 +451,24 @@ def test_hoi_view_serves_a_run_output(stack, browser, local_run, shots):
         assert r.status_code == 405 and "hoi stack up" in r.json()["detail"]
 
 
-def test_a_multi_target_job_shows_each_target(stack, browser, shots, tmp_path):
-    """The object and the person of one job: the page lists both targets, shows the first's frames, and picking the
-    other shows its own completed frames (another picture from the same input frame) and its own 3D splat."""
+@pytest.fixture(scope="module")
+def multi_job(stack, tmp_path_factory):
+    """A succeeded job of two targets (a box and a person), each with its splat."""
     from hoi.synth.multi import synth_targets
     from services.client import Client
 
-    seq = synth_targets(tmp_path / "pair", frames=8, seed=5, size=(96, 128))
+    seq = synth_targets(tmp_path_factory.mktemp("web-multi") / "pair", frames=8, seed=5, size=(96, 128))
     with Client(stack.gateway_url) as c:
         job = c.wait(c.submit(seq, chunk_size=4, reconstruction=RECON)["id"])
     assert job["state"] == "succeeded", job.get("error")
+    return job
+
+
+def test_a_multi_target_job_shows_each_target(stack, browser, shots, multi_job):
+    """The object and the person of one job: the page lists both targets, shows the first's frames, and picking the
+    other shows its own completed frames (another picture from the same input frame) and its own 3D splat."""
     d = _fresh(browser)
-    d.get(f"{stack.gateway_url}/#/jobs/{job['id']}")
+    d.get(f"{stack.gateway_url}/#/jobs/{multi_job['id']}")
     _wait(d, lambda d: d.find_element(By.ID, "frame-completed").get_attribute("data-frame") == "0", 60,
           "the first target's first frame")
     pick = Select(d.find_element(By.ID, "target"))
@@ -473,6 +487,43 @@ def test_a_multi_target_job_shows_each_target(stack, browser, shots, tmp_path):
     d.find_element(By.ID, "tab-3d").click()
     _check_3d(d, shots, "14-multi-box-3d")
     assert _console_errors(d) == []
+
+
+def _links(driver):
+    return {a.text: a.get_attribute("href") for a in driver.find_elements(By.CSS_SELECTOR, "#downloads a")}
+
+
+def _fetched(driver):
+    return driver.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
+
+
+def test_a_page_left_open_gets_new_urls_before_its_presigned_ones_expire(stack, browser, shots, multi_job, tmp_path):
+    """A gateway whose presigned URLs live 5 s: the page reads the listing again before they expire, and what it
+    fetches after that (the other target's frames, the splat) comes from the new URLs. (moto's S3 does not refuse an
+    expired URL, so the test checks which URLs are used; a real S3 or MinIO answers 403 to the old ones.)"""
+    with _second_gateway(stack, {"HOI_PRESIGN_SECONDS": "5"}, tmp_path / "gateway-presign.log") as url:
+        d = _fresh(browser)
+        d.get(f"{url}/#/jobs/{multi_job['id']}")
+        _wait(d, lambda d: d.find_element(By.ID, "frame-completed").get_attribute("data-frame") == "0", 60,
+              "the first target's first frame")
+        first = _links(d)
+        assert "completed/person.tar" in first
+        time.sleep(6)
+        second = _links(d)
+        assert set(second) == set(first)
+        assert all(second[n] != first[n] for n in first), "the download links were not signed again"
+        Select(d.find_element(By.ID, "target")).select_by_value("person")
+        person = first["completed/person.tar"].split("?")[0]
+        _wait(d, lambda d: [u for u in _fetched(d) if u.startswith(person + "?")], 20, "the person's frames")
+        assert [u for u in _fetched(d) if u.startswith(person + "?")] != [first["completed/person.tar"]]
+        assert first["completed/person.tar"] not in _fetched(d)  # never the URL that had expired
+        d.find_element(By.ID, "tab-3d").click()
+        _wait(d, lambda d: d.find_element(By.ID, "splat-canvas").get_attribute("data-splats"), 60, "the splat")
+        splat = next(first[n] for n in first if n.startswith("splat/person/") and n.endswith(".splat"))
+        assert [u for u in _fetched(d) if u.startswith(splat.split("?")[0] + "?")]
+        assert splat not in _fetched(d)
+        assert _console_errors(d) == []
+        d.get("about:blank")  # before its gateway goes
 
 
 def test_a_one_frame_run_shows_its_result_and_hides_what_it_has_none_of(browser, tmp_path):

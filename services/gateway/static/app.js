@@ -350,16 +350,38 @@ function showTab() {
 
 // -- Result: artifacts, figures, the side-by-side player -----------------------------------------------------------
 // Each await may return after another job was opened: then this one's result goes nowhere (`c !== current`).
-async function loadResult(c) {
-  const arts = await apiJson(`/v1/jobs/${c.id}/artifacts`);
-  if (c !== current) return {};
-  const byName = Object.fromEntries(arts.artifacts.map((a) => [a.name, a]));
-  c.artifacts = byName;
+// Presigned URLs expire (the gateway's presign_seconds, an hour by default), so the listing is read again when 80% of
+// their lifetime has gone: a page left open still downloads, switches targets and opens the 3D tab. The lifetime is
+// measured on the gateway's clock (its Date header against expires_at): the browser's clock may be off.
+async function listArtifacts(c) {
+  const r = await api(`/v1/jobs/${c.id}/artifacts`);
+  const arts = await r.json();
+  if (c !== current) return;
+  c.artifacts = Object.fromEntries(arts.artifacts.map((a) => [a.name, a]));
   $("#downloads tbody").replaceChildren(...arts.artifacts.filter((a) => !/\/\d+\.png$/.test(a.name)).map((a) =>
     // a presigned URL is another origin, where `download` is ignored: it opens beside the page, not over it
     el("tr", {}, el("td", {}, el("a", { href: a.url, download: a.name.split("/").pop(),
       ...(a.url.startsWith("/") ? {} : { target: "_blank", rel: "noopener" }) }, a.name)),
       el("td", {}, fmtBytes(a.size)), el("td", {}, el("code", {}, a.sha256.slice(0, 16))))));
+  const expiries = arts.artifacts.filter((a) => a.expires_at).map((a) => Date.parse(a.expires_at));  // none: hoi view
+  const served = Date.parse(r.headers.get("date") || "");
+  if (!expiries.length || Number.isNaN(served)) return;
+  const wait = Math.max(1000, 0.8 * (Math.min(...expiries) - served));
+  c.staleAt = Date.now() + wait;
+  clearTimeout(c.relist);
+  c.relist = setTimeout(() => listArtifacts(c).catch((e) => notice(`job ${c.id}: the artifact list: ${e.message}`)), wait);
+}
+
+// before a presigned URL is used: a timer may have fired late (a sleeping laptop, a background tab)
+async function freshArtifacts(c) {
+  if (c.staleAt && Date.now() >= c.staleAt) await listArtifacts(c);
+}
+
+async function loadResult(c) {
+  c.abort.signal.addEventListener("abort", () => clearTimeout(c.relist));
+  await listArtifacts(c);
+  if (c !== current) return {};
+  const byName = c.artifacts;
   let manifest = {};
   if (byName["manifest.json"]) {
     const r = await fetch(byName["manifest.json"].url);
@@ -373,6 +395,9 @@ async function loadResult(c) {
   $("#target-pick").hidden = targets.length === 0;
   const show = async (target) => {
     c.target = target;
+    await freshArtifacts(c);
+    if (c !== current) return;
+    const byName = c.artifacts;
     const out = outputs(target);
     c.splatName = [out.splat, out.avatar].find((n) => byName[n]);
     $("#tab-3d").hidden = !c.splatName;
@@ -550,6 +575,12 @@ async function show3d(c) {
   if (!c.result) return;
   await c.result;
   if (!c.artifacts) return; // the result failed to load (the notice says why)
+  try {
+    await freshArtifacts(c);
+  } catch (e) {
+    notice(`job ${c.id}: the artifact list: ${e.message}`);
+    return;
+  }
   if (c !== current) return;
   if (viewer && viewer.shown === `${c.id}/${c.splatName}`) return;
   if (!c.splatName) {
@@ -601,6 +632,12 @@ $("#key-form").addEventListener("submit", (e) => {
     current = null;
   }
   route();
+});
+// back to a page left in the background: its timers may have been held back, its links gone stale
+document.addEventListener("visibilitychange", () => {
+  if (!document.hidden && current && current.artifacts) {
+    freshArtifacts(current).catch((e) => notice(`job ${current.id}: the artifact list: ${e.message}`));
+  }
 });
 setupSubmit();
 route();
