@@ -261,7 +261,8 @@ class Client:
         """Download every artifact of the job into `out`, each checked against its listed size and SHA-256, and
         unpack the tars (completed.tar, masks.tar) in place of themselves, so `out` has `hoi run`'s layout.
         Everything is staged beside `out` and moved there only when all of it checked out; an `out` that holds
-        an earlier output (a manifest.json) is replaced, any other non-empty directory is refused. Returns the
+        an earlier output (a manifest.json, and nothing a run does not write) is replaced, any other non-empty
+        directory is refused. Returns the
         artifact names."""
         import tempfile
 

@@ -155,7 +155,8 @@ def test_failed_run_leaves_only_a_manifest(seq_copy, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "manifest.json").write_text('{"status": "succeeded"}')  # an earlier output
-    (out / "stale.txt").write_text("from an earlier run")
+    (out / "completed").mkdir()
+    (out / "completed" / "00099.png").write_bytes(b"from an earlier, longer run")
     cv2.imwrite(str(seq_copy / "masks/target/00007.png"), np.full((96, 128), 7, np.uint8))
     with pytest.raises(InputError):
         run_sequence(seq_copy, out)
@@ -292,6 +293,10 @@ def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp
     (fetched / "manifest.json").write_text('{"status": "queued", "id": "abc"}')
     (fetched / "completed.tar").write_bytes(b"")
     check_output_dir(fetched)  # an earlier output: replaced by the next
+    (fetched / "turn.mp4").write_bytes(b"a render of its splat")  # but not once someone put their own file there
+    with pytest.raises(InputError, match="also holds turn.mp4, which no run writes"):
+        run_sequence(seq_copy, fetched)
+    assert (fetched / "turn.mp4").read_bytes() == b"a render of its splat"
     assert load_sequence(seq_copy).n_frames == 16 and not list(tmp_path.glob(".*.partial-*"))
     link = tmp_path / "link"
     link.symlink_to(theirs)
@@ -370,7 +375,8 @@ def test_sigterm_mid_run_exits_130_and_leaves_the_earlier_output(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
-    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    after = sorted(p.relative_to(out) for p in out.rglob("*"))
+    assert after == before, (set(after) ^ set(before), err)
     assert not list(tmp_path.glob(".out.partial-*"))
 
 

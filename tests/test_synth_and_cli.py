@@ -115,7 +115,7 @@ def test_an_interrupt_during_the_reconstruction_leaves_the_earlier_output(tiny_s
 
     out = tmp_path / "out"
     assert cli.main(["run", str(tiny_seq), "--out", str(out), "--quiet"]) == 0
-    (out / "mine.txt").write_text("an earlier output's file")  # (an earlier output is replaced whole)
+    (out / "completed" / "00099.png").write_bytes(b"an earlier output's file")  # (replaced whole)
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
 
     def interrupted(*args, **kw):

@@ -881,9 +881,17 @@ def output_dirs(target: str | None) -> tuple[str, str, str]:
     return f"completed/{target}", f"masks/{target}/amodal", f"masks/{target}/occlusion"
 
 
+# what a run (hoi run, --reconstruct, a fetched job) writes at the top of its output directory; anything else there
+# was put there by someone else (a render beside the splat, notes), and replacing the directory would lose it
+OUTPUT_NAMES = frozenset({"manifest.json", "completed", "completed.mp4", "masks", "splat", "object.ply",
+                          "object.splat", "turntable.mp4", "reconstruction.json", "avatar.npz", "avatar.ply",
+                          "avatar.splat", "avatar.mp4", "completed.tar", "masks.tar"})
+
+
 def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None:
     """An output directory is replaced whole, so it may only be new, empty (hidden files aside), or an earlier output
-    (its manifest.json): never a file, a link, a folder of other things, or the input or a folder that holds it."""
+    (its manifest.json) holding only what a run writes: never a file, a link, a folder of other things, or the input
+    or a folder that holds it."""
     if out.is_symlink():
         raise InputError(f"{out}: a symbolic link; name the directory it points to, or a new one")
     if out.exists() and not out.is_dir():
@@ -892,9 +900,17 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
         src, dst = Path(source).resolve(), out.resolve()
         if dst == src or dst in src.parents:
             raise InputError(f"{out}: holds the input {source}; writing the output there would replace it")
-    if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()) and not _earlier_output(out):
+    if not out.is_dir():
+        return
+    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    if names and not _earlier_output(out):
         raise InputError(f"{out}: not empty and not an earlier output (it has no manifest.json of a run's); the "
                          "output replaces its directory whole, so name a new or empty one")
+    others = [n for n in names if n not in OUTPUT_NAMES]
+    if others:
+        listed = ", ".join(others[:5]) + (f" and {len(others) - 5} more" if len(others) > 5 else "")
+        raise InputError(f"{out}: an earlier output, but it also holds {listed}, which no run writes; the output "
+                         "replaces its directory whole, so move them out or name another output directory")
 
 
 def _earlier_output(out: Path) -> bool:
