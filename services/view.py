@@ -46,18 +46,24 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def make_app(out: str | Path, local: bool = False):
+def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None = None):
     """The FastAPI app serving OUT; `local`: it answers only requests for this machine's names (a page elsewhere
-    that rebinds its own name to 127.0.0.1 could otherwise read OUT and the input through the browser)."""
+    that rebinds its own name to 127.0.0.1 could otherwise read OUT and the input through the browser).
+    input_dir: the input OUT was made from, in place of the one its manifest names (a fetched job's names none)."""
     from fastapi import FastAPI, HTTPException
     from fastapi.responses import FileResponse, Response, StreamingResponse
 
-    from hoi.contract import encode_png, load_sequence
+    from hoi.contract import InputError, encode_png, load_sequence
 
     from .gateway.web import browser_image, secure, static_file
 
     out = Path(out).resolve()
-    _job(out)  # fail now, not on the first request
+    job = _job(out)  # fail now, not on the first request
+    if input_dir is not None:
+        input_dir = str(Path(input_dir).resolve())
+        given = load_sequence(input_dir, check_masks=False, masks=False)
+        if job["frames"] and given.n_frames != job["frames"]:
+            raise InputError(f"{input_dir}: {given.n_frames} frames, but {out} was made from {job['frames']}")
     app = FastAPI(title=f"hoi view {out}", description="A `hoi run` output directory, read-only, through the job "
                   "service's routes (one job, 'local').", docs_url=None, redoc_url=None)
     secure(app)  # its files are its own (/files/...): no storage origin
@@ -133,7 +139,10 @@ def make_app(out: str | Path, local: bool = False):
     @app.get("/v1/jobs/{job_id}/input/frames/{t}")
     def input_frame(job_id: str, t: int):
         job_or_404(job_id)
-        source = json.loads((out / "manifest.json").read_text()).get("input")
+        source = input_dir or json.loads((out / "manifest.json").read_text()).get("input")
+        if source is None:
+            raise HTTPException(404, f"{out / 'manifest.json'} names no input (a fetched job's does not): start "
+                                     "`hoi view` with --input DIR to see the input frames")
         with one_at_a_time:
             try:
                 seq = input_sequence(source)
@@ -153,7 +162,7 @@ def cmd_view(args) -> int:
 
     from .stack import free_port
 
-    app = make_app(args.out, local=args.host in ("127.0.0.1", "localhost", "::1"))
+    app = make_app(args.out, local=args.host in ("127.0.0.1", "localhost", "::1"), input_dir=args.input)
     port = args.port or free_port()
     print(f"hoi view: {Path(args.out).resolve()} at http://{args.host}:{port}/#/jobs/{JOB_ID}  (Ctrl-C stops)",
           flush=True)
@@ -167,7 +176,9 @@ def add_commands(sub, bench) -> None:
                        "input beside the completed target, the mask overlays, the manifest's figures, downloads, "
                        "and the 3D splat viewer when OUT has object.splat (`hoi run --reconstruct`). Prints the URL "
                        "to open; runs until stopped.")
-    v.add_argument("out", help="output directory of `hoi run`")
+    v.add_argument("out", help="output directory of `hoi run` (or of `hoi jobs fetch`)")
+    v.add_argument("--input", metavar="DIR", help="the input OUT was made from, to show beside it (default: the one "
+                   "OUT's manifest names; a fetched job's names none)")
     v.add_argument("--port", type=int, default=0, help="port to listen on (default: a free one)")
     v.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     v.set_defaults(func=cmd_view)

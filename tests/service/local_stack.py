@@ -21,13 +21,13 @@ def hoi(*args, env=None, timeout=240):
 
 
 @contextmanager
-def hoi_view(out, cwd=None):
-    """`hoi view OUT` as a process, once it answers: yields (its page's URL, the base URL of its routes)."""
+def hoi_view(out, *args, cwd=None):
+    """`hoi view OUT [ARGS]` as a process, once it answers: yields (its page's URL, the base URL of its routes)."""
     import time
 
     import httpx
 
-    view = subprocess.Popen([sys.executable, "-m", "hoi.cli", "view", str(out)], stdout=subprocess.PIPE,
+    view = subprocess.Popen([sys.executable, "-m", "hoi.cli", "view", str(out), *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True, cwd=cwd)
     try:
         line = view.stdout.readline()

@@ -81,3 +81,28 @@ def test_another_sites_page_can_not_reach_hoi_view_or_post_to_it(tiny_seq, tmp_p
                                                                     "X-Forwarded-Host": "hoi.example"})
         assert proxied.status_code == 405
         assert httpx.post(base + "/v1/jobs", timeout=30).status_code == 405  # not a browser: its own answer
+
+
+def test_a_fetched_output_shows_the_input_given_with_input(tiny_seq, tmp_path):
+    """A fetched job's manifest names no local input: without --input the frames' answer says to give it; with it
+    they come from there; an input of another length is refused at the start, naming both counts."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    assert run_sequence(tiny_seq, out)["status"] == "succeeded"
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["input"]  # as `hoi jobs fetch` writes it: the service's record, which knows no local path
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with hoi_view(out) as (_, base):
+        r = httpx.get(f"{base}/v1/jobs/local/input/frames/0", timeout=30)
+        assert r.status_code == 404 and "--input" in r.json()["detail"]
+    with hoi_view(out, "--input", tiny_seq) as (_, base):
+        r = httpx.get(f"{base}/v1/jobs/local/input/frames/3", timeout=30)
+        got = cv2.cvtColor(cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        assert np.array_equal(got, load_sequence(tiny_seq).frame(3))
+    short = video_clip(tiny_seq, tmp_path / "short", 8)
+    r = subprocess.run([sys.executable, "-m", "hoi.cli", "view", str(out), "--input", str(short)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "8 frames" in r.stderr and "16" in r.stderr and "Traceback" not in r.stderr
