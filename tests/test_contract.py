@@ -380,6 +380,21 @@ def test_sigterm_mid_run_exits_130_and_leaves_the_earlier_output(tmp_path):
     assert not list(tmp_path.glob(".out.partial-*"))
 
 
+def test_an_interrupt_before_the_writers_block_leaves_nothing_staged(seq_copy, tmp_path, monkeypatch):
+    """Ctrl-C or SIGTERM can land after the staging directory is made and before `with` has the writer (its
+    __enter__ has not run, so its __exit__ never will): hoi run still removes what it staged. The SIGTERM test
+    above hit that window about once in fifteen runs."""
+    from hoi import cli
+    from hoi.contract import OutputWriter
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(OutputWriter, "__enter__", interrupted)
+    assert cli.main(["run", str(seq_copy), "--out", str(tmp_path / "out"), "--quiet"]) == 130
+    assert not list(tmp_path.glob(".out.partial-*")) and not (tmp_path / "out").exists()
+
+
 def test_the_writer_leaves_a_failed_manifest_on_error_and_the_earlier_output_on_interrupt(tmp_path):
     """OutputWriter as the context of a run (run_sequence and the multi-target run_input alike)."""
     from hoi.contract import OutputWriter

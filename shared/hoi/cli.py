@@ -693,6 +693,9 @@ def main(argv=None) -> int:
         print(f"hoi {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        from .contract import remove_staged
+
+        remove_staged()
         print(f"hoi {args.command}: interrupted", file=sys.stderr)
         return 130
 

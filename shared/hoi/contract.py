@@ -947,6 +947,17 @@ def _remove_orphaned_stages(out: Path) -> None:
             pass
 
 
+_staged: set[Path] = set()  # this process's staging directories not yet in place or removed
+
+
+def remove_staged() -> None:
+    """Remove what this process staged and did not put in place: an interrupt (Ctrl-C, SIGTERM) that lands between
+    a writer's creation and its `with` block leaves no context to clean up after it."""
+    for stage in list(_staged):
+        shutil.rmtree(stage, ignore_errors=True)
+        _staged.discard(stage)
+
+
 class OutputWriter:
     """Writes an output directory atomically: everything goes to a staging directory that replaces `out`
     only when the run finished. Used as a context manager around the run, from the stage's first moment:
@@ -963,13 +974,15 @@ class OutputWriter:
         check_output_dir(self.out, source)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         _remove_orphaned_stages(self.out)
-        self.stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(self.out)}{os.getpid()}-", dir=self.out.parent))
         self.targets = [None] if targets is None else list(targets)
         self.started = time.time()
         # the input as an absolute path: `hoi view` reads its frames from wherever it is started
         self.manifest: dict = {"status": "running",
                                **({"input": str(Path(source).resolve())} if source is not None else {})}
+        self.stage = None
         try:
+            self.stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(self.out)}{os.getpid()}-", dir=self.out.parent))
+            _staged.add(self.stage)
             for target in self.targets:
                 for d in output_dirs(target):
                     (self.stage / d).mkdir(parents=True)
@@ -1015,15 +1028,18 @@ class OutputWriter:
         if self.out.exists():
             os.replace(self.out, aside)
         os.replace(self.stage, self.out)
+        _staged.discard(self.stage)
         shutil.rmtree(aside, ignore_errors=True)
         return self.out
 
     def discard(self) -> None:
         """An interrupted run: the staging directory goes (if finish has not put it in place), `out` stays as it was."""
-        shutil.rmtree(self.stage, ignore_errors=True)
+        if self.stage is not None:
+            shutil.rmtree(self.stage, ignore_errors=True)
+            _staged.discard(self.stage)
 
     def fail(self) -> None:
-        shutil.rmtree(self.stage, ignore_errors=True)
+        self.discard()
         if self.out.exists():
             shutil.rmtree(self.out)
         self.out.mkdir(parents=True)
