@@ -540,6 +540,8 @@ def test_a_one_frame_run_shows_its_result_and_hides_what_it_has_none_of(browser,
         _wait(d, lambda d: d.find_elements(By.CSS_SELECTOR, "#figures tr"), 20, "the figures")
         score = d.find_element(By.CSS_SELECTOR, '#figures tr[data-figure="self-consistency"] td').text
         assert score == "no consecutive pairs to compare (one frame)", score
+        _wait(d, lambda d: d.find_element(By.ID, "frames-loaded").text, 20, "the player")
+        assert d.find_element(By.ID, "frames-loaded").text == "1 frame"
         assert not d.find_element(By.ID, "notice").is_displayed()
         assert not d.find_element(By.ID, "tab-3d").is_displayed()
         assert not d.find_element(By.ID, "target-pick").is_displayed()

@@ -57,6 +57,8 @@ async function watchJob(id, onJob, signal) {
 }
 
 // -- small helpers ---------------------------------------------------------------------------------------------
+const plural = (n, one, many = `${one}s`) => `${n} ${n === 1 ? one : many}`;
+
 function el(tag, attrs = {}, ...children) {
   const e = document.createElement(tag);
   for (const [k, v] of Object.entries(attrs)) {
@@ -429,7 +431,7 @@ function outputs(target) {
 
 function figures(job, m, recon) {
   const rows = [["frames", m.frames ?? job.frames], ["size", m.height ? `${m.width} × ${m.height}` : (m.size ? `${m.size[1]} × ${m.size[0]}` : "")],
-    ["prompt", m.prompt ?? ""], ["chunks", m.n_chunks ? `${m.n_chunks} of ${m.chunk_size} frames` : ""]];
+    ["prompt", m.prompt ?? ""], ["chunks", m.n_chunks ? `${m.n_chunks} of ${plural(m.chunk_size, "frame")}` : ""]];
   const sc = m.self_consistency;
   rows.push(["self-consistency (warp error ×10³, lower is steadier)",
     sc && sc.warp_err != null ? `${sc.warp_err.toFixed(2)} over ${sc.pairs} consecutive pairs (${sc.flow} flow between the completed frames, no ground truth)`
@@ -439,7 +441,7 @@ function figures(job, m, recon) {
   for (const [k, v] of Object.entries(secs)) rows.push([`seconds: ${k}`, Number(v).toFixed(2)]);
   if (recon) {
     rows.push(["splat", `${recon.gaussians} Gaussians, ${recon.iterations} iterations, ${recon.rasterizer} rasterizer`]);
-    if (recon.held_out && recon.held_out.frames && recon.held_out.psnr_m != null) rows.push(["splat held-out PSNR-M", `${recon.held_out.psnr_m.toFixed(2)} dB on ${recon.held_out.frames} frames`]);
+    if (recon.held_out && recon.held_out.frames && recon.held_out.psnr_m != null) rows.push(["splat held-out PSNR-M", `${recon.held_out.psnr_m.toFixed(2)} dB on ${plural(recon.held_out.frames, "frame")}`]);
   }
   $("#figures tbody").replaceChildren(...rows.filter((r) => r[1] !== "" && r[1] !== undefined)
     .map(([k, v]) => el("tr", { "data-figure": k.split(" ")[0] }, el("th", {}, k), el("td", {}, v))));
@@ -543,7 +545,7 @@ function player(c, frames) {
   };
   c.abort.signal.addEventListener("abort", () => clearInterval(timer));
   c.stopPlayer = () => { clearInterval(timer); playing = false; playBtn.textContent = "Play"; };
-  $("#frames-loaded").textContent = `${T} frames`;
+  $("#frames-loaded").textContent = plural(T, "frame");
   if (T) go(0);
 }
 
