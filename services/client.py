@@ -457,7 +457,8 @@ def add_commands(sub, bench) -> None:
     s.add_argument("--recon-config", help="JSON file of reconstruction fields (iterations, sample_fps, crop, ...; see "
                    "`hoi run --recon-config`)")
     s.add_argument("--wait", action="store_true", help="follow the job until it ends, then fetch its output")
-    s.add_argument("--out", help="with --wait: where the output goes (required with --wait)")
+    s.add_argument("--out", help="with --wait: where the output goes (required with --wait): new, empty or an "
+                   "earlier output holding only what a run writes, as `hoi run --out`")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_submit)
 
@@ -471,7 +472,8 @@ def add_commands(sub, bench) -> None:
     jf = js.add_parser("fetch", help="download a finished job's artifacts (SHA-256 checked, tars unpacked)")
     for p in (jsh, jc, jf):
         p.add_argument("id", help="job id")
-    jf.add_argument("--out", required=True, help="output directory")
+    jf.add_argument("--out", required=True, help="output directory: new, empty or an earlier output holding only "
+                    "what a run writes, as `hoi run --out`")
     jf.add_argument("--quiet", action="store_true", help="no progress bar")
     for p in (jl, jsh, jc, jf):
         _connection_args(p)

@@ -3,13 +3,15 @@
 A small read-only server with the gateway's own routes and shapes for one job, `local`: GET /v1/jobs,
 /v1/jobs/local, /v1/jobs/local/events (one event: the run already ended), /v1/jobs/local/artifacts (every file
 under OUT, each with its size, SHA-256 and a URL under /files/), and /v1/jobs/local/input/frames/{t} (from the input
-directory the manifest names, when it is still there). The page is the gateway's (services/gateway/static), so it
-behaves here as it does on the service; submitting is refused with a message saying where to submit.
+directory the manifest names, when it is still there, or from --input). The page is the gateway's
+(services/gateway/static), so it behaves here as it does on the service; submitting is refused with a message saying
+where to submit.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import sys
 import threading
 from pathlib import Path
 from urllib.parse import quote
@@ -58,12 +60,28 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
     from .gateway.web import browser_image, secure, static_file
 
     out = Path(out).resolve()
-    job = _job(out)  # fail now, not on the first request
-    if input_dir is not None:
+    _job(out)  # fail now, not on the first request
+    # the input, loaded once while it stays as it was: loading a video.mp4 decodes all of it to count its frames,
+    # and its reader is kept for the next frame (one request at a time: the reader decodes in sequence)
+    loaded: dict = {}
+    one_at_a_time = threading.Lock()
+
+    def input_sequence(source):
+        root = Path(source)
+        stamp = [(p.stat().st_mtime_ns, p.stat().st_size) for p in (root / "frames", root / "video.mp4")
+                 if p.exists()]
+        if loaded.get("key") != (source, stamp):
+            loaded.update(key=(source, stamp), seq=load_sequence(source, check_masks=False, masks=False))
+        return loaded["seq"]
+
+    if input_dir is not None:  # checked against what the output was made from, now, not on the first frame
         input_dir = str(Path(input_dir).resolve())
-        given = load_sequence(input_dir, check_masks=False, masks=False)
-        if job["frames"] and given.n_frames != job["frames"]:
-            raise InputError(f"{input_dir}: {given.n_frames} frames, but {out} was made from {job['frames']}")
+        given = input_sequence(input_dir)
+        made = json.loads((out / "manifest.json").read_text())
+        shape = [given.n_frames, given.height, given.width]
+        if made.get("frames") and made.get("size") and shape != [made["frames"], *made["size"]]:
+            raise InputError(f"{input_dir}: {given.n_frames} frames of {given.width} x {given.height}, but {out} was "
+                             f"made from an input of {made['frames']} frames of {made['size'][1]} x {made['size'][0]}")
     app = FastAPI(title=f"hoi view {out}", description="A `hoi run` output directory, read-only, through the job "
                   "service's routes (one job, 'local').", docs_url=None, redoc_url=None)
     secure(app)  # its files are its own (/files/...): no storage origin
@@ -123,19 +141,6 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
         # this origin, beside the page's API key
         return FileResponse(target, headers={"Content-Security-Policy": "sandbox; default-src 'none'"})
 
-    # the input, loaded once while it stays as it was: loading a video.mp4 decodes all of it to count its frames,
-    # and its reader is kept for the next frame (one request at a time: the reader decodes in sequence)
-    loaded: dict = {}
-    one_at_a_time = threading.Lock()
-
-    def input_sequence(source):
-        root = Path(source)
-        stamp = [(p.stat().st_mtime_ns, p.stat().st_size) for p in (root / "frames", root / "video.mp4")
-                 if p.exists()]
-        if loaded.get("key") != (source, stamp):
-            loaded.update(key=(source, stamp), seq=load_sequence(source, check_masks=False, masks=False))
-        return loaded["seq"]
-
     @app.get("/v1/jobs/{job_id}/input/frames/{t}")
     def input_frame(job_id: str, t: int):
         job_or_404(job_id)
@@ -166,6 +171,9 @@ def cmd_view(args) -> int:
     port = args.port or free_port()
     print(f"hoi view: {Path(args.out).resolve()} at http://{args.host}:{port}/#/jobs/{JOB_ID}  (Ctrl-C stops)",
           flush=True)
+    if args.input is None and "input" not in json.loads((Path(args.out) / "manifest.json").read_text()):
+        print(f"hoi view: {args.out}'s manifest names no input (a fetched job's does not), so the page shows no input "
+              "frames; give them with --input DIR", file=sys.stderr, flush=True)
     uvicorn.run(app, host=args.host, port=port, log_level="warning")
     return 0
 

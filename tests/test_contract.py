@@ -293,10 +293,19 @@ def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp
     (fetched / "manifest.json").write_text('{"status": "queued", "id": "abc"}')
     (fetched / "completed.tar").write_bytes(b"")
     check_output_dir(fetched)  # an earlier output: replaced by the next
-    (fetched / "turn.mp4").write_bytes(b"a render of its splat")  # but not once someone put their own file there
-    with pytest.raises(InputError, match="also holds turn.mp4, which no run writes"):
-        run_sequence(seq_copy, fetched)
-    assert (fetched / "turn.mp4").read_bytes() == b"a render of its splat"
+    (fetched / ".DS_Store").write_bytes(b"a file browser's")  # hidden: no one's work
+    (fetched / "completed").mkdir()
+    (fetched / "completed" / "00000.png").write_bytes(b"")
+    (fetched / "splat" / "box").mkdir(parents=True)
+    (fetched / "splat" / "box" / "object.splat").write_bytes(b"")
+    check_output_dir(fetched)
+    # but not once someone put their own files there, at the top or beside a target's splat
+    for mine in ("turn.mp4", "splat/box/turn.mp4", "completed/notes.txt"):
+        (fetched / mine).write_bytes(b"a render of its splat")
+        with pytest.raises(InputError, match=f"also holds {mine}, which no run writes"):
+            run_sequence(seq_copy, fetched)
+        assert (fetched / mine).read_bytes() == b"a render of its splat"
+        (fetched / mine).unlink()
     assert load_sequence(seq_copy).n_frames == 16 and not list(tmp_path.glob(".*.partial-*"))
     link = tmp_path / "link"
     link.symlink_to(theirs)
@@ -395,7 +404,7 @@ def test_an_interrupt_before_the_writers_block_leaves_nothing_staged(seq_copy, t
     assert not list(tmp_path.glob(".out.partial-*")) and not (tmp_path / "out").exists()
 
 
-def test_the_writer_leaves_a_failed_manifest_on_error_and_the_earlier_output_on_interrupt(tmp_path):
+def test_the_writer_leaves_a_failed_manifest_on_error_and_the_earlier_output_on_interrupt(tmp_path, monkeypatch):
     """OutputWriter as the context of a run (run_sequence and the multi-target run_input alike)."""
     from hoi.contract import OutputWriter
 
@@ -415,6 +424,24 @@ def test_the_writer_leaves_a_failed_manifest_on_error_and_the_earlier_output_on_
     with OutputWriter(out) as w:  # left without finishing: as an interrupt
         w.write_frame(0, *frame)
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert not list(tmp_path.glob(".out.partial-*"))
+
+    renames, replace = [], os.replace
+
+    def interrupted_between_the_renames(a, b):
+        renames.append(b)
+        if len(renames) == 2:  # the earlier output is aside, this one not yet in its place
+            raise KeyboardInterrupt
+        replace(a, b)
+
+    with pytest.raises(KeyboardInterrupt), OutputWriter(out, targets=["a", "b"]) as w:
+        w.write_frame(0, *frame, target="a")
+        monkeypatch.setattr(os, "replace", interrupted_between_the_renames)
+        try:
+            w.finish(5.0)
+        finally:
+            monkeypatch.undo()
+    assert len(renames) == 2 and sorted(p.relative_to(out) for p in out.rglob("*")) == before
     assert not list(tmp_path.glob(".out.partial-*"))
 
     with pytest.raises(ValueError), OutputWriter(out) as w:

@@ -881,11 +881,34 @@ def output_dirs(target: str | None) -> tuple[str, str, str]:
     return f"completed/{target}", f"masks/{target}/amodal", f"masks/{target}/occlusion"
 
 
-# what a run (hoi run, --reconstruct, a fetched job) writes at the top of its output directory; anything else there
-# was put there by someone else (a render beside the splat, notes), and replacing the directory would lose it
+# what a run (hoi run, --reconstruct, a fetched job) writes at the top of its output directory, and in a target's
+# splat/<name>/; under completed/ and masks/ it writes frames (.png), previews (.mp4) and, in the service's layout,
+# their archives (.tar). Anything else was put there by someone else (a render beside the splat, notes), and
+# replacing the directory would lose it
 OUTPUT_NAMES = frozenset({"manifest.json", "completed", "completed.mp4", "masks", "splat", "object.ply",
                           "object.splat", "turntable.mp4", "reconstruction.json", "avatar.npz", "avatar.ply",
                           "avatar.splat", "avatar.mp4", "completed.tar", "masks.tar"})
+
+
+def _written_by_a_run(path: Path) -> bool:
+    """Whether a file at `path` (relative to an output directory) is one a run writes."""
+    top = path.parts[0]
+    if len(path.parts) == 1:
+        return top in OUTPUT_NAMES
+    if top in ("completed", "masks"):
+        return path.suffix in (".png", ".mp4", ".tar")
+    return top == "splat" and len(path.parts) == 3 and path.name in OUTPUT_NAMES
+
+
+def _not_written_by_a_run(out: Path) -> list[str]:
+    """The files under an earlier output that no run writes (hidden ones aside, as a file browser's .DS_Store)."""
+    found = []
+    for folder, dirs, files in os.walk(out):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        here = Path(folder).relative_to(out)
+        found += [(here / f).as_posix() for f in sorted(files)
+                  if not f.startswith(".") and not _written_by_a_run(here / f)]
+    return found
 
 
 def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None:
@@ -906,11 +929,11 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
     if names and not _earlier_output(out):
         raise InputError(f"{out}: not empty and not an earlier output (it has no manifest.json of a run's); the "
                          "output replaces its directory whole, so name a new or empty one")
-    others = [n for n in names if n not in OUTPUT_NAMES]
+    others = _not_written_by_a_run(out) if names else []
     if others:
         listed = ", ".join(others[:5]) + (f" and {len(others) - 5} more" if len(others) > 5 else "")
         raise InputError(f"{out}: an earlier output, but it also holds {listed}, which no run writes; the output "
-                         "replaces its directory whole, so move them out or name another output directory")
+                         "replaces its directory whole, so move what is yours out or name another output directory")
 
 
 def _earlier_output(out: Path) -> bool:
@@ -1024,7 +1047,7 @@ class OutputWriter:
         # the earlier output is renamed aside, not deleted first: an interrupt while thousands of its PNGs go would
         # leave neither it nor this one. Aside, it is a staging directory of this process, removed by a later run if
         # this one is killed before it goes.
-        aside = self.stage.with_name(self.stage.name + "-replaced")
+        aside = self._aside()
         if self.out.exists():
             os.replace(self.out, aside)
         os.replace(self.stage, self.out)
@@ -1032,11 +1055,19 @@ class OutputWriter:
         shutil.rmtree(aside, ignore_errors=True)
         return self.out
 
+    def _aside(self) -> Path:
+        """Where finish puts the earlier output while this one takes its place."""
+        return self.stage.with_name(self.stage.name + "-replaced")
+
     def discard(self) -> None:
-        """An interrupted run: the staging directory goes (if finish has not put it in place), `out` stays as it was."""
+        """An interrupted run: the staging directory goes (if finish has not put it in place), `out` stays as it was
+        (an interrupt between finish's two renames puts the earlier output back)."""
         if self.stage is not None:
             shutil.rmtree(self.stage, ignore_errors=True)
             _staged.discard(self.stage)
+            aside = self._aside()
+            if aside.is_dir() and not self.out.exists():
+                os.replace(aside, self.out)
 
     def fail(self) -> None:
         self.discard()

@@ -22,7 +22,8 @@ def hoi(*args, env=None, timeout=240):
 
 @contextmanager
 def hoi_view(out, *args, cwd=None):
-    """`hoi view OUT [ARGS]` as a process, once it answers: yields (its page's URL, the base URL of its routes)."""
+    """`hoi view OUT [ARGS]` as a process, once it answers: yields (its page's URL, the base URL of its routes, the
+    rest of what it prints)."""
     import time
 
     import httpx
@@ -42,7 +43,7 @@ def hoi_view(out, *args, cwd=None):
             except httpx.HTTPError:
                 assert time.time() < deadline, "hoi view did not answer"
                 time.sleep(0.2)
-        yield url, base
+        yield url, base, view.stdout
     finally:
         os.killpg(view.pid, 15)
         view.wait(20)

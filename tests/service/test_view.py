@@ -19,7 +19,7 @@ def test_view_serves_a_video_inputs_frames_in_any_order_and_at_once(tiny_seq, tm
     assert manifest["status"] == "succeeded" and manifest["input"] == str(clip.resolve())
     seq = load_sequence(clip)
     expected = [seq.frame(t).copy() for t in range(16)]
-    with hoi_view(out, cwd="/") as (_, base):
+    with hoi_view(out, cwd="/") as (_, base, _):
         def frame(t: int) -> np.ndarray:
             r = httpx.get(f"{base}/v1/jobs/local/input/frames/{t}", timeout=30)
             r.raise_for_status()
@@ -52,7 +52,7 @@ def test_the_page_runs_only_its_own_scripts_and_an_outputs_files_are_data(tiny_s
     (out / "x.html").write_text("<script>document.title = localStorage.getItem('hoi.apiKey')</script>")
     (out / "a#b.txt").write_text("mine")
     (out / "outside").symlink_to(tiny_seq / "meta.json")
-    with hoi_view(out) as (_, base):
+    with hoi_view(out) as (_, base, _):
         page = httpx.get(base + "/", timeout=30)
         csp = page.headers["content-security-policy"]
         assert "default-src 'self'" in csp and "frame-ancestors 'none'" in csp and "'unsafe-inline'" not in csp
@@ -70,7 +70,7 @@ def test_another_sites_page_can_not_reach_hoi_view_or_post_to_it(tiny_seq, tmp_p
     is refused (the gateway's too, through the same middleware)."""
     out = tmp_path / "out"
     assert run_sequence(tiny_seq, out)["status"] == "succeeded"
-    with hoi_view(out) as (_, base):
+    with hoi_view(out) as (_, base, _):
         port = base.rsplit(":", 1)[1]
         assert httpx.get(base + "/v1/jobs/local", timeout=30).status_code == 200
         assert httpx.get(base + "/v1/jobs/local", headers={"Host": f"evil.example:{port}"}, timeout=30).status_code == 400
@@ -95,14 +95,16 @@ def test_a_fetched_output_shows_the_input_given_with_input(tiny_seq, tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     del manifest["input"]  # as `hoi jobs fetch` writes it: the service's record, which knows no local path
     (out / "manifest.json").write_text(json.dumps(manifest))
-    with hoi_view(out) as (_, base):
+    with hoi_view(out) as (_, base, said):
         r = httpx.get(f"{base}/v1/jobs/local/input/frames/0", timeout=30)
         assert r.status_code == 404 and "--input" in r.json()["detail"]
-    with hoi_view(out, "--input", tiny_seq) as (_, base):
+        assert "names no input" in said.readline()
+    with hoi_view(out, "--input", tiny_seq) as (_, base, _):
         r = httpx.get(f"{base}/v1/jobs/local/input/frames/3", timeout=30)
         got = cv2.cvtColor(cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         assert np.array_equal(got, load_sequence(tiny_seq).frame(3))
     short = video_clip(tiny_seq, tmp_path / "short", 8)
     r = subprocess.run([sys.executable, "-m", "hoi.cli", "view", str(out), "--input", str(short)],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode != 0 and "8 frames" in r.stderr and "16" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "8 frames of 128 x 96" in r.stderr and "made from an input of 16 frames of 128 x 96" in r.stderr

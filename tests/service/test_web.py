@@ -435,7 +435,7 @@ def test_hoi_view_serves_a_run_output(stack, browser, local_run, shots):
     if splat is None:
         pytest.skip("no job on this stack has a splat: run the module whole (test_submit_watch_result_and_3d trains one)")
     (out / "object.splat").write_bytes(splat)
-    with hoi_view(out) as (url, base):
+    with hoi_view(out) as (url, base, _):
         d = _fresh(browser)
         d.get(url)
         _wait(d, lambda d: d.find_element(By.ID, "job-state").text == "succeeded", 20, "the run's state")
@@ -508,10 +508,8 @@ def test_a_page_left_open_gets_new_urls_before_its_presigned_ones_expire(stack, 
               "the first target's first frame")
         first = _links(d)
         assert "completed/person.tar" in first
-        time.sleep(6)
-        second = _links(d)
-        assert set(second) == set(first)
-        assert all(second[n] != first[n] for n in first), "the download links were not signed again"
+        _wait(d, lambda d: all(_links(d)[n] != first[n] for n in first), 15, "the download links signed again")
+        assert set(_links(d)) == set(first)
         Select(d.find_element(By.ID, "target")).select_by_value("person")
         person = first["completed/person.tar"].split("?")[0]
         _wait(d, lambda d: [u for u in _fetched(d) if u.startswith(person + "?")], 20, "the person's frames")
@@ -522,7 +520,21 @@ def test_a_page_left_open_gets_new_urls_before_its_presigned_ones_expire(stack, 
         splat = next(first[n] for n in first if n.startswith("splat/person/") and n.endswith(".splat"))
         assert [u for u in _fetched(d) if u.startswith(splat.split("?")[0] + "?")]
         assert splat not in _fetched(d)
-        assert _console_errors(d) == []
+        # a timer held back (a laptop asleep): a download clicked once the links are stale is signed again first
+        d.find_element(By.ID, "tab-result").click()
+        d.execute_script("clearTimeout(current.relist)")
+        stale = _links(d)["manifest.json"]
+        _wait(d, lambda d: d.execute_script("return Date.now() >= current.staleAt"), 10, "the links to go stale")
+        page, tabs = d.current_window_handle, set(d.window_handles)
+        d.find_element(By.LINK_TEXT, "manifest.json").click()
+        _wait(d, lambda d: len(d.window_handles) > len(tabs), 10, "the download's tab")
+        d.switch_to.window((set(d.window_handles) - tabs).pop())
+        _wait(d, lambda d: d.current_url.startswith("http"), 10, "the download's URL")
+        opened = d.current_url
+        d.close()
+        d.switch_to.window(page)
+        assert opened.split("?")[0] == stale.split("?")[0] and opened != stale
+        assert _console_errors(d, allow=("favicon.ico",)) == []  # the download's tab asked storage for one
         d.get("about:blank")  # before its gateway goes
 
 
@@ -534,7 +546,7 @@ def test_a_one_frame_run_shows_its_result_and_hides_what_it_has_none_of(browser,
 
     out = tmp_path / "out"
     run_sequence(synth_sequence(tmp_path / "one", frames=1, size=(96, 128)), out)
-    with hoi_view(out) as (url, _):
+    with hoi_view(out) as (url, _, _):
         d = _fresh(browser)
         d.get(url)
         _wait(d, lambda d: d.find_elements(By.CSS_SELECTOR, "#figures tr"), 20, "the figures")

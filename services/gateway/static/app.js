@@ -366,12 +366,29 @@ async function listArtifacts(c) {
       ...(a.url.startsWith("/") ? {} : { target: "_blank", rel: "noopener" }) }, a.name)),
       el("td", {}, fmtBytes(a.size)), el("td", {}, el("code", {}, a.sha256.slice(0, 16))))));
   const expiries = arts.artifacts.filter((a) => a.expires_at).map((a) => Date.parse(a.expires_at));  // none: hoi view
+  if (!expiries.length) return;
   const served = Date.parse(r.headers.get("date") || "");
-  if (!expiries.length || Number.isNaN(served)) return;
-  const wait = Math.max(1000, 0.8 * (Math.min(...expiries) - served));
+  let life = Math.min(...expiries) - served;
+  if (!(life > 0)) life = Math.min(...expiries) - Date.now();  // no Date header, or a proxy's clock far off
+  if (!(life > 0)) return;
+  // setTimeout fires at once past 2^31 ms (24.8 days): a longer presign_seconds is read again within that
+  relistIn(c, Math.min(Math.max(1000, 0.8 * life), 2 ** 31 - 1));
+}
+
+function relistIn(c, wait) {
   c.staleAt = Date.now() + wait;
   clearTimeout(c.relist);
-  c.relist = setTimeout(() => listArtifacts(c).catch((e) => notice(`job ${c.id}: the artifact list: ${e.message}`)), wait);
+  c.relist = setTimeout(() => listArtifacts(c).catch((e) => {
+    artifactsFailed(c, e);
+    if (c === current) relistIn(c, 30000);  // a gateway restarting, a proxy's 502: tried again, not left to expire
+  }), wait);
+}
+
+function artifactsFailed(c, e) {
+  // not over another job's page, nor over api()'s own notice of a missing or refused key
+  if (c === current && !(e instanceof ApiError && (e.status === 401 || e.status === 403))) {
+    notice(`job ${c.id}: the artifact list: ${e.message}`);
+  }
 }
 
 // before a presigned URL is used: a timer may have fired late (a sleeping laptop, a background tab)
@@ -398,7 +415,7 @@ async function loadResult(c) {
   const show = async (target) => {
     c.target = target;
     await freshArtifacts(c);
-    if (c !== current) return;
+    if (c !== current || c.target !== target) return;  // another job, or another target picked meanwhile
     const byName = c.artifacts;
     const out = outputs(target);
     c.splatName = [out.splat, out.avatar].find((n) => byName[n]);
@@ -580,7 +597,7 @@ async function show3d(c) {
   try {
     await freshArtifacts(c);
   } catch (e) {
-    notice(`job ${c.id}: the artifact list: ${e.message}`);
+    artifactsFailed(c, e);
     return;
   }
   if (c !== current) return;
@@ -635,11 +652,27 @@ $("#key-form").addEventListener("submit", (e) => {
   }
   route();
 });
-// back to a page left in the background: its timers may have been held back, its links gone stale
-document.addEventListener("visibilitychange", () => {
-  if (!document.hidden && current && current.artifacts) {
-    freshArtifacts(current).catch((e) => notice(`job ${current.id}: the artifact list: ${e.message}`));
+// back to a page left in the background or on a laptop that slept: its timers were held back, its links may have
+// gone stale. A download link clicked once they have is signed again first (the click's activation lasts seconds).
+function refreshIfStale() {
+  const c = current;
+  if (c && c.artifacts) freshArtifacts(c).catch((e) => artifactsFailed(c, e));
+}
+document.addEventListener("visibilitychange", () => { if (!document.hidden) refreshIfStale(); });
+window.addEventListener("focus", refreshIfStale);
+$("#downloads").addEventListener("click", async (e) => {
+  const link = e.target.closest("a");
+  const c = current;
+  if (!link || !c || !c.staleAt || Date.now() < c.staleAt || link.getAttribute("href").startsWith("/")) return;
+  e.preventDefault();
+  try {
+    await listArtifacts(c);
+  } catch (err) {
+    artifactsFailed(c, err);
+    return;
   }
+  const a = c.artifacts && c.artifacts[link.textContent];
+  if (a && c === current) window.open(a.url, "_blank", "noopener");
 });
 setupSubmit();
 route();
