@@ -490,7 +490,10 @@ def test_a_multi_target_job_shows_each_target(stack, browser, shots, multi_job):
 
 
 def _links(driver):
-    return {a.text: a.get_attribute("href") for a in driver.find_elements(By.CSS_SELECTOR, "#downloads a")}
+    """The download links by name, read in one script: the page replaces the table each time it re-lists, and
+    elements found before that are stale after it."""
+    return driver.execute_script("return Object.fromEntries([...document.querySelectorAll('#downloads a')]"
+                                 ".map((a) => [a.textContent, a.href]))")
 
 
 def _fetched(driver):
@@ -558,3 +561,16 @@ def test_a_one_frame_run_shows_its_result_and_hides_what_it_has_none_of(browser,
         assert not d.find_element(By.ID, "tab-3d").is_displayed()
         assert not d.find_element(By.ID, "target-pick").is_displayed()
         assert _console_errors(d) == []
+    # as a fetched job's manifest: no input named, and the page says how to give one (another `hoi view`, so that
+    # the browser's cache of the first one's input frames does not answer)
+    fetched = tmp_path / "fetched"
+    shutil.copytree(out, fetched)
+    manifest = json.loads((fetched / "manifest.json").read_text())
+    del manifest["input"]
+    (fetched / "manifest.json").write_text(json.dumps(manifest))
+    with hoi_view(fetched) as (url, _, _):
+        d = _fresh(browser)
+        d.get(url)
+        _wait(d, lambda d: d.find_element(By.ID, "notice").is_displayed(), 20, "the input's notice")
+        assert "--input" in d.find_element(By.ID, "notice").text
+        assert _console_errors(d, allow=("input/frames/0",)) == []

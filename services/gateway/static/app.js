@@ -35,6 +35,7 @@ async function api(path, options = {}) {
   return r;
 }
 const apiJson = async (path, options) => (await api(path, options)).json();
+const keyRefused = (e) => e instanceof ApiError && (e.status === 401 || e.status === 403);  // api() said so
 
 // GET /v1/jobs/{id}/events: server-sent events read with fetch (EventSource can't send the Authorization header);
 // onJob gets each event's job JSON; resolves when the stream ends (the job ended) or is aborted.
@@ -386,7 +387,7 @@ function relistIn(c, wait) {
 
 function artifactsFailed(c, e) {
   // not over another job's page, nor over api()'s own notice of a missing or refused key
-  if (c === current && !(e instanceof ApiError && (e.status === 401 || e.status === 403))) {
+  if (c === current && !keyRefused(e)) {
     notice(`job ${c.id}: the artifact list: ${e.message}`);
   }
 }
@@ -517,11 +518,20 @@ function loadImage(url, withKey) {
 function player(c, frames) {
   const T = frames.length;
   const cache = new Map(); // "t:kind" -> Promise<Image|null>
+  let inputSaid = false;
   const get = (t, kind) => {
     const key = `${t}:${kind}`;
     if (!cache.has(key)) {
       const url = frames[t][kind];
-      cache.set(key, url ? loadImage(url, kind === "input").catch(() => null) : Promise.resolve(null));
+      cache.set(key, url ? loadImage(url, kind === "input").catch((e) => {
+        // said once, where the canvas only says "input not available" (`hoi view` of a fetched job: start it with
+        // --input); api() has already said what a missing key is
+        if (kind === "input" && !inputSaid && c === current && !keyRefused(e)) {
+          inputSaid = true;
+          notice(`input frames: ${e.message}`);
+        }
+        return null;
+      }) : Promise.resolve(null));
     }
     return cache.get(key);
   };
