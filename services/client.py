@@ -262,8 +262,7 @@ class Client:
         unpack the tars (completed.tar, masks.tar) in place of themselves, so `out` has `hoi run`'s layout.
         Everything is staged beside `out` and moved there only when all of it checked out; an `out` that holds
         an earlier output (a manifest.json, and nothing a run does not write) is replaced, any other non-empty
-        directory is refused. Returns the
-        artifact names."""
+        directory is refused. Returns the artifact names."""
         import tempfile
 
         from hoi.contract import check_output_dir

@@ -494,9 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run flow -> BTF warping -> fusion attention -> occlusion identification -> "
                        "completion over INPUT (a data-contract directory) and write OUT.")
     r.add_argument("input", help="input directory: frames/ or video.mp4, masks/target, masks/occluder, meta.json")
-    r.add_argument("--out", required=True, help="output directory: new, empty or an earlier output holding only what a run writes; replaced "
-                   "whole when the run ends (by a manifest.json saying why, when it fails; an interrupted run leaves "
-                   "it as it was)")
+    r.add_argument("--out", required=True, help="output directory: new, empty or an earlier output holding only "
+                   "what a run writes; replaced whole when the run ends (by a manifest.json saying why, when it "
+                   "fails; an interrupted run leaves it as it was)")
     r.add_argument("--window", type=int, help="n, frames on each side of t in the support set (default 7)")
     r.add_argument("--flow", help="flow backend: dis-medium (default), dis-fast, dis-ultrafast, raft-small:FILE, "
                    "raft-large:FILE")

@@ -28,8 +28,8 @@ def hoi_view(out, *args, cwd=None):
 
     import httpx
 
-    view = subprocess.Popen([sys.executable, "-m", "hoi.cli", "view", str(out), *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True, cwd=cwd)
+    view = subprocess.Popen([sys.executable, "-m", "hoi.cli", "view", str(out), *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True, cwd=cwd)
     try:
         line = view.stdout.readline()
         assert line.startswith("hoi view: ") and "http://127.0.0.1:" in line, line
