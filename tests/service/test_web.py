@@ -525,7 +525,9 @@ def test_a_page_left_open_gets_new_urls_before_its_presigned_ones_expire(stack, 
         assert splat not in _fetched(d)
         # a timer held back (a laptop asleep): a download clicked once the links are stale is signed again first
         d.find_element(By.ID, "tab-result").click()
-        d.execute_script("clearTimeout(current.relist)")
+        # no timer from now on (one already running when it is cleared would schedule the next when it ends)
+        d.execute_script("relistIn = () => {}; clearTimeout(current.relist)")
+        time.sleep(1)  # a listing already asked for lands
         stale = _links(d)["manifest.json"]
         _wait(d, lambda d: d.execute_script("return Date.now() >= current.staleAt"), 10, "the links to go stale")
         page, tabs = d.current_window_handle, set(d.window_handles)
