@@ -348,18 +348,6 @@ def test_readme_service_commands(tmp_path):
     assert re.search(r"^job [0-9a-f]{32} succeeded: 4 artifacts -> ", r.stdout, re.M), r.stdout
 
 
-def test_bench_service_with_one_worker_count(tmp_path):
-    """`--workers 2` alone: the rows, no speedup (there is no W = 1 to compare with), no crash."""
-    out = tmp_path / "service.json"
-    r = _hoi("bench", "service", "--jobs", 1, "--workers", 2, "--frames", 8, "--size", "128x96", "--chunk-size", 4,
-             "--json", out)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert r.stdout.startswith("W=2: ") and "speedup" not in r.stdout and "overhead" not in r.stdout
-    result = json.loads(out.read_text())
-    assert [row["workers"] for row in result["rows"]] == [2] and "speedup" not in result
-    assert result["overhead"] is None and result["rows"][0]["fps"] > 0
-
-
 def test_a_stage_gets_its_bar_when_it_starts_and_flow_counts_pairs():
     """Each stage's bar was made at the job's first event, so every bar ended with the whole job's time and rate;
     and flow's counted 30 of 30 where the page says 29 pairs."""

@@ -313,6 +313,8 @@ def test_a_job_naming_weights_no_worker_has_is_refused(stack, tiny_seq):
     assert httpx.delete(f"{stack.gateway_url}/v1/jobs/{r.json()['id']}").status_code == 202
 
 
+# Both benchmark tests here, one after the other: each flushes and uses the benchmark's Redis database (14), and the
+# suite runs each test file in one process, files side by side.
 def test_bench_service_runs_and_reports_what_it_measured(tmp_path):
     """The benchmark command itself (tiny: one 12-frame job on W = 1); figures are checked for presence, not speed."""
     out = tmp_path / "service.json"
@@ -324,3 +326,15 @@ def test_bench_service_runs_and_reports_what_it_measured(tmp_path):
     assert row["fps"] > 0 and row["s3_bytes_per_frame"] > 0 and len(result["hoi_run_s"]) == 2
     assert 0 < row["worker_busy"]["worker1"] <= 1 and row["cpu_s"]["worker1"] > 0
     assert "overhead vs `hoi run`" in r.stdout
+
+
+def test_bench_service_with_one_worker_count(tmp_path):
+    """`--workers 2` alone: the rows, no speedup (there is no W = 1 to compare with), no crash."""
+    out = tmp_path / "service.json"
+    r = _hoi("bench", "service", "--jobs", "1", "--workers", "2", "--frames", "8", "--size", "128x96", "--chunk-size",
+             "4", "--json", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.startswith("W=2: ") and "speedup" not in r.stdout and "overhead" not in r.stdout
+    result = json.loads(out.read_text())
+    assert [row["workers"] for row in result["rows"]] == [2] and "speedup" not in result
+    assert result["overhead"] is None and result["rows"][0]["fps"] > 0
