@@ -50,6 +50,11 @@ class Settings(BaseSettings):
     auth: bool = Field(True, description="API keys (`hoi keys create`) on every /v1 route; off only where this says "
                        "so (HOI_AUTH=off, which `hoi stack up` sets for local work): every caller is then the tenant "
                        "'local', granted s3://BUCKET/uploads/, without tenant limits")
+    allowed_hosts: str = Field("", description="comma-separated host names the gateway answers for (a request's "
+                               "Host, its port aside; '*': any). Empty: any while API keys are on, and only this "
+                               "machine's own names (localhost, 127.0.0.1, ::1) while HOI_AUTH is off, since a page "
+                               "on another site that rebinds its name to this machine could use the keyless API "
+                               "from the user's browser")
     tenant_jobs_in_flight: int = Field(4, ge=1, description="a tenant's queued and running jobs at most (429 beyond); "
                                        "`hoi keys create --jobs-in-flight` sets one tenant's")
     tenant_frames_per_day: int = Field(100_000, ge=1, description="frames a tenant may submit per UTC day (429 "

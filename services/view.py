@@ -57,7 +57,7 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
 
     from hoi.contract import InputError, encode_png, load_sequence
 
-    from .gateway.web import browser_image, secure, static_file
+    from .gateway.web import LOOPBACK_NAMES, answer_only_for, browser_image, secure, static_file
 
     out = Path(out).resolve()
     _job(out)  # fail now, not on the first request
@@ -86,9 +86,7 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
                   "service's routes (one job, 'local').", docs_url=None, redoc_url=None)
     secure(app)  # its files are its own (/files/...): no storage origin
     if local:
-        from starlette.middleware.trustedhost import TrustedHostMiddleware
-
-        app.add_middleware(TrustedHostMiddleware, allowed_hosts=["127.0.0.1", "localhost", "[::1]", "::1"])
+        answer_only_for(app, LOOPBACK_NAMES, "to serve another machine, start hoi view with --host 0.0.0.0")
 
     def job_or_404(job_id: str) -> dict:
         if job_id != JOB_ID:
@@ -165,9 +163,10 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
 def cmd_view(args) -> int:
     import uvicorn
 
+    from .gateway.web import LOOPBACK_NAMES
     from .stack import free_port
 
-    app = make_app(args.out, local=args.host in ("127.0.0.1", "localhost", "::1"), input_dir=args.input)
+    app = make_app(args.out, local=args.host in LOOPBACK_NAMES, input_dir=args.input)
     port = args.port or free_port()
     print(f"hoi view: {Path(args.out).resolve()} at http://{args.host}:{port}/#/jobs/{JOB_ID}  (Ctrl-C stops)",
           flush=True)

@@ -421,3 +421,16 @@ def _storage_origin() -> str:
 
 
 web.secure(app, _storage_origin)
+
+
+def _answered_hosts() -> list[str] | None:
+    """The host names the gateway answers for (HOI_ALLOWED_HOSTS); None: any."""
+    given = [h.strip() for h in settings().allowed_hosts.split(",") if h.strip()]
+    if "*" in given:
+        return None
+    return given or (None if settings().auth else list(web.LOOPBACK_NAMES))
+
+
+if _answered_hosts() is not None:
+    web.answer_only_for(app, _answered_hosts(), "HOI_ALLOWED_HOSTS names the others it may answer for"
+                        + ("" if settings().auth else " (with HOI_AUTH off it answers only for this machine's names)"))

@@ -54,6 +54,34 @@ def secure(app, storage_origin: Callable[[], str] = lambda: "") -> None:
         return response
 
 
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+# what a monitor or an orchestrator's probe asks for by the machine's address, and which carries no job's data
+_ANY_HOST = ("/healthz", "/readyz", "/metrics")
+
+
+def host_name(host: str) -> str:
+    """The name of a Host header, its port aside: 'example.org:8000' -> 'example.org', '[::1]:8000' -> '::1'."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        return host[1:].split("]", 1)[0]
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+def answer_only_for(app, names, setting: str) -> None:
+    """Refuse a request whose Host is not one of `names`. A page on another site can rebind its own name to this
+    machine's address, and the browser then takes this server for that site: with no API key to ask for, it could
+    read and submit jobs in the user's name. setting: what allows another name, said in the refusal."""
+    allowed = {host_name(n) for n in names}
+
+    @app.middleware("http")
+    async def hosts(request, call_next):
+        name = host_name(request.headers.get("host", ""))
+        if name not in allowed and request.url.path not in _ANY_HOST:
+            return JSONResponse({"detail": f"this server answers only for {', '.join(sorted(allowed))}, not for the "
+                                           f"host name {name!r}; {setting}"}, status_code=400)
+        return await call_next(request)
+
+
 def static_file(path: str) -> FileResponse:
     """A file under static/, never outside it."""
     target = (STATIC / path).resolve()

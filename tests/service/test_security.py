@@ -68,6 +68,8 @@ def test_every_v1_route_needs_a_key_and_the_operations_routes_do_not(secure_stac
             assert r.headers["www-authenticate"].startswith("Bearer"), (method, path)
     for path in ("/healthz", "/readyz", "/metrics", "/openapi.json"):
         assert httpx.get(gw + path).status_code == 200, path
+    # with keys on, any host name reaches the key check (a rebound page has no key): HOI_ALLOWED_HOSTS narrows it
+    assert httpx.get(gw + "/v1/jobs", headers={"Host": "hoi.example"}).status_code == 401
 
 
 def test_a_revoked_key_stops_working(secure_stack):

@@ -298,6 +298,20 @@ def test_listing_health_metrics_and_openapi(stack, tiny_seq):
     assert {"multipart/form-data", "application/json"} <= set(body)
 
 
+def test_a_keyless_gateway_answers_only_for_this_machines_names(stack):
+    """With HOI_AUTH off (`hoi stack up`) a page on another site could rebind its name to 127.0.0.1 and use the
+    keyless API from the user's browser; the probes' routes answer any name (a monitor asks by address)."""
+    gw = stack.gateway_url
+    port = gw.rsplit(":", 1)[1]
+    for name in ("localhost", "127.0.0.1", "[::1]"):
+        assert httpx.get(gw + "/v1/jobs", headers={"Host": f"{name}:{port}"}).status_code == 200, name
+    r = httpx.get(gw + "/v1/jobs", headers={"Host": f"evil.example:{port}"})
+    assert r.status_code == 400 and "'evil.example'" in r.json()["detail"] and "HOI_ALLOWED_HOSTS" in r.json()["detail"]
+    assert httpx.post(gw + "/v1/jobs", headers={"Host": "evil.example"}).status_code == 400
+    for path in ("/healthz", "/readyz", "/metrics"):
+        assert httpx.get(gw + path, headers={"Host": "10.1.2.3:8000"}).status_code == 200, path
+
+
 def test_a_job_naming_weights_no_worker_has_is_refused(stack, tiny_seq):
     before = _job_count_and_objects(stack)
     absent = stack.models_dir / "elsewhere"
