@@ -263,16 +263,13 @@ class Client:
         Everything is staged beside `out` and moved there only when all of it checked out; an `out` that holds
         an earlier output (a manifest.json, and nothing a run does not write) is replaced, any other non-empty
         directory is refused. Returns the artifact names."""
-        import tempfile
-
-        from hoi.contract import check_output_dir
+        from hoi.contract import check_output_dir, put_in_place, staging_dir
         from tqdm import tqdm
 
         out = Path(out)
         check_output_dir(out)
         listing = self.artifacts(job_id)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+        stage = staging_dir(out)
         try:
             with tqdm(total=sum(a["size"] for a in listing), unit="B", unit_scale=True, unit_divisor=1024,
                       desc="download", disable=not progress, file=sys.stderr, leave=False) as bar:
@@ -282,9 +279,7 @@ class Client:
                 if a["name"].endswith(".tar"):
                     _unpack(stage / a["name"], stage)
                     (stage / a["name"]).unlink()
-            if out.exists():
-                shutil.rmtree(out)
-            stage.rename(out)
+            put_in_place(stage, out)
         finally:
             shutil.rmtree(stage, ignore_errors=True)
         return [a["name"] for a in listing]

@@ -151,19 +151,37 @@ def test_a_video_opened_again_is_not_decoded_again_until_it_changes(seq_copy, mo
     assert load_sequence(clip).n_frames == 10
 
 
-def test_failed_run_leaves_only_a_manifest(seq_copy, tmp_path):
-    out = tmp_path / "out"
-    out.mkdir()
-    (out / "manifest.json").write_text('{"status": "succeeded"}')  # an earlier output
-    (out / "completed").mkdir()
-    (out / "completed" / "00099.png").write_bytes(b"from an earlier, longer run")
-    cv2.imwrite(str(seq_copy / "masks/target/00007.png"), np.full((96, 128), 7, np.uint8))
-    with pytest.raises(InputError):
-        run_sequence(seq_copy, out)
-    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
-    m = json.loads((out / "manifest.json").read_text())
-    assert m["status"] == "failed" and "00007.png" in m["error"]
-    assert not list(tmp_path.glob(".out.partial-*"))
+def test_failed_run_leaves_only_a_manifest_and_an_earlier_good_output_as_it_was(seq_copy, tmp_path, capsys):
+    from hoi import cli
+
+    cv2.imwrite(str(seq_copy / "masks/target/00007.png"), np.full((96, 128), 7, np.uint8))  # found mid-run
+    for earlier in (None, '{"status": "failed", "error": "an earlier failure"}'):
+        out = tmp_path / "out"
+        if earlier:
+            (out / "completed").mkdir(parents=True)
+            (out / "manifest.json").write_text(earlier)
+            (out / "completed" / "00099.png").write_bytes(b"from an earlier, longer run")
+        with pytest.raises(InputError):
+            run_sequence(seq_copy, out)
+        assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
+        m = json.loads((out / "manifest.json").read_text())
+        assert m["status"] == "failed" and "00007.png" in m["error"]
+        assert not list(tmp_path.glob(".out.partial-*"))
+
+    # an earlier output that succeeded is a user's last good result: a later run that fails does not cost it
+    good = tmp_path / "good"
+    (good / "completed").mkdir(parents=True)
+    (good / "manifest.json").write_text('{"status": "succeeded"}')
+    (good / "completed" / "00000.png").write_bytes(b"a good frame")
+    before = {p.relative_to(good): p.read_bytes() for p in good.rglob("*") if p.is_file()}
+    with pytest.raises(InputError) as e:
+        run_sequence(seq_copy, good)
+    assert {p.relative_to(good): p.read_bytes() for p in good.rglob("*") if p.is_file()} == before
+    assert e.value.__notes__ == [f"{good}: the earlier output there is kept as it was"]
+    assert not list(tmp_path.glob(".good.partial-*"))
+    assert cli.main(["run", str(seq_copy), "--out", str(good), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "00007.png" in err and f"hoi run: {good}: the earlier output there is kept as it was" in err, err
 
 
 def _meta(d, text):
@@ -441,9 +459,16 @@ def test_the_writer_leaves_a_failed_manifest_on_error_and_the_earlier_output_on_
             w.finish(5.0)
         finally:
             monkeypatch.undo()
-    assert len(renames) == 2 and sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    # the third rename puts the earlier output back
+    assert len(renames) == 3 and sorted(p.relative_to(out) for p in out.rglob("*")) == before
     assert not list(tmp_path.glob(".out.partial-*"))
 
+    with pytest.raises(ValueError) as e, OutputWriter(out) as w:
+        w.write_frame(0, *frame)
+        raise ValueError("the frame is wrong")
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before  # it had succeeded: kept
+    assert e.value.__notes__ == [f"{out}: the earlier output there is kept as it was"]
+    (out / "manifest.json").write_text('{"status": "failed"}')
     with pytest.raises(ValueError), OutputWriter(out) as w:
         w.write_frame(0, *frame)
         raise ValueError("the frame is wrong")

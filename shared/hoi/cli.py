@@ -496,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("input", help="input directory: frames/ or video.mp4, masks/target, masks/occluder, meta.json")
     r.add_argument("--out", required=True, help="output directory: new, empty or an earlier output holding only "
                    "what a run writes; replaced whole when the run ends (by a manifest.json saying why, when it "
-                   "fails; an interrupted run leaves it as it was)")
+                   "fails, unless it held an earlier output that succeeded; an interrupted run leaves it as it was)")
     r.add_argument("--window", type=int, help="n, frames on each side of t in the support set (default 7)")
     r.add_argument("--flow", help="flow backend: dis-medium (default), dis-fast, dis-ultrafast, raft-small:FILE, "
                    "raft-large:FILE")
@@ -691,6 +691,8 @@ def main(argv=None) -> int:
         return args.func(args)
     except (InputError, ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"hoi {args.command}: error: {e}", file=sys.stderr)
+        for note in getattr(e, "__notes__", []):
+            print(f"hoi {args.command}: {note}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         from .contract import remove_staged

@@ -936,16 +936,17 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
                          "replaces its directory whole, so move what is yours out or name another output directory")
 
 
-def _earlier_output(out: Path) -> bool:
-    """Whether out/manifest.json is a run's: a JSON object whose status is one a run or a job writes. A web app's or a
-    package's manifest.json is common, and taking it for ours would replace the folder that holds it."""
+def _earlier_output(out: Path, *statuses: str) -> bool:
+    """Whether out/manifest.json is a run's: a JSON object whose status is one a run or a job writes (or one of
+    `statuses`). A web app's or a package's manifest.json is common, and taking it for ours would replace the folder
+    that holds it."""
     try:
         manifest = json.loads((out / "manifest.json").read_text())
     except (OSError, UnicodeDecodeError, ValueError):
         return False
     # a job's states too: the service client fetches a job's manifest whatever its state
-    return isinstance(manifest, dict) and manifest.get("status") in ("queued", "running", "succeeded", "failed",
-                                                                     "cancelled")
+    return isinstance(manifest, dict) and manifest.get("status") in (
+        statuses or ("queued", "running", "succeeded", "failed", "cancelled"))
 
 
 def _stage_prefix(out: Path) -> str:
@@ -970,6 +971,30 @@ def _remove_orphaned_stages(out: Path) -> None:
             pass
 
 
+def staging_dir(out: Path) -> Path:
+    """A new staging directory for `out`, beside it (the same file system: put_in_place renames it)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _remove_orphaned_stages(out)
+    return Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(out)}{os.getpid()}-", dir=out.parent))
+
+
+def put_in_place(stage: Path, out: Path) -> None:
+    """Put the staging directory `stage` in place of `out`. The earlier output is renamed aside, not deleted first:
+    an interrupt while thousands of its PNGs go would leave neither it nor this one. An interrupt between the two
+    renames puts it back. Aside, it is named as a staging directory of this process, so a later run removes it if
+    this one is killed before it goes."""
+    aside = stage.with_name(stage.name + "-replaced")
+    try:
+        if out.exists():
+            os.replace(out, aside)
+        os.replace(stage, out)
+    except BaseException:
+        if aside.is_dir() and not out.exists():
+            os.replace(aside, out)
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
+
+
 _staged: set[Path] = set()  # this process's staging directories not yet in place or removed
 
 
@@ -984,7 +1009,8 @@ def remove_staged() -> None:
 class OutputWriter:
     """Writes an output directory atomically: everything goes to a staging directory that replaces `out`
     only when the run finished. Used as a context manager around the run, from the stage's first moment:
-    - an error leaves `out/manifest.json` saying why (its `manifest` with status "failed"), and nothing else;
+    - an error leaves `out/manifest.json` saying why (its `manifest` with status "failed"), and nothing else, or
+      an earlier output that succeeded as it was (and a note on the error saying so);
     - an interrupt (Ctrl-C, SIGTERM) removes the staging directory and leaves `out` as it was;
     - `finish` writes `manifest`, lets `then` add to the staging directory (the 3D reconstruction: an interrupt
       there, too, leaves `out` as it was), and puts the staging directory in place of `out`."""
@@ -995,8 +1021,6 @@ class OutputWriter:
         source: the input directory, which `out` must not be or hold."""
         self.out = Path(out)
         check_output_dir(self.out, source)
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        _remove_orphaned_stages(self.out)
         self.targets = [None] if targets is None else list(targets)
         self.started = time.time()
         # the input as an absolute path: `hoi view` reads its frames from wherever it is started
@@ -1004,7 +1028,7 @@ class OutputWriter:
                                **({"input": str(Path(source).resolve())} if source is not None else {})}
         self.stage = None
         try:
-            self.stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(self.out)}{os.getpid()}-", dir=self.out.parent))
+            self.stage = staging_dir(self.out)
             _staged.add(self.stage)
             for target in self.targets:
                 for d in output_dirs(target):
@@ -1019,7 +1043,8 @@ class OutputWriter:
     def __exit__(self, kind, error, traceback) -> bool:
         if kind is not None and issubclass(kind, Exception):
             self.manifest.update(status="failed", error=f"{kind.__name__}: {error}", wall_seconds=self.seconds())
-            self.fail()
+            if not self.fail():
+                add_note(error, f"{self.out}: the earlier output there is kept as it was")
         else:  # an interrupt, or a run that left without finishing: nothing half-written stays
             self.discard()
         return False
@@ -1044,37 +1069,32 @@ class OutputWriter:
         (self.stage / "manifest.json").write_text(json.dumps(self.manifest, indent=2))
         if then is not None:
             then(self.stage)
-        # the earlier output is renamed aside, not deleted first: an interrupt while thousands of its PNGs go would
-        # leave neither it nor this one. Aside, it is a staging directory of this process, removed by a later run if
-        # this one is killed before it goes.
-        aside = self._aside()
-        if self.out.exists():
-            os.replace(self.out, aside)
-        os.replace(self.stage, self.out)
+        put_in_place(self.stage, self.out)
         _staged.discard(self.stage)
-        shutil.rmtree(aside, ignore_errors=True)
         return self.out
 
-    def _aside(self) -> Path:
-        """Where finish puts the earlier output while this one takes its place."""
-        return self.stage.with_name(self.stage.name + "-replaced")
-
     def discard(self) -> None:
-        """An interrupted run: the staging directory goes (if finish has not put it in place), `out` stays as it was
-        (an interrupt between finish's two renames puts the earlier output back)."""
+        """An interrupted run: the staging directory goes (if finish has not put it in place), `out` stays as it was."""
         if self.stage is not None:
             shutil.rmtree(self.stage, ignore_errors=True)
             _staged.discard(self.stage)
-            aside = self._aside()
-            if aside.is_dir() and not self.out.exists():
-                os.replace(aside, self.out)
 
-    def fail(self) -> None:
+    def fail(self) -> bool:
+        """Leave the failed manifest in `out`, unless `out` holds an earlier output that succeeded: bad input found
+        mid-run (a mask that does not decode) must not cost a user the last good result. Returns whether it did."""
         self.discard()
+        if _earlier_output(self.out, "succeeded"):
+            return False
         if self.out.exists():
             shutil.rmtree(self.out)
         self.out.mkdir(parents=True)
         (self.out / "manifest.json").write_text(json.dumps(self.manifest, indent=2))
+        return True
+
+
+def add_note(error: BaseException, note: str) -> None:
+    """BaseException.add_note where there is none (Python 3.10): the CLI prints an error's notes after it."""
+    error.__notes__ = [*getattr(error, "__notes__", []), note]
 
 
 def preview_frame(rgba: np.ndarray) -> np.ndarray:
