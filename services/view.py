@@ -84,9 +84,9 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
                              f"made from an input of {made['frames']} frames of {made['size'][1]} x {made['size'][0]}")
     app = FastAPI(title=f"hoi view {out}", description="A `hoi run` output directory, read-only, through the job "
                   "service's routes (one job, 'local').", docs_url=None, redoc_url=None)
-    secure(app)  # its files are its own (/files/...): no storage origin
-    if local:
+    if local:  # before secure, which then wraps its refusals in the same headers
         answer_only_for(app, LOOPBACK_NAMES, "to serve another machine, start hoi view with --host 0.0.0.0")
+    secure(app)  # its files are its own (/files/...): no storage origin
 
     def job_or_404(job_id: str) -> dict:
         if job_id != JOB_ID:

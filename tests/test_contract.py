@@ -381,6 +381,27 @@ def test_a_killed_runs_staging_is_removed_by_the_next_run_onto_its_out(seq_copy,
     assert sorted(p.name for p in tmp_path.glob(".out.partial-*")) == sorted([live.name, elsewhere.name])
 
 
+def test_an_earlier_output_a_killed_run_had_set_aside_is_put_back(tmp_path):
+    """A run killed outright between put_in_place's two renames leaves the earlier output aside and none in place:
+    the next run onto that OUT puts it back, where it removes what was only staged."""
+    import socket
+    import subprocess
+    import sys
+
+    from hoi.contract import staging_dir
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    prefix = f".out.partial-{socket.gethostname()}-{gone}-x1"
+    aside, staged = tmp_path / f"{prefix}-replaced", tmp_path / prefix
+    for d in (aside, staged):
+        d.mkdir()
+        (d / "manifest.json").write_text(f'{{"status": "succeeded", "was": "{d.name}"}}')
+    stage = staging_dir(tmp_path / "out")
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["was"] == aside.name
+    assert sorted(p.name for p in tmp_path.glob(".out.partial-*")) == [stage.name]
+
+
 def test_sigterm_mid_run_exits_130_and_leaves_the_earlier_output(tmp_path):
     """SIGTERM (a timeout, a supervisor stopping it) unwinds hoi run as Ctrl-C does: exit 130, nothing staged left."""
     import signal

@@ -420,17 +420,15 @@ def _storage_origin() -> str:
     return f"{parts.scheme}://{parts.netloc}"
 
 
-web.secure(app, _storage_origin)
-
-
 def _answered_hosts() -> list[str] | None:
-    """The host names the gateway answers for (HOI_ALLOWED_HOSTS); None: any."""
+    """The host names the gateway answers for (HOI_ALLOWED_HOSTS, the whole list); None: any."""
     given = [h.strip() for h in settings().allowed_hosts.split(",") if h.strip()]
     if "*" in given:
         return None
     return given or (None if settings().auth else list(web.LOOPBACK_NAMES))
 
 
-if _answered_hosts() is not None:
-    web.answer_only_for(app, _answered_hosts(), "HOI_ALLOWED_HOSTS names the others it may answer for"
-                        + ("" if settings().auth else " (with HOI_AUTH off it answers only for this machine's names)"))
+if _answered_hosts() is not None:  # before web.secure, which then wraps its refusals in the same headers
+    web.answer_only_for(app, _answered_hosts(), "HOI_ALLOWED_HOSTS lists the names it answers for ('*': any)"
+                        + ("" if settings().auth else "; with HOI_AUTH off, by default only this machine's own"))
+web.secure(app, _storage_origin)

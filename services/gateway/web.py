@@ -77,8 +77,8 @@ def answer_only_for(app, names, setting: str) -> None:
     async def hosts(request, call_next):
         name = host_name(request.headers.get("host", ""))
         if name not in allowed and request.url.path not in _ANY_HOST:
-            return JSONResponse({"detail": f"this server answers only for {', '.join(sorted(allowed))}, not for the "
-                                           f"host name {name!r}; {setting}"}, status_code=400)
+            return JSONResponse({"detail": f"this server does not answer for the host name {name!r}: {setting}"},
+                                status_code=400)
         return await call_next(request)
 
 

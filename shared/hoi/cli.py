@@ -117,7 +117,7 @@ def _check_camera(input_dir) -> None:
             return
         seq = load_sequence(input_dir, check_masks=False)
     except (InputError, ValueError):
-        return  # bad input: the run itself says so, in OUT/manifest.json too
+        return  # bad input: the run itself says so
     if seq.camera is None and (seq.kind != "human" or wants_avatar(input_dir)):
         raise InputError(f"{seq.root}: --reconstruct needs camera.json (intrinsics and per-frame poses)")
 

@@ -881,13 +881,13 @@ def output_dirs(target: str | None) -> tuple[str, str, str]:
     return f"completed/{target}", f"masks/{target}/amodal", f"masks/{target}/occlusion"
 
 
-# what a run (hoi run, --reconstruct, a fetched job) writes at the top of its output directory, and in a target's
+# the files a run (hoi run, --reconstruct, a fetched job) writes at the top of its output directory, and in a target's
 # splat/<name>/; under completed/ and masks/ it writes frames (.png), previews (.mp4) and, in the service's layout,
 # their archives (.tar). Anything else was put there by someone else (a render beside the splat, notes), and
 # replacing the directory would lose it
-OUTPUT_NAMES = frozenset({"manifest.json", "completed", "completed.mp4", "masks", "splat", "object.ply",
-                          "object.splat", "turntable.mp4", "reconstruction.json", "avatar.npz", "avatar.ply",
-                          "avatar.splat", "avatar.mp4", "completed.tar", "masks.tar"})
+OUTPUT_NAMES = frozenset({"manifest.json", "completed.mp4", "object.ply", "object.splat", "turntable.mp4",
+                          "reconstruction.json", "avatar.npz", "avatar.ply", "avatar.splat", "avatar.mp4",
+                          "completed.tar", "masks.tar"})
 
 
 def _written_by_a_run(path: Path) -> bool:
@@ -966,7 +966,10 @@ def _remove_orphaned_stages(out: Path) -> None:
         try:
             os.kill(int(pid), 0)
         except ProcessLookupError:
-            shutil.rmtree(d, ignore_errors=True)
+            if d.name.endswith("-replaced") and not out.exists():  # killed between put_in_place's two renames
+                os.replace(d, out)
+            else:
+                shutil.rmtree(d, ignore_errors=True)
         except (PermissionError, OverflowError):  # another user's live process; no such process id at all
             pass
 

@@ -307,6 +307,7 @@ def test_a_keyless_gateway_answers_only_for_this_machines_names(stack):
         assert httpx.get(gw + "/v1/jobs", headers={"Host": f"{name}:{port}"}).status_code == 200, name
     r = httpx.get(gw + "/v1/jobs", headers={"Host": f"evil.example:{port}"})
     assert r.status_code == 400 and "'evil.example'" in r.json()["detail"] and "HOI_ALLOWED_HOSTS" in r.json()["detail"]
+    assert r.headers["x-frame-options"] == "DENY" and "frame-ancestors 'none'" in r.headers["content-security-policy"]
     assert httpx.post(gw + "/v1/jobs", headers={"Host": "evil.example"}).status_code == 400
     for path in ("/healthz", "/readyz", "/metrics"):
         assert httpx.get(gw + path, headers={"Host": "10.1.2.3:8000"}).status_code == 200, path

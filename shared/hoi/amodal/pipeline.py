@@ -578,7 +578,8 @@ class StageBar:
 
 def run_sequence(input_dir: str | Path, out: str | Path, config: PipelineConfig | None = None,
                  progress: bool = False, then: Callable[[Path], None] | None = None) -> dict:
-    """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not.
+    """`hoi run`: the whole pipeline in-process; the output directory is complete, or its manifest says why not (or,
+    where it held an earlier output that succeeded, that stays and the error carries a note saying so).
     `then(stage)`: what else goes into the output (the 3D reconstruction) before it takes out's place."""
     config = config or PipelineConfig()
     # from the stage's first moment: OutputWriter says what an error or an interrupt leaves

@@ -138,7 +138,7 @@ def run_input(input_dir: str | Path, out: str | Path, config: PipelineConfig | N
     try:
         multi = is_multi_target(input_dir)
     except Exception:
-        multi = False  # run_sequence fails on the same input and writes the failed manifest
+        multi = False  # run_sequence fails on the same input and says so
     if not multi:
         return run_sequence(input_dir, out, config, progress, then)
     from ..eval.consistency import SelfConsistency
