@@ -151,6 +151,18 @@ def _readback(driver, selector):
     return driver.execute_script(READBACK, selector)
 
 
+def _changed_within(driver, selector, enough, seconds=15):
+    """The pixels of a canvas that changed, summed over read-backs until they are `enough` or `seconds` pass: a
+    machine busy with other tests draws later, not differently."""
+    deadline, changed = time.time() + seconds, 0
+    while True:
+        time.sleep(0.3)
+        last = _readback(driver, selector)
+        changed += last["changed"]
+        if changed > enough * last["pixels"] or time.time() > deadline:
+            return {**last, "changed": changed}
+
+
 def _check_3d(driver, shots, name):
     """The viewer shows the splat; still while the turntable is off; a drag turns it."""
     _wait(driver, lambda d: d.find_element(By.ID, "splat-canvas").get_attribute("data-splats"), 60, "the splat to load")
@@ -158,10 +170,8 @@ def _check_3d(driver, shots, name):
     assert n > 0 and "splats" in driver.find_element(By.ID, "splat-bar").text
     turntable = driver.find_element(By.ID, "turntable")
     assert turntable.is_selected()  # autoplay on load
-    time.sleep(0.5)
     _readback(driver, "#splat-canvas")
-    time.sleep(0.5)
-    moving = _readback(driver, "#splat-canvas")
+    moving = _changed_within(driver, "#splat-canvas", 0)
     assert moving["changed"] > 0, "the turntable does not turn"
     turntable.click()
     deadline = time.time() + 10
@@ -175,8 +185,7 @@ def _check_3d(driver, shots, name):
     _shot(driver, shots, f"{name}-before-drag")
     canvas = driver.find_element(By.ID, "splat-canvas")
     ActionChains(driver).move_to_element(canvas).click_and_hold().move_by_offset(140, 40).release().perform()
-    time.sleep(0.8)
-    turned = _readback(driver, "#splat-canvas")
+    turned = _changed_within(driver, "#splat-canvas", 0.005)
     assert turned["drawn"] > 0.01 * turned["pixels"]
     assert turned["changed"] > 0.005 * turned["pixels"], f"dragging did not turn the view: {turned}"
     _shot(driver, shots, f"{name}-after-drag")
@@ -412,7 +421,8 @@ def test_the_page_sends_the_api_key(stack, browser, shots, tmp_path, multi_job):
         _shot(d, shots, "8-no-key")
         d.find_element(By.ID, "api-key").send_keys(key)
         d.find_element(By.CSS_SELECTOR, "#key-form button").click()
-        time.sleep(2.5)
+        _wait(d, lambda d: not d.find_element(By.ID, "notice").is_displayed(), 20, "the notice to go")
+        time.sleep(2.5)  # the jobs list, read with the key (its first read and the next poll): a 401 shows it again
         assert not d.find_element(By.ID, "notice").is_displayed(), d.find_element(By.ID, "notice").text
         assert d.execute_script("return localStorage.getItem('hoi.apiKey')") == key
         assert d.find_elements(By.CSS_SELECTOR, "#jobs-table tbody tr") == []  # the new tenant has no jobs yet
@@ -478,8 +488,7 @@ def test_a_multi_target_job_shows_each_target(stack, browser, shots, multi_job):
     box = _readback(d, "#frame-completed")
     _shot(d, shots, "12-multi-box")
     pick.select_by_value("person")
-    time.sleep(1.5)
-    person = _readback(d, "#frame-completed")
+    person = _changed_within(d, "#frame-completed", 0.02)
     assert person["changed"] > 0.02 * person["pixels"], (box, person)  # the person's completion, not the box's
     assert d.find_element(By.ID, "frame-completed").get_attribute("data-frame") == "0"
     _shot(d, shots, "13-multi-person")
