@@ -509,6 +509,13 @@ def _fetched(driver):
     return driver.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
 
 
+def _artifact_listings(url) -> float:
+    """How many artifact listings the gateway at `url` answered (its metrics)."""
+    text = httpx.get(url + "/metrics", timeout=30).text
+    key = 'hoi_http_requests_total{method="GET",route="/v1/jobs/{job_id}/artifacts",status="200"} '
+    return sum(float(line[len(key):]) for line in text.splitlines() if line.startswith(key))
+
+
 def test_a_page_left_open_gets_new_urls_before_its_presigned_ones_expire(stack, browser, shots, multi_job, tmp_path):
     """A gateway whose presigned URLs live 5 s: the page reads the listing again before they expire, and what it
     fetches after that (the other target's frames, the splat) comes from the new URLs. (moto's S3 does not refuse an
@@ -522,6 +529,16 @@ def test_a_page_left_open_gets_new_urls_before_its_presigned_ones_expire(stack, 
         assert "completed/person.tar" in first
         _wait(d, lambda d: all(_links(d)[n] != first[n] for n in first), 15, "the download links signed again")
         assert set(_links(d)) == set(first)
+        # away on the jobs list, the job's links are not signed again; back on the job, they are at once (stale)
+        d.get(f"{url}/#/jobs")
+        time.sleep(1)  # a listing already asked for lands
+        listed = _artifact_listings(url)
+        time.sleep(9)  # two of the URLs' 4 s re-listings
+        assert _artifact_listings(url) == listed
+        signed = _links(d)
+        d.get(f"{url}/#/jobs/{multi_job['id']}")
+        _wait(d, lambda d: _artifact_listings(url) > listed, 10, "the listing read again")
+        _wait(d, lambda d: _links(d)["manifest.json"] != signed["manifest.json"], 10, "the links signed again")
         Select(d.find_element(By.ID, "target")).select_by_value("person")
         person = first["completed/person.tar"].split("?")[0]
         _wait(d, lambda d: [u for u in _fetched(d) if u.startswith(person + "?")], 20, "the person's frames")

@@ -266,9 +266,14 @@ function showJob(id, tab) {
     follow(current);
   }
   current.tab = tab;
+  // back on a job whose listing timer was held while away: read again when due (at once if stale by now)
+  if (current.staleAt) relistIn(current, Math.max(0, current.staleAt - Date.now()));
   showTab();
   const shown = current;
-  leaveView = () => { if (shown.stopPlayer) shown.stopPlayer(); };  // no frames advancing on a view that is gone
+  leaveView = () => {
+    if (shown.stopPlayer) shown.stopPlayer();  // no frames advancing on a view that is gone
+    clearTimeout(shown.relist);  // nor its URLs signed again while the jobs list is on screen
+  };
 }
 
 async function follow(c) {
