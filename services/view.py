@@ -16,6 +16,8 @@ import threading
 from pathlib import Path
 from urllib.parse import quote
 
+from hoi.contract import InputError, is_run_output
+
 from .jobs import STAGES  # the page draws a row for each of the service's stages
 
 JOB_ID = "local"
@@ -26,6 +28,9 @@ def _job(out: Path) -> dict:
     path = out / "manifest.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; `hoi view` takes the output directory of `hoi run`")
+    if not is_run_output(out):
+        raise InputError(f"{path}: not the manifest of a run (a JSON object with a run's status); `hoi view` takes "
+                         "the output directory of `hoi run`")
     m = json.loads(path.read_text())
     frames = m.get("frames") or 0
     done = m.get("status") == "succeeded"
@@ -55,7 +60,7 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
     from fastapi import FastAPI, HTTPException
     from fastapi.responses import FileResponse, Response, StreamingResponse
 
-    from hoi.contract import InputError, encode_png, load_sequence
+    from hoi.contract import encode_png, load_sequence
 
     from .gateway.web import LOOPBACK_NAMES, answer_only_for, browser_image, secure, static_file
 

@@ -297,7 +297,7 @@ def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp
     web_app = tmp_path / "app"  # a manifest.json that is not a run's
     web_app.mkdir()
     (web_app / "manifest.json").write_text('{"name": "my app", "start_url": "/"}')
-    for out, said in ((a_file, "is a file"), (theirs, "not empty and not an earlier output"),
+    for out, said in ((a_file, "is a file"), (a_file / "out", "notes.txt is a file, not a folder"), (theirs, "not empty and not an earlier output"),
                       (web_app, "not an earlier output"),
                       (seq_copy, "holds the input"), (seq_copy.parent, "holds the input")):
         with pytest.raises(InputError, match=said):
@@ -331,8 +331,72 @@ def test_out_is_never_a_file_a_folder_of_other_things_or_the_input(seq_copy, tmp
         run_sequence(seq_copy, link)
     empty = tmp_path / "empty"
     empty.mkdir()
-    (empty / ".DS_Store").write_bytes(b"finder")  # hidden files do not make a folder someone's
+    (empty / ".DS_Store").write_bytes(b"finder")  # a file browser's litter does not make a folder someone's
     assert run_sequence(seq_copy, empty)["status"] == "succeeded"
+    # other hidden entries do: a new git repository, a home folder's dotfiles, notes beside an earlier output
+    repo = tmp_path / "repo"
+    (repo / ".git").mkdir(parents=True)
+    (repo / ".git" / "HEAD").write_text("ref: refs/heads/main")
+    with pytest.raises(InputError, match="not empty and not an earlier output"):
+        run_sequence(seq_copy, repo)
+    for mine in (".notes", ".git/HEAD"):
+        (empty / mine).parent.mkdir(exist_ok=True)
+        (empty / mine).write_text("mine")
+    with pytest.raises(InputError, match=r"also holds \.git/, \.notes, which no run writes"):
+        run_sequence(seq_copy, empty)
+    assert (repo / ".git" / "HEAD").is_file() and (empty / ".git" / "HEAD").is_file() and (empty / ".notes").is_file()
+
+
+def test_out_is_never_a_mount_point_or_the_current_directory(seq_copy, tmp_path, monkeypatch):
+    """Neither can be renamed aside for the new output to take its place: refused before any work, not after it."""
+    from hoi.contract import check_output_dir
+
+    with pytest.raises(InputError, match="a mount point"):
+        check_output_dir(Path("/"))
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    for out in (".", "..", str(here)):
+        with pytest.raises(InputError, match="the current directory or one that holds it"):
+            run_sequence(seq_copy, out)
+    assert run_sequence(seq_copy, "out")["status"] == "succeeded"
+
+
+def test_a_run_keeps_the_mode_of_its_output_directory(seq_copy, tmp_path):
+    """A results folder a group shares stays shared: the staging directory (mkdtemp's, owner-only) takes OUT's mode,
+    or a new folder's."""
+    new = tmp_path / "new"
+    run_sequence(seq_copy, new)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert new.stat().st_mode & 0o7777 == 0o777 & ~umask
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o2775)
+    run_sequence(seq_copy, shared)
+    run_sequence(seq_copy, shared)  # an earlier output, replaced
+    assert shared.stat().st_mode & 0o7777 == 0o2775
+
+
+def test_a_signal_a_library_swallowed_still_leaves_out_as_it_was(seq_copy, tmp_path):
+    """trimesh imports an optional module inside `except BaseException`: a Ctrl-C landing there is lost, and the
+    run went on to replace OUT. hoi run's handler remembers the signal, and the output is not put in place."""
+    from hoi import contract
+
+    out = tmp_path / "out"
+    run_sequence(seq_copy, out)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    try:
+        contract.interrupted(2, None)
+    except KeyboardInterrupt:
+        pass  # swallowed, as trimesh does
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_sequence(seq_copy, out)
+    finally:
+        contract._signalled = False
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert not list(tmp_path.glob(".out.partial-*"))
 
 
 def test_an_interrupted_run_leaves_the_earlier_output_and_no_staging(seq_copy, tmp_path, monkeypatch):

@@ -35,8 +35,17 @@ def test_cli_run_and_eval(tiny_seq, tmp_path):
     r = _hoi("run", tiny_seq, "--out", tmp_path / "out", "--quiet")
     assert r.returncode == 0, r.stderr
     r = _hoi("eval", tiny_seq, tmp_path / "out", "--json", tmp_path / "scores.json")
-    assert r.returncode == 0 and "IoU" in r.stdout
+    assert r.returncode == 0 and "IoU" in r.stdout and "note" not in r.stderr, r.stderr
     assert json.loads((tmp_path / "scores.json").read_text())["frames"] == 16
+    # scored against another input (a copy, or a failed run that kept the earlier output): said, then scored
+    import shutil
+
+    shutil.copytree(tiny_seq, tmp_path / "other")
+    r = _hoi("eval", tmp_path / "other", tmp_path / "out")
+    assert r.returncode == 0 and f"was made from {tiny_seq}, not {tmp_path / 'other'}" in r.stderr, r.stderr
+    (tmp_path / "empty").mkdir()
+    r = _hoi("eval", tiny_seq, tmp_path / "empty")
+    assert r.returncode == 2 and "not an output of hoi run" in r.stderr, r.stderr
 
 
 def test_run_shows_the_progress_of_each_stage(tiny_seq, tmp_path):

@@ -151,7 +151,7 @@ def cmd_run(args) -> int:
         _check_camera(args.input)
     for note in input_notes(args.input):
         print(f"hoi run: note: {note}", file=sys.stderr)
-    failed = []
+    failed, done = [], []  # what went where: said once OUT is in place, not before (an interrupt may yet keep it)
 
     def completed(stage: Path) -> None:
         """The completion's summary, then the reconstruction into the staging directory, before it takes OUT's
@@ -159,14 +159,14 @@ def cmd_run(args) -> int:
         frames, and then the run's error."""
         manifest = json.loads((stage / "manifest.json").read_text())
         stages = ", ".join(f"{k} {v:.1f}s" for k, v in manifest["stage_seconds"].items())
-        print(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})", flush=True)
+        done.append(f"{manifest['frames']} frames -> {args.out} in {manifest['wall_seconds']:.1f}s ({stages})")
         if recon is None:
             return
         try:
             if "targets" in manifest:  # several targets: each its own, in OUT/splat/<name>/
                 for st in reconstruct_targets(args.input, stage, recon, _reconstruct_one, progress=not args.quiet):
-                    print(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
-                          f"{st['train_seconds']:.0f}s -> {Path(args.out) / Path(st['dir']).relative_to(stage)}")
+                    done.append(f"{st['target']}: {st['gaussians']} Gaussians, {st['iterations']} iterations in "
+                                f"{st['train_seconds']:.0f}s -> {Path(args.out) / Path(st['dir']).relative_to(stage)}")
                 return
             with _reconstruction_recorded(stage):
                 st = _reconstruct_one(args.input, stage, recon, progress=not args.quiet)
@@ -181,11 +181,12 @@ def cmd_run(args) -> int:
             score = f"; held-out PSNR-M {h['psnr_m']:.2f} dB vs {st['reference']}" if h.get("frames") else ""
             files = ("avatar.npz, avatar.ply, avatar.splat, avatar.mp4" if avatar
                      else "object.ply, object.splat, turntable.mp4")
-            print(f"{'avatar' if avatar else 'splat'}: {st['gaussians']} Gaussians, {st['iterations']} "
-                  f"iterations in {st['train_seconds']:.0f}s ({st['rasterizer']} rasterizer){score} -> "
-                  f"{args.out}/{files}")
+            done.append(f"{'avatar' if avatar else 'splat'}: {st['gaussians']} Gaussians, {st['iterations']} "
+                        f"iterations in {st['train_seconds']:.0f}s ({st['rasterizer']} rasterizer){score} -> "
+                        f"{args.out}/{files}")
 
     run_input(args.input, args.out, _config(args), progress=not args.quiet, then=completed)
+    print("\n".join(done), flush=True)
     if failed:
         raise failed[0]
     return 0
@@ -294,7 +295,7 @@ def cmd_eval(args) -> int:
     import cv2
 
     from .amodal.targets import target_sequences
-    from .contract import frame_name, output_dirs
+    from .contract import frame_name, is_run_output, output_dirs
     from .eval.metrics import SequenceScorer
 
     output = Path(args.output)
@@ -306,6 +307,11 @@ def cmd_eval(args) -> int:
         run = {}
     if isinstance(run, dict) and run.get("status") == "failed":  # its frames were never written: say why instead
         raise InputError(f"{output}: that run failed, so there is nothing to score: {run.get('error')}")
+    if not is_run_output(output):
+        raise InputError(f"{output}: not an output of hoi run (no manifest.json of a run's)")
+    made_from = run.get("input")
+    if made_from and Path(made_from).resolve() != Path(args.input).resolve():  # the input may since have moved
+        print(f"hoi eval: note: {output} was made from {made_from}, not {args.input}", file=sys.stderr)
     results, missing = {}, []
     for seq in target_sequences(args.input):  # each target against its own gt/ (gt/<name>/ with several)
         if not seq.has_ground_truth():
@@ -679,17 +685,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _terminated(signum, frame):
-    raise KeyboardInterrupt  # SIGTERM unwinds like Ctrl-C, so a run removes what it had staged
-
-
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if argv is None and args.command == "run":  # a run on the command line (a caller's process keeps its signals)
-        signal.signal(signal.SIGTERM, _terminated)
+        from .contract import interrupted
+
+        # SIGTERM unwinds like Ctrl-C, so a run removes what it had staged; and either one is remembered, so a run
+        # whose interrupt a library swallowed (trimesh imports with `except BaseException`) still leaves OUT alone
+        signal.signal(signal.SIGTERM, interrupted)
+        signal.signal(signal.SIGINT, interrupted)
     try:
         return args.func(args)
-    except (InputError, ValueError, FileNotFoundError, RuntimeError) as e:
+    except (InputError, ValueError, OSError, RuntimeError) as e:  # OSError: a full disk, a read-only folder
         print(f"hoi {args.command}: error: {e}", file=sys.stderr)
         for note in getattr(e, "__notes__", []):
             print(f"hoi {args.command}: {note}", file=sys.stderr)

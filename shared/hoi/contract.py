@@ -900,33 +900,50 @@ def _written_by_a_run(path: Path) -> bool:
     return top == "splat" and len(path.parts) == 3 and path.name in OUTPUT_NAMES
 
 
+def _litter(name: str) -> bool:
+    """A file a file browser leaves in any folder it shows (macOS's .DS_Store and ._ files, KDE's .directory): no
+    reason to refuse an output directory. Other hidden entries (a .git, a .ssh) are someone's, and count."""
+    return name in (".DS_Store", ".localized", ".directory") or name.startswith("._")
+
+
 def _not_written_by_a_run(out: Path) -> list[str]:
-    """The files under an earlier output that no run writes (hidden ones aside, as a file browser's .DS_Store)."""
+    """The files and folders under an earlier output that no run writes (file browsers' litter aside)."""
     found = []
     for folder, dirs, files in os.walk(out):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
         here = Path(folder).relative_to(out)
-        found += [(here / f).as_posix() for f in sorted(files)
-                  if not f.startswith(".") and not _written_by_a_run(here / f)]
+        # a hidden folder is listed as itself, not walked: a .git's thousands of files say nothing more
+        found += [(here / d).as_posix() + "/" for d in sorted(dirs) if d.startswith(".")]
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        found += [(here / f).as_posix() for f in sorted(files) if not _litter(f) and not _written_by_a_run(here / f)]
     return found
 
 
 def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None:
-    """An output directory is replaced whole, so it may only be new, empty (hidden files aside), or an earlier output
-    (its manifest.json) holding only what a run writes: never a file, a link, a folder of other things, or the input
-    or a folder that holds it."""
+    """An output directory is replaced whole, so it may only be new, empty (file browsers' litter aside), or an
+    earlier output (its manifest.json) holding only what a run writes: never a file, a link, a folder of other things,
+    the input or a folder that holds it, nor a folder that cannot be replaced (a mount point, the current one)."""
     if out.is_symlink():
         raise InputError(f"{out}: a symbolic link; name the directory it points to, or a new one")
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: is a file, not an output directory")
+    below = next((d for d in out.parents if d.exists() and not d.is_dir()), None)
+    if below is not None:
+        raise InputError(f"{out}: {below} is a file, not a folder to hold the output")
+    if out.is_dir() and os.path.ismount(out):
+        raise InputError(f"{out}: a mount point (a container's volume?), which the output cannot replace as it "
+                         f"replaces its directory whole; name a folder inside it, e.g. {out / 'out'}")
+    cwd = Path.cwd()
+    if out.resolve() in (cwd, *cwd.parents):
+        raise InputError(f"{out}: the current directory or one that holds it, which the output cannot replace as "
+                         "it replaces its directory whole; name a folder inside it")
     if source is not None:
         src, dst = Path(source).resolve(), out.resolve()
         if dst == src or dst in src.parents:
             raise InputError(f"{out}: holds the input {source}; writing the output there would replace it")
     if not out.is_dir():
         return
-    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
-    if names and not _earlier_output(out):
+    names = sorted(p.name for p in out.iterdir() if not _litter(p.name))
+    if names and not is_run_output(out):
         raise InputError(f"{out}: not empty and not an earlier output (it has no manifest.json of a run's); the "
                          "output replaces its directory whole, so name a new or empty one")
     others = _not_written_by_a_run(out) if names else []
@@ -936,7 +953,7 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
                          "replaces its directory whole, so move what is yours out or name another output directory")
 
 
-def _earlier_output(out: Path, *statuses: str) -> bool:
+def is_run_output(out: Path, *statuses: str) -> bool:
     """Whether out/manifest.json is a run's: a JSON object whose status is one a run or a job writes (or one of
     `statuses`). A web app's or a package's manifest.json is common, and taking it for ours would replace the folder
     that holds it."""
@@ -975,10 +992,31 @@ def _remove_orphaned_stages(out: Path) -> None:
 
 
 def staging_dir(out: Path) -> Path:
-    """A new staging directory for `out`, beside it (the same file system: put_in_place renames it)."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    _remove_orphaned_stages(out)
-    return Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(out)}{os.getpid()}-", dir=out.parent))
+    """A new staging directory for `out`, beside it (the same file system: put_in_place renames it), with the mode
+    `out` has (or a new folder's), not mkdtemp's owner-only one: a group's shared results folder stays shared."""
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _remove_orphaned_stages(out)
+        stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(out)}{os.getpid()}-", dir=out.parent))
+    except PermissionError as e:
+        raise InputError(f"{out.parent}: cannot write there ({e.strerror}); a run stages its output beside "
+                         f"{out.name} and puts it in place at the end, so the folder that holds it must be writable") \
+            from None
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(stage, (out.stat().st_mode & 0o7777 if out.is_dir() else 0o777 & ~umask) | 0o700)
+    return stage
+
+
+_signalled = False  # a SIGINT or SIGTERM came (hoi run's handler): the run must not put its output in place
+
+
+def interrupted(signum, frame):
+    """hoi run's SIGINT and SIGTERM handler: unwinds as Ctrl-C does, and is remembered, so that a run whose
+    KeyboardInterrupt a library swallowed still leaves OUT as it was."""
+    global _signalled
+    _signalled = True
+    raise KeyboardInterrupt
 
 
 def put_in_place(stage: Path, out: Path) -> None:
@@ -986,6 +1024,8 @@ def put_in_place(stage: Path, out: Path) -> None:
     an interrupt while thousands of its PNGs go would leave neither it nor this one. An interrupt between the two
     renames puts it back. Aside, it is named as a staging directory of this process, so a later run removes it if
     this one is killed before it goes."""
+    if _signalled:
+        raise KeyboardInterrupt
     aside = stage.with_name(stage.name + "-replaced")
     try:
         if out.exists():
@@ -1086,7 +1126,7 @@ class OutputWriter:
         """Leave the failed manifest in `out`, unless `out` holds an earlier output that succeeded: bad input found
         mid-run (a mask that does not decode) must not cost a user the last good result. Returns whether it did."""
         self.discard()
-        if _earlier_output(self.out, "succeeded"):
+        if is_run_output(self.out, "succeeded"):
             return False
         if self.out.exists():
             shutil.rmtree(self.out)

@@ -83,6 +83,17 @@ def test_another_sites_page_can_not_reach_hoi_view_or_post_to_it(tiny_seq, tmp_p
         assert httpx.post(base + "/v1/jobs", timeout=30).status_code == 405  # not a browser: its own answer
 
 
+def test_view_refuses_what_is_not_a_runs_output_naming_its_manifest(tmp_path):
+    import pytest
+    from hoi.contract import InputError
+    from services.view import make_app
+
+    for text in ("garbage{", "[1, 2]", '{"name": "my app", "start_url": "/"}'):
+        (tmp_path / "manifest.json").write_text(text)
+        with pytest.raises(InputError, match=f"{tmp_path / 'manifest.json'}: not the manifest of a run"):
+            make_app(tmp_path)
+
+
 def test_a_fetched_output_shows_the_input_given_with_input(tiny_seq, tmp_path):
     """A fetched job's manifest names no local input: without --input the frames' answer says to give it; with it
     they come from there; an input of another length is refused at the start, naming both counts."""
