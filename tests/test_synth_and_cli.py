@@ -146,6 +146,12 @@ def test_a_reconstruction_that_fails_is_in_the_manifest(tmp_path):
     m = json.loads((out / "manifest.json").read_text())
     assert m["status"] == "succeeded" and m["reconstruction"]["status"] == "failed"
     assert "1 training view(s)" in m["reconstruction"]["error"]
+    # onto an earlier output that succeeded (its splat, say), a reconstruction that fails leaves that one as it was
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    r = _hoi("run", seq, "--out", out, "--reconstruct", "--quiet")
+    assert r.returncode == 2 and f"{out}: the earlier output there is kept as it was" in r.stderr, r.stderr
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert "frames ->" not in r.stdout
 
 
 def test_reconstruct_without_a_camera_is_refused_before_the_run(tiny_seq, tmp_path):

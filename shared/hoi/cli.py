@@ -10,7 +10,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .contract import MIN_FRAME_SIDE, InputError, fields_file, input_notes
+from .contract import MIN_FRAME_SIDE, InputError, fields_file, input_notes, is_run_output
 from .models.hub import MODELS
 
 
@@ -171,6 +171,8 @@ def cmd_run(args) -> int:
             with _reconstruction_recorded(stage):
                 st = _reconstruct_one(args.input, stage, recon, progress=not args.quiet)
         except Exception as e:
+            if is_run_output(Path(args.out), "succeeded"):
+                raise  # the earlier output stays as it was (OutputWriter), its splat with it, not this run's part
             failed.append(e)
             return
         if st is not None:
@@ -295,7 +297,7 @@ def cmd_eval(args) -> int:
     import cv2
 
     from .amodal.targets import target_sequences
-    from .contract import frame_name, is_run_output, output_dirs
+    from .contract import frame_name, output_dirs
     from .eval.metrics import SequenceScorer
 
     output = Path(args.output)
