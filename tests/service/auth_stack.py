@@ -1,5 +1,6 @@
 """One stack with authentication on and small bounds, shared by test_security.py and test_bad_inputs.py: started
-once per test session (whichever module asks first), stopped when the session ends. Its own redis-server on a free
+once per test process (whichever module asks first; two when pytest-xdist runs the two files in two), stopped when
+its session ends. Its own redis-server on a free
 port (never the machine's shared one); S3 is moto's server over HTTP; no workers (nothing here needs a job to run),
 so jobs stay queued."""
 from __future__ import annotations

@@ -10,8 +10,8 @@ from contextlib import contextmanager
 
 import pytest
 
-# what a developer's shell may hold for a client of another stack: not this one's
-_CLIENT_ENV = ("HOI_URL", "HOI_API_KEY", "HOI_REDIS_URL", "REDIS_URL")
+# what a developer's shell may hold for a client of another stack, or for a gateway elsewhere: not this one's
+_CLIENT_ENV = ("HOI_URL", "HOI_API_KEY", "HOI_REDIS_URL", "REDIS_URL", "HOI_ALLOWED_HOSTS")
 
 
 def hoi(*args, env=None, timeout=240):
