@@ -43,9 +43,9 @@ def test_cli_run_and_eval(tiny_seq, tmp_path):
     shutil.copytree(tiny_seq, tmp_path / "other")
     r = _hoi("eval", tmp_path / "other", tmp_path / "out")
     assert r.returncode == 0 and f"was made from {tiny_seq}, not {tmp_path / 'other'}" in r.stderr, r.stderr
-    (tmp_path / "empty").mkdir()
-    r = _hoi("eval", tiny_seq, tmp_path / "empty")
-    assert r.returncode == 2 and "not an output of hoi run" in r.stderr, r.stderr
+    (tmp_path / "out" / "manifest.json").unlink()  # another tool's frames in this layout: scored, with a note
+    r = _hoi("eval", tiny_seq, tmp_path / "out")
+    assert r.returncode == 0 and "IoU" in r.stdout and "no manifest.json of hoi run's" in r.stderr, r.stderr
 
 
 def test_run_shows_the_progress_of_each_stage(tiny_seq, tmp_path):

@@ -309,9 +309,10 @@ def cmd_eval(args) -> int:
         run = {}
     if isinstance(run, dict) and run.get("status") == "failed":  # its frames were never written: say why instead
         raise InputError(f"{output}: that run failed, so there is nothing to score: {run.get('error')}")
-    if not is_run_output(output):
-        raise InputError(f"{output}: not an output of hoi run (no manifest.json of a run's)")
-    made_from = run.get("input")
+    if not is_run_output(output):  # another tool's frames in this layout are scored as they are, said once
+        print(f"hoi eval: note: {output} has no manifest.json of hoi run's; scoring the frames it holds",
+              file=sys.stderr)
+    made_from = run.get("input") if isinstance(run, dict) else None
     if made_from and Path(made_from).resolve() != Path(args.input).resolve():  # the input may since have moved
         print(f"hoi eval: note: {output} was made from {made_from}, not {args.input}", file=sys.stderr)
     results, missing = {}, []
