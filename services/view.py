@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from urllib.parse import quote
 
-from hoi.contract import InputError, is_run_output
+from hoi.contract import InputError, run_manifest
 
 from .jobs import STAGES  # the page draws a row for each of the service's stages
 
@@ -28,10 +28,10 @@ def _job(out: Path) -> dict:
     path = out / "manifest.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; `hoi view` takes the output directory of `hoi run`")
-    if not is_run_output(out):
+    m = run_manifest(out)
+    if m is None:
         raise InputError(f"{path}: not the manifest of a run (a JSON object with a run's status); `hoi view` takes "
                          "the output directory of `hoi run`")
-    m = json.loads(path.read_text())
     frames = m.get("frames") or 0
     done = m.get("status") == "succeeded"
     error = m.get("error")

@@ -428,7 +428,8 @@ def _answered_hosts() -> list[str] | None:
     return given or (None if settings().auth else list(web.LOOPBACK_NAMES))
 
 
-if _answered_hosts() is not None:  # before web.secure, which then wraps its refusals in the same headers
-    web.answer_only_for(app, _answered_hosts(), "HOI_ALLOWED_HOSTS lists the names it answers for ('*': any)"
+_HOSTS = _answered_hosts()
+if _HOSTS is not None:  # before web.secure, which then wraps its refusals in the same headers
+    web.answer_only_for(app, _HOSTS, "HOI_ALLOWED_HOSTS lists the names it answers for ('*': any)"
                         + ("" if settings().auth else "; with HOI_AUTH off, by default only this machine's own"))
 web.secure(app, _storage_origin)

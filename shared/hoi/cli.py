@@ -297,22 +297,20 @@ def cmd_eval(args) -> int:
     import cv2
 
     from .amodal.targets import target_sequences
-    from .contract import frame_name, output_dirs
+    from .contract import frame_name, output_dirs, run_manifest
     from .eval.metrics import SequenceScorer
 
     output = Path(args.output)
     if not output.is_dir():
         raise InputError(f"{output}: no such output directory (hoi run INPUT --out {output} makes one)")
-    try:
-        run = json.loads((output / "manifest.json").read_text())
-    except (OSError, ValueError):
-        run = {}
-    if isinstance(run, dict) and run.get("status") == "failed":  # its frames were never written: say why instead
-        raise InputError(f"{output}: that run failed, so there is nothing to score: {run.get('error')}")
-    if not is_run_output(output):  # another tool's frames in this layout are scored as they are, said once
+    run = run_manifest(output)
+    if run is None:  # another tool's frames in this layout are scored as they are, said once
         print(f"hoi eval: note: {output} has no manifest.json of hoi run's; scoring the frames it holds",
               file=sys.stderr)
-    made_from = run.get("input") if isinstance(run, dict) else None
+        run = {}
+    if run.get("status") == "failed":  # its frames were never written: say why instead
+        raise InputError(f"{output}: that run failed, so there is nothing to score: {run.get('error')}")
+    made_from = run.get("input")
     if made_from and Path(made_from).resolve() != Path(args.input).resolve():  # the input may since have moved
         print(f"hoi eval: note: {output} was made from {made_from}, not {args.input}", file=sys.stderr)
     results, missing = {}, []

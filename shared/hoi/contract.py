@@ -953,17 +953,24 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
                          "replaces its directory whole, so move what is yours out or name another output directory")
 
 
-def is_run_output(out: Path, *statuses: str) -> bool:
-    """Whether out/manifest.json is a run's: a JSON object whose status is one a run or a job writes (or one of
-    `statuses`). A web app's or a package's manifest.json is common, and taking it for ours would replace the folder
-    that holds it."""
+def run_manifest(out: Path) -> dict | None:
+    """out/manifest.json if it is a run's: a JSON object whose status is one a run or a job writes; else None. A web
+    app's or a package's manifest.json is common, and taking it for ours would replace the folder that holds it."""
     try:
         manifest = json.loads((out / "manifest.json").read_text())
     except (OSError, UnicodeDecodeError, ValueError):
-        return False
+        return None
     # a job's states too: the service client fetches a job's manifest whatever its state
-    return isinstance(manifest, dict) and manifest.get("status") in (
-        statuses or ("queued", "running", "succeeded", "failed", "cancelled"))
+    if isinstance(manifest, dict) and manifest.get("status") in ("queued", "running", "succeeded", "failed",
+                                                                 "cancelled"):
+        return manifest
+    return None
+
+
+def is_run_output(out: Path, *statuses: str) -> bool:
+    """Whether out/manifest.json is a run's (run_manifest), and, given `statuses`, has one of them."""
+    manifest = run_manifest(out)
+    return manifest is not None and (not statuses or manifest["status"] in statuses)
 
 
 def _stage_prefix(out: Path) -> str:
