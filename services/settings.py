@@ -44,7 +44,8 @@ class Settings(BaseSettings):
     transfer_threads: int = Field(8, ge=1, description="parallel S3 transfers per process")
     models_dir: str | None = Field(None, description="the weights this worker has, one file or directory each "
                                    "(`hoi models pull NAME DIR`); a job naming others is refused at submission")
-    one_thread: bool = Field(True, description="limit OpenCV and BLAS to one thread per worker process")
+    one_thread: bool = Field(True, description="limit OpenCV, BLAS and torch (the splat's "
+                                                  "training too) to one thread per worker process")
 
     # -- authentication, tenants, and the bounds on what a request may cost (the gateway refuses before the work) --
     auth: bool = Field(True, description="API keys (`hoi keys create`) on every /v1 route; off only where this says "

@@ -515,7 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="completion backend: temporal (default), or a per-frame Telea baseline from the whole frame "
                    "(spatial) or from the target's own pixels (spatial-target)")
     r.add_argument("--config", help="JSON file of pipeline config fields (flags override it)")
-    r.add_argument("--threads", action="store_true", help="limit OpenCV and BLAS to one thread")
+    r.add_argument("--threads", action="store_true", help="limit OpenCV, BLAS and torch (the splat's training too) to one thread")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--reconstruct", action="store_true",
                    help="then train a 3D Gaussian splat of the completed target (needs camera.json): writes "

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import functools
 import os
 import sys
 
@@ -22,24 +21,6 @@ def limit_threads() -> None:
     # would add its memory to runs that never use it)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
-
-
-def one_torch_thread(fn):
-    """Run fn with torch on one thread: torch's sums over several threads come out in an order that changes from run
-    to run, so a splat trained twice came out different in its last digits, and unlike the service's (whose workers
-    may limit threads). What fn starts with is restored after it."""
-    @functools.wraps(fn)
-    def one(*args, **kw):
-        import torch
-
-        before = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            return fn(*args, **kw)
-        finally:
-            torch.set_num_threads(before)
-
-    return one
 
 
 def keep_freed_memory() -> bool:

@@ -133,16 +133,22 @@ def _cfg(iterations):
 
 
 def test_short_training_lowers_the_loss_and_is_repeatable(human_seq):
-    torch.set_num_threads(1)
     seq = load_sequence(human_seq)
     gt = lambda t: np.dstack([seq.gt_target_rgb(t) * seq.gt_amodal(t)[..., None],
                               seq.gt_amodal(t) * 255]).astype(np.uint8)
     views, verts = avatar_views(gt, [0, 3, 6, 9], seq.camera.K, seq.body, 32)
-    av, st = train_avatar(views, verts, seq.body.faces, _cfg(80), "t")
+    threads = torch.get_num_threads()
+    try:  # the same avatar twice, and on one thread as on three: `hoi run` trains on all cores, a worker on one
+        torch.set_num_threads(3)
+        av, st = train_avatar(views, verts, seq.body.faces, _cfg(80), "t")
+        b, _ = train_avatar(views, verts, seq.body.faces, _cfg(80), "t")
+        torch.set_num_threads(1)
+        c, _ = train_avatar(views, verts, seq.body.faces, _cfg(80), "t")
+    finally:
+        torch.set_num_threads(threads)
     assert st["final_loss"] < 0.8 * st["first_loss"] and st["gaussians"] != 300  # it learned; density control ran
-    b, _ = train_avatar(views, verts, seq.body.faces, _cfg(80), "t")
     for f, x in av.local.tensors().items():
-        assert torch.equal(x, getattr(b.local, f)), f
+        assert torch.equal(x, getattr(b.local, f)) and torch.equal(x, getattr(c.local, f)), f
     assert torch.equal(av.face_id, b.face_id)
 
 

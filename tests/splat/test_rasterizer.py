@@ -48,6 +48,31 @@ def test_gradients_match_finite_differences():
     assert torch.autograd.gradcheck(loss, params, eps=1e-6, atol=1e-5, rtol=1e-3)
 
 
+def test_gradients_come_out_the_same_over_several_threads():
+    # a Gaussian in many tiles is gathered many times; indexing's backward added those gradients from several
+    # threads in whatever order they came, so two backward passes over the same scene differed in the last digits
+    # and a splat trained twice came out different
+    params, _ = _scene(n=1500, seed=5, dtype=torch.float32)
+    params[1] = params[1] * 0.6
+    K = torch.tensor([[120.0, 0, 47.5], [0, 120.0, 47.5], [0, 0, 1]])
+    pose = torch.eye(4)
+    pose[2, 3] = 2.0
+    cam = Camera(K, pose, 96, 96)
+    weights = torch.rand(96, 96, 3, generator=torch.Generator().manual_seed(3))
+    threads = torch.get_num_threads()
+    try:
+        grads = set()
+        for n in (4, 4, 4, 4, 4, 1):  # and on one thread the same
+            torch.set_num_threads(n)
+            ps = [p.clone().requires_grad_(True) for p in params]
+            img, _, _ = render(*ps, cam)
+            (img * weights).sum().backward()
+            grads.add(b"".join(p.grad.numpy().tobytes() for p in ps))
+    finally:
+        torch.set_num_threads(threads)
+    assert len(grads) == 1
+
+
 def test_background_and_empty_view():
     params, cam = _scene(n=3)
     behind = cam.pose.clone()

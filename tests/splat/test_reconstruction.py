@@ -35,35 +35,35 @@ def test_held_out_frames_are_not_trained_on():
     assert len(train) == 30 and train[:3] == [0, 3, 6] and held[:2] == [1, 4] and not set(train) & set(held)
 
 
-def _fit(seq, iterations, seed_name="s"):
+def _fit(seq, iterations, seed_name="s", crop=32):
     gt = lambda t: np.dstack([seq.gt_target_rgb(t) * seq.gt_amodal(t)[..., None], seq.gt_amodal(t) * 255]).astype(np.uint8)
-    cfg = ReconConfig(sample_fps=seq.fps / 2, iterations=iterations, crop=32, densify_from=20, densify_every=20,
+    cfg = ReconConfig(sample_fps=seq.fps / 2, iterations=iterations, crop=crop, densify_from=20, densify_every=20,
                       hull_points=400, sh_degree=0, rasterizer="torch")
     return reconstruct(gt, seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, seed_name, cfg, None,
                        lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t)))
 
 
-def test_training_fits_held_out_views_and_is_repeatable(tiny_seq, monkeypatch):
-    import hoi.splat.reconstruction as recon
-
+def test_training_fits_held_out_views_and_is_repeatable(tiny_seq):
     seq = load_sequence(tiny_seq)
-    # the training runs torch on one thread, whatever the caller set, and gives the caller's count back: over
-    # several, torch's sums came out in an order that changed from run to run (at the default crop, 128 px), so
-    # `hoi run --reconstruct` twice gave two splats, and neither was the service's
-    threads, seen, train = torch.get_num_threads(), [], recon.train
-    monkeypatch.setattr(recon, "train", lambda *a, **kw: seen.append(torch.get_num_threads()) or train(*a, **kw))
-    torch.set_num_threads(4)
     g0, before = _fit(seq, 1)
-    assert torch.get_num_threads() == 4 and seen == [1]
     g, st = _fit(seq, 250)
     assert st["held_out"]["frames"] == 7 and st["rasterizer"] == "torch"
     assert st["held_out"]["psnr_m"] > before["held_out"]["psnr_m"] + 3  # it learned the target, not just noise
     assert st["gaussians"] != 400  # density control ran
-    a, _ = _fit(seq, 40)  # densification included (from iteration 20)
-    b, _ = _fit(seq, 40)
-    torch.set_num_threads(threads)
+    # the same splat twice, and on one thread as on three: `hoi run` trains on the machine's cores and a worker on
+    # one, and the two must give the same splat (rasterizer._take; torch on several threads gave a splat that
+    # changed from run to run)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(3)
+        a, _ = _fit(seq, 40, crop=64)  # densification included (from iteration 20)
+        b, _ = _fit(seq, 40, crop=64)
+        torch.set_num_threads(1)
+        c, _ = _fit(seq, 40, crop=64)
+    finally:
+        torch.set_num_threads(threads)
     for k, v in a.tensors().items():
-        assert torch.equal(v, getattr(b, k)), k
+        assert torch.equal(v, getattr(b, k)) and torch.equal(v, getattr(c, k)), k
 
 
 def test_run_reconstruct_then_render_another_trajectory(tiny_seq, tmp_path):

@@ -38,7 +38,6 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..threads import one_torch_thread
 from .gaussians import Gaussians
 from .rasterizer import make_rasterizer
 from .reconstruction import (
@@ -390,7 +389,6 @@ def fitted_body(body, K: np.ndarray, frames: Callable[[int], np.ndarray]):
     return FittedBody(body, K, lambda t: frames(t)[..., 3] > 127)
 
 
-@one_torch_thread
 def reconstruct_avatar(frames: Callable[[int], np.ndarray], body, K: np.ndarray, fps: float, name: str,
                        cfg: ReconConfig, size: tuple[int, int],
                        reference: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
@@ -462,7 +460,6 @@ AVATAR_FILES = {"avatar.npz": "application/octet-stream", "avatar.ply": "applica
                 "reconstruction.json": "application/json"}
 
 
-@one_torch_thread
 def write_avatar_outputs(avatar: Avatar, stats: dict, body, K: np.ndarray, size: tuple[int, int], fps: float,
                          out: Path, rasterizer: str) -> list[str]:
     """AVATAR_FILES into `out`, each written whole then renamed: the avatar, its splat posed at the rest frame, the

@@ -5,9 +5,9 @@ intrinsics K to a 2D Gaussian (EWA splatting: Sigma' = J W Sigma W^T J^T, plus 0
 and alpha-composited front to back: C(p) = sum_i c_i a_i(p) prod_{j<i} (1 - a_j(p)), with
 a_i(p) = min(0.99, o_i exp(-d^T Sigma'^-1 d / 2)), and a_i below 1/255 dropped, as in the original method.
 
-The image is cut into 16x16 tiles; each tile composites only the Gaussians whose 3-sigma square meets it, sorted by
-depth, padded to the longest tile list, in batches of tiles whose working set stays under `memory_mb`. Autograd
-gives the gradients. `render_reference` is the direct per-pixel loop the tests compare against.
+The image is cut into tiles of TILE x TILE pixels; each tile composites only the Gaussians whose 3-sigma square meets
+it, sorted by depth, padded to the longest tile list, in batches of tiles whose working set stays under `memory_mb`.
+Autograd gives the gradients. `render_reference` is the direct per-pixel loop the tests compare against.
 
 Where CUDA and gsplat are installed, `make_rasterizer("auto")` returns gsplat's rasteriser behind the same call.
 """
@@ -170,18 +170,27 @@ def _rasterize_tiles(proj, table, per_tile, image, cover, H, W, tx_n, memory_mb)
         valid = idx >= 0
         safe = idx.clamp_min(0)
         origin = torch.stack([(tiles % tx_n) * TILE, (tiles // tx_n) * TILE], -1).to(offs)
-        pix = origin[:, None, :] + offs[None]  # [B, 256, 2]: pixel (x, y) is centred on integer coordinates, as in K
-        mean = proj.mean2d[safe]  # [B, K, 2]
-        dx = pix[:, :, None, 0] - mean[:, None, :, 0]  # [B, 256, K]
+        pix = origin[:, None, :] + offs[None]  # [B, P, 2]: pixel (x, y) is centred on integer coordinates, as in K
+        mean = _take(proj.mean2d, safe)  # [B, K, 2]
+        dx = pix[:, :, None, 0] - mean[:, None, :, 0]  # [B, P, K]
         dy = pix[:, :, None, 1] - mean[:, None, :, 1]
-        conic = proj.conic[safe][:, None]  # [B, 1, K, 3]
-        alpha = _alpha(dx, dy, conic, proj.opacity[safe][:, None], proj.radius[safe][:, None], valid[:, None])
-        rgb, acc = _composite(alpha, proj.color[safe])
+        conic = _take(proj.conic, safe)[:, None]  # [B, 1, K, 3]
+        alpha = _alpha(dx, dy, conic, _take(proj.opacity, safe)[:, None], proj.radius[safe][:, None],
+                       valid[:, None])
+        rgb, acc = _composite(alpha, _take(proj.color, safe))
         ys = (pix[..., 1]).long()
         xs = (pix[..., 0]).long()
         ok = (ys < H) & (xs < W)
         image.index_put_((ys[ok], xs[ok]), rgb[ok])
         cover.index_put_((ys[ok], xs[ok]), acc[ok])
+
+
+def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x[idx] along the first axis. The same values as indexing, but its gradient is summed in a fixed order:
+    indexing's backward adds the gradients of a repeated index (a Gaussian in many tiles, the padding's index 0)
+    from several threads in whatever order they come, so a splat trained twice on several threads differed in its
+    last digits. index_select's came out bitwise the same on 1, 2, 3 and 4 threads (and so did the whole training)."""
+    return torch.index_select(x, 0, idx.reshape(-1)).reshape(idx.shape + x.shape[1:])
 
 
 def render_reference(means, scales, quats, opacities, colors, cam: Camera) -> tuple[torch.Tensor, torch.Tensor]:

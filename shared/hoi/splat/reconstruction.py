@@ -4,7 +4,8 @@ Views: frames sampled at `sample_fps` (1 by default), each cropped to a square a
 resampled to `crop` pixels, with the intrinsics moved and scaled to match; the pose is camera-from-object from
 camera.json. Training: Gaussians initialised from points/ (else inside the visual hull of the amodal masks),
 optimised with Adam on L1 + 0.2 (1 - SSIM) of the RGBA (alpha supervises coverage), with adaptive density control.
-Seeds come from the sequence name, so a rerun gives the same splat.
+Seeds come from the sequence name, so a rerun gives the same splat, on any number of torch threads (the held-out
+scores and losses it reports may differ in their last digits: torch splits a large float32 sum by thread).
 """
 from __future__ import annotations
 
@@ -19,7 +20,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..threads import one_torch_thread
 from .gaussians import DensityControl, Gaussians
 from .rasterizer import Camera, make_rasterizer
 
@@ -322,7 +322,6 @@ class Stopped(Exception):
     """Training was stopped by its should_stop callback."""
 
 
-@one_torch_thread
 def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarray, poses: np.ndarray, fps: float,
                 name: str, cfg: ReconConfig, points: np.ndarray | None = None,
                 reference: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
@@ -369,7 +368,6 @@ def evaluate(g: Gaussians, frames: list[int], K: np.ndarray, poses: np.ndarray,
             "ssim_m": float(np.mean([r["ssim_m"] for r in rows]))}
 
 
-@one_torch_thread
 def write_outputs(g: Gaussians, stats: dict, out: Path, K: np.ndarray, poses: np.ndarray, size: tuple[int, int],
                   fps: float, rasterizer: str = "auto") -> list[Path]:
     """object.ply, object.splat, turntable.mp4 and reconstruction.json in `out` (each written whole, then renamed)."""
@@ -392,7 +390,6 @@ def write_outputs(g: Gaussians, stats: dict, out: Path, K: np.ndarray, poses: np
     return written
 
 
-@one_torch_thread
 def render_trajectory(g: Gaussians, K: np.ndarray, poses: np.ndarray, size: tuple[int, int], out: Path,
                       fps: float, rasterizer: str = "auto", progress: bool = False) -> None:
     """Re-animation: the splat along another sequence's poses, to a video."""
