@@ -445,6 +445,16 @@ def test_a_killed_runs_staging_is_removed_by_the_next_run_onto_its_out(seq_copy,
     assert sorted(p.name for p in tmp_path.glob(".out.partial-*")) == sorted([live.name, elsewhere.name])
 
 
+def test_an_out_with_a_long_name_is_written_and_replaced(seq_copy, tmp_path):
+    # the staging name beside OUT, and the earlier output's while it is set aside, carry OUT's name, this host's, a
+    # process id and more: with a name of 224 characters the second run failed, "File name too long"
+    out = tmp_path / ("r" * 250)
+    for _ in range(2):
+        run_sequence(seq_copy, out)
+        assert json.loads((out / "manifest.json").read_text())["status"] == "succeeded"
+        assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # nothing staged left
+
+
 def test_an_earlier_output_a_killed_run_had_set_aside_is_put_back(tmp_path):
     """A run killed outright between put_in_place's two renames leaves the earlier output aside and none in place:
     the next run onto that OUT puts it back, where it removes what was only staged."""
@@ -490,6 +500,26 @@ def test_sigterm_mid_run_exits_130_and_leaves_the_earlier_output(tmp_path):
     after = sorted(p.relative_to(out) for p in out.rglob("*"))
     assert after == before, (set(after) ^ set(before), err)
     assert not list(tmp_path.glob(".out.partial-*"))
+
+
+def test_a_ctrl_c_while_the_command_is_still_importing_is_no_traceback(tmp_path):
+    """Importing the command takes most of a second; a Ctrl-C then came before cli.main could catch it. Here the
+    interrupt lands while OpenCV is imported, as it would at 0.3 s."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "class Interrupt:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'cv2':\n"
+            "            raise KeyboardInterrupt\n"
+            "sys.meta_path.insert(0, Interrupt())\n"
+            "from hoi.__main__ import main\n"
+            "sys.exit(main())\n")
+    r = subprocess.run([sys.executable, "-c", code, "run", str(tmp_path / "in"), "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 130 and r.stderr == "hoi: interrupted\n", r.stderr
+    assert not list(tmp_path.iterdir())
 
 
 def test_an_interrupt_before_the_writers_block_leaves_nothing_staged(seq_copy, tmp_path, monkeypatch):

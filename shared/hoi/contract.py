@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import glob
+import hashlib
 import json
 import math
 import os
@@ -974,8 +975,13 @@ def is_run_output(out: Path, *statuses: str) -> bool:
 
 
 def _stage_prefix(out: Path) -> str:
-    """Where a run onto `out` stages: beside it, named for this host and (after it) this process."""
-    return f".{out.name}.partial-{socket.gethostname()}-"
+    """Where a run onto `out` stages: beside it, named for this host and (after it) this process. A long name is cut
+    and told apart by a hash of it: the staging name, with a process id, mkdtemp's random part and "-replaced" after
+    it, must fit in the 255 bytes a file system allows a name, wherever OUT's own name does."""
+    name = out.name
+    if len(name.encode()) > 120:
+        name = name.encode()[:80].decode(errors="ignore") + "~" + hashlib.sha1(out.name.encode()).hexdigest()[:12]
+    return f".{name}.partial-{socket.gethostname()}-"
 
 
 def _remove_orphaned_stages(out: Path) -> None:
