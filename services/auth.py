@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from fastapi import Depends, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 
 from . import jobs
 from .settings import settings
@@ -138,6 +139,19 @@ async def authenticate(request: Request,
             raise _unauthorized("invalid or revoked API key", "invalid_token")
     _current.set(tenant)
     return tenant
+
+
+def may_see_internals(request: Request, redis_up: bool) -> bool:
+    """Whether a caller of an open route (/readyz) is one the API would answer: a host name the gateway answers for
+    and, with keys on, a valid key (read as /v1 reads it; with Redis down no key can be checked). The rest learn
+    whether the service is ready, not its workers' names, its models' paths or what Redis and S3 said when they
+    failed."""
+    if getattr(request.state, "foreign_host", False):
+        return False
+    if not settings().auth:
+        return True
+    scheme, key = get_authorization_scheme_param(request.headers.get("authorization"))
+    return redis_up and scheme.lower() == "bearer" and tenant_for_key(key) is not None
 
 
 def current_tenant() -> Tenant | None:

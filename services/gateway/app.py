@@ -389,7 +389,9 @@ def healthz() -> dict:
 
 
 @app.get("/readyz", responses={503: {"description": "Redis or S3 unreachable"}})
-def readyz(response: Response) -> dict:
+def readyz(request: Request, response: Response) -> dict:
+    """Open to probes. The live workers, their models and the failing check's error only to a caller the API would
+    answer (auth.may_see_internals); others get whether each check passed."""
     checks = {}
     for name, check in (("redis", lambda: jobs.db().ping()), ("s3", lambda: store().check())):
         try:
@@ -399,6 +401,8 @@ def readyz(response: Response) -> dict:
             checks[name] = f"{type(e).__name__}: {e}"
     ready = all(v == "ok" for v in checks.values())
     response.status_code = 200 if ready else 503
+    if not auth.may_see_internals(request, checks["redis"] == "ok"):
+        return {"ready": ready, "checks": {k: "ok" if v == "ok" else "failing" for k, v in checks.items()}}
     return {"ready": ready, "checks": checks, "workers": jobs.live_workers() if ready else [],
             "models": jobs.worker_models() if ready else {}}
 

@@ -76,9 +76,11 @@ def answer_only_for(app, names, setting: str) -> None:
     @app.middleware("http")
     async def hosts(request, call_next):
         name = host_name(request.headers.get("host", ""))
-        if name not in allowed and request.url.path not in _ANY_HOST:
-            return JSONResponse({"detail": f"this server does not answer for the host name {name!r}: {setting}"},
-                                status_code=400)
+        if name not in allowed:
+            if request.url.path not in _ANY_HOST:
+                return JSONResponse({"detail": f"this server does not answer for the host name {name!r}: {setting}"},
+                                    status_code=400)
+            request.state.foreign_host = True  # answered, with nothing of the service's inside (auth.may_see_internals)
         return await call_next(request)
 
 

@@ -68,6 +68,12 @@ def test_every_v1_route_needs_a_key_and_the_operations_routes_do_not(secure_stac
             assert r.headers["www-authenticate"].startswith("Bearer"), (method, path)
     for path in ("/healthz", "/readyz", "/metrics", "/openapi.json"):
         assert httpx.get(gw + path).status_code == 200, path
+    # /readyz tells anyone whether the service is ready, and only a caller with a key its workers and models
+    assert httpx.get(gw + "/readyz").json() == {"ready": True, "checks": {"redis": "ok", "s3": "ok"}}
+    bad = httpx.get(gw + "/readyz", headers={"Authorization": "Bearer hoi.alice.not-the-key"}).json()
+    assert set(bad) == {"ready", "checks"}
+    inside = httpx.get(gw + "/readyz", headers={"Authorization": f"Bearer {secure_stack.keys['alice']}"}).json()
+    assert set(inside) == {"ready", "checks", "workers", "models"}  # this stack runs no workers: the lists are empty
     # with keys on, any host name reaches the key check (a rebound page has no key): HOI_ALLOWED_HOSTS narrows it
     assert httpx.get(gw + "/v1/jobs", headers={"Host": "hoi.example"}).status_code == 401
 

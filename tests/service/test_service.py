@@ -311,6 +311,10 @@ def test_a_keyless_gateway_answers_only_for_this_machines_names(stack):
     assert httpx.post(gw + "/v1/jobs", headers={"Host": "evil.example"}).status_code == 400
     for path in ("/healthz", "/readyz", "/metrics"):
         assert httpx.get(gw + path, headers={"Host": "10.1.2.3:8000"}).status_code == 200, path
+    # a rebound page reads /readyz too: it learns that the service is ready, not its workers, models or errors
+    assert httpx.get(gw + "/readyz", headers={"Host": "evil.example"}).json() == {
+        "ready": True, "checks": {"redis": "ok", "s3": "ok"}}
+    assert httpx.get(gw + "/readyz").json()["workers"]
 
 
 def test_a_job_naming_weights_no_worker_has_is_refused(stack, tiny_seq):
