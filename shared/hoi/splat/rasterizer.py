@@ -92,14 +92,34 @@ def project(means, scales, quats, opacities, colors, cam: Camera) -> Projected:
     return Projected(keep, mean2d, conic, radius, z, opacities[keep], colors[keep])
 
 
-def _alpha(dx, dy, conic, opacity, radius, valid) -> torch.Tensor:
-    """Alpha at offsets (dx, dy) = pixel - mean, with the method's clamps: zero beyond the 3-sigma square and below
-    1/255. All arguments broadcast against each other. (The conic is positive definite, the 0.3 px^2 low-pass
-    sees to that, so the exponent is never positive.)"""
-    power = -0.5 * (conic[..., 0] * dx * dx + conic[..., 2] * dy * dy) - conic[..., 1] * dx * dy
+def _alpha(power, inside, opacity, valid) -> torch.Tensor:
+    """Alpha from the Gaussian's exponent at each pixel, with the method's clamps: zero outside the 3-sigma square
+    (`inside`) and below 1/255. All arguments broadcast against each other. (The conic is positive definite, the
+    0.3 px^2 low-pass sees to that, so the exponent is never positive.)"""
     alpha = (opacity * torch.exp(power)).clamp(max=ALPHA_MAX)
-    keep = valid & (dx.abs() <= radius) & (dy.abs() <= radius) & (alpha >= ALPHA_MIN)
+    keep = valid & inside & (alpha >= ALPHA_MIN)
     return torch.where(keep, alpha, torch.zeros_like(alpha))
+
+
+def _power(dx, dy, conic) -> torch.Tensor:
+    """The exponent -d^T Sigma'^-1 d / 2 at offsets (dx, dy) = pixel - mean, by the definition."""
+    return -0.5 * (conic[..., 0] * dx * dx + conic[..., 2] * dy * dy) - conic[..., 1] * dx * dy
+
+
+def _power_of_tiles(pix, mean, conic) -> torch.Tensor:
+    """_power for pixels pix [B, P, 2] and Gaussians mean [B, K, 2], conic [B, K, 3] -> [B, P, K], as one batched
+    product: the exponent is a quadratic in the pixel's (x, y), so it is [x^2, xy, y^2, x, y, 1] . psi_k, with psi
+    from each Gaussian alone. Eight products and sums over [B, P, K] and their gradients had been a third of the
+    training's time. In float64 and about the pixels' own centre, so the expansion's terms (a mean many pixels away
+    under a thin Gaussian) do not cancel away float32's digits."""
+    centre = pix.mean(1, keepdim=True).detach()  # [B, 1, 2]
+    x, y = (pix - centre).double().unbind(-1)
+    mx, my = (mean - centre).double().unbind(-1)
+    a, b, c = conic.double().unbind(-1)
+    phi = torch.stack([x * x, x * y, y * y, x, y, torch.ones_like(x)], -1)  # [B, P, 6]
+    psi = torch.stack([-0.5 * a, -b, -0.5 * c, a * mx + b * my, b * mx + c * my,
+                       -0.5 * (a * mx * mx + c * my * my) - b * mx * my], 1)  # [B, 6, K]
+    return torch.bmm(phi, psi).to(mean.dtype)
 
 
 def _composite(alpha: torch.Tensor, color: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,11 +192,12 @@ def _rasterize_tiles(proj, table, per_tile, image, cover, H, W, tx_n, memory_mb)
         origin = torch.stack([(tiles % tx_n) * TILE, (tiles // tx_n) * TILE], -1).to(offs)
         pix = origin[:, None, :] + offs[None]  # [B, P, 2]: pixel (x, y) is centred on integer coordinates, as in K
         mean = _take(proj.mean2d, safe)  # [B, K, 2]
-        dx = pix[:, :, None, 0] - mean[:, None, :, 0]  # [B, P, K]
-        dy = pix[:, :, None, 1] - mean[:, None, :, 1]
-        conic = _take(proj.conic, safe)[:, None]  # [B, 1, K, 3]
-        alpha = _alpha(dx, dy, conic, _take(proj.opacity, safe)[:, None], proj.radius[safe][:, None],
-                       valid[:, None])
+        power = _power_of_tiles(pix, mean, _take(proj.conic, safe))  # [B, P, K]
+        with torch.no_grad():  # the 3-sigma square: a cut, with no gradient
+            m, r = mean.detach(), proj.radius[safe][:, None]
+            inside = ((pix[:, :, None, 0] - m[:, None, :, 0]).abs() <= r) & \
+                ((pix[:, :, None, 1] - m[:, None, :, 1]).abs() <= r)
+        alpha = _alpha(power, inside, _take(proj.opacity, safe)[:, None], valid[:, None])
         rgb, acc = _composite(alpha, _take(proj.color, safe))
         ys = (pix[..., 1]).long()
         xs = (pix[..., 0]).long()
@@ -202,8 +223,9 @@ def render_reference(means, scales, quats, opacities, colors, cam: Camera) -> tu
     pix = torch.stack([xs, ys], -1).reshape(-1, 2).to(proj.mean2d)
     m = proj.mean2d[order]
     dx, dy = pix[:, None, 0] - m[None, :, 0], pix[:, None, 1] - m[None, :, 1]  # [P, M]
-    alpha = _alpha(dx, dy, proj.conic[order][None], proj.opacity[order][None], proj.radius[order][None],
-                   torch.ones_like(dx, dtype=torch.bool))
+    r = proj.radius[order][None]
+    alpha = _alpha(_power(dx, dy, proj.conic[order][None]), (dx.abs() <= r) & (dy.abs() <= r),
+                   proj.opacity[order][None], torch.ones_like(dx, dtype=torch.bool))
     rgb, acc = _composite(alpha[None], proj.color[order][None])
     rgb, acc = rgb[0], acc[0]
     return rgb.reshape(H, W, -1), acc.reshape(H, W)
