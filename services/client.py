@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path, PurePosixPath
 
+from hoi.errors import InputError
+
 TERMINAL = ("succeeded", "failed", "cancelled")
 ARCHIVE_SUFFIXES = (".zip", ".tar", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2", ".tar.xz", ".txz")
 DEFAULT_STATE_DIR = ".hoi-stack"  # where `hoi stack up` records the stack it started (services/stack.py)
@@ -54,7 +56,10 @@ class Client:
             raise ServiceError("no gateway URL: pass --url, set HOI_URL, or start a local stack here with "
                                "`hoi stack up`")
         self.url = url.rstrip("/")
-        key = key if key is not None else os.environ.get("HOI_API_KEY") or None
+        key = (key if key is not None else os.environ.get("HOI_API_KEY") or "").strip() or None  # a file's newline
+        if key is not None and not re.fullmatch(r"[!-~]+", key):  # not echoed: it is a secret
+            raise ServiceError("the API key (--key or HOI_API_KEY) has spaces, line breaks or characters outside "
+                               "ASCII inside it; a key is the one line `hoi keys create` printed")
         headers = {"Authorization": f"Bearer {key}"} if key else {}
         self.http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
         # presigned URLs carry their own signature: the gateway's key must not go to the object store with them
@@ -98,8 +103,16 @@ class Client:
         return max(0.0, min(wait, self.max_backoff))
 
     def _unreachable(self, e) -> ServiceError:
-        return ServiceError(f"cannot reach the gateway at {self.url}: {type(e).__name__}: {e or 'no answer'} "
-                            "(is the URL right, and is the service up? `hoi stack up` starts one locally)")
+        import httpx
+
+        if isinstance(e, httpx.TimeoutException) and not isinstance(e, httpx.ConnectTimeout):
+            err = ServiceError(f"the gateway at {self.url} did not answer in time ({type(e).__name__}); it may be "
+                               "waiting on its object store or Redis: try again later")
+        else:
+            err = ServiceError(f"cannot reach the gateway at {self.url}: {type(e).__name__}: {e or 'no answer'} "
+                               "(is the URL right, and is the service up? `hoi stack up` starts one locally)")
+        err.unreachable = True
+        return err
 
     # -- jobs -------------------------------------------------------------------------------------------------
     def submit(self, path: str | os.PathLike, masks: str | os.PathLike | None = None, prompt: str | None = None,
@@ -159,6 +172,10 @@ class Client:
                 # the gateway answers once it has validated and stored the input: allow it time for a long video
                 r = self.request("POST", "/v1/jobs", files=files, data=fields,
                                  timeout=httpx.Timeout(self.http.timeout.connect, read=600.0))
+            except KeyboardInterrupt:
+                # once every byte went, the gateway may be making the job while no answer has come yet
+                sent = all(f.tell() >= p.stat().st_size for (_, f, _), (_, p) in zip(files.values(), uploads.values()))
+                raise UploadInterrupted(sent) from None
             finally:
                 for _, f, _ in files.values():
                     f.close()
@@ -172,9 +189,14 @@ class Client:
 
     def resolve(self, job_id: str) -> str:
         """A job's full id from the start of it (the web page shows ten characters): the caller's one job whose id
-        starts so; a full id, or a start that no job or several share, as given (the gateway then says 404)."""
-        if re.fullmatch(r"[0-9a-f]{32}", job_id) or not re.fullmatch(r"[0-9a-f]{4,31}", job_id):
+        starts so; a full id as given (the gateway says 404 for one it does not know). Anything else is refused
+        here: it goes into the URL's path, where '../..' would reach another route."""
+        job_id = job_id.strip().lower()
+        if re.fullmatch(r"[0-9a-f]{32}", job_id):
             return job_id
+        if not re.fullmatch(r"[0-9a-f]{4,31}", job_id):
+            raise ServiceError(f"{job_id!r} is not a job id: 32 hexadecimal characters, or the first 4 or more of "
+                               "them (`hoi jobs list` shows them)")
         found, offset = [], 0
         while True:
             page = self.list(offset, 100)
@@ -182,7 +204,10 @@ class Client:
             if not page.get("next") or len(found) > 1:
                 break
             offset += 100
-        return found[0] if len(found) == 1 else job_id
+        if len(found) != 1:
+            raise ServiceError(f"no job of yours has an id that starts {job_id!r}" if not found else
+                               f"several jobs have ids that start {job_id!r}; give more of the id")
+        return found[0]
 
     def cancel(self, job_id: str) -> dict:
         return self.request("DELETE", f"/v1/jobs/{job_id}").json()
@@ -209,13 +234,29 @@ class Client:
                     streaming = False
                 except (httpx.TransportError, httpx.StreamError):
                     pass  # dropped or silent: check below, then reconnect
-            job = self.status(job_id)  # also how a stream that ended early is checked
+            job = self._status_while_following(job_id)  # also how a stream that ended early is checked
             if job != last:
                 last = job
                 yield job
             if job["state"] in TERMINAL:
                 return
             time.sleep(0.5)  # the poll's period, or a pause before reconnecting to a stream that dropped
+
+    def _status_while_following(self, job_id: str, patience: float = 120.0) -> dict:
+        """The job's status, asked again for up to `patience` s while the gateway cannot be reached: it answered a
+        moment ago (it took the job), so it is restarting or the network blinked, and the job goes on meanwhile."""
+        gone, attempt = None, 0
+        while True:
+            try:
+                return self.status(job_id)
+            except ServiceError as e:
+                if not getattr(e, "unreachable", False):
+                    raise
+                gone = gone or time.monotonic()
+                if time.monotonic() - gone > patience:
+                    raise
+                time.sleep(min(2.0 ** attempt, self.max_backoff))
+                attempt += 1
 
     def _stream(self, job_id: str):
         import httpx
@@ -269,6 +310,10 @@ class Client:
         out = Path(out)
         check_output_dir(out)
         listing = self.artifacts(job_id)
+        if "manifest.json" not in {a["name"] for a in listing}:  # a job's output always has one
+            raise ServiceError(f"job {job_id}'s output is not in the object store ({len(listing)} of its files "
+                               f"are, and no manifest.json): it was removed, or a store that keeps nothing on disk "
+                               f"(`hoi stack up`'s) was restarted; {out} is left as it was")
         stage = staging_dir(out)
         try:
             with tqdm(total=sum(a["size"] for a in listing), unit="B", unit_scale=True, unit_divisor=1024,
@@ -311,6 +356,14 @@ class Client:
         if size != a["size"] or digest.hexdigest() != a["sha256"]:
             raise ServiceError(f"{a['name']}: downloaded {size} bytes with SHA-256 {digest.hexdigest()}, the listing "
                                f"says {a['size']} bytes with {a['sha256']}")
+
+
+class UploadInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a submission; `sent`: the whole upload had gone, so the gateway may have made the job."""
+
+    def __init__(self, sent: bool):
+        super().__init__()
+        self.sent = sent
 
 
 class _NoStream(Exception):
@@ -498,8 +551,10 @@ def cmd_submit(args) -> int:
         try:
             job = c.submit(args.input, masks=args.masks, prompt=args.prompt, config=config, chunk_size=args.chunk_size,
                            reconstruction=recon, progress=progress)
-        except KeyboardInterrupt:
-            print("interrupted during the upload: no job was submitted", file=sys.stderr)
+        except KeyboardInterrupt as e:
+            print("interrupted after the upload was sent: the gateway may have made the job, and `hoi jobs list` "
+                  "shows it if it did" if getattr(e, "sent", False) else
+                  "interrupted during the upload: no job was submitted", file=sys.stderr)
             return 130
         print(f"job {job['id']}: {job['frames']} frames in {job['n_chunks']} chunks", flush=True)
         if not args.wait:
@@ -508,12 +563,21 @@ def cmd_submit(args) -> int:
             final = c.wait(job["id"], progress=progress)
         except KeyboardInterrupt:
             return _interrupted(c, job["id"])
+        except ServiceError as e:
+            if getattr(e, "unreachable", False):  # the job goes on without us
+                e.add_note(f"job {job['id']} was submitted and goes on: `hoi jobs show {job['id']}` follows it, "
+                           f"`hoi jobs fetch {job['id']} --out {args.out}` fetches it once it has finished")
+            raise
         try:
             names = c.fetch(job["id"], args.out, progress=progress)
         except KeyboardInterrupt:
             print(f"\ninterrupted: job {job['id']} {final['state']}; nothing was written to {args.out}. "
                   f"`hoi jobs fetch {job['id']} --out {args.out}` fetches it", file=sys.stderr)
             return 130
+        except (ServiceError, InputError, OSError) as e:
+            e.add_note(f"job {job['id']} {final['state']}; nothing was written to {args.out}: `hoi jobs fetch "
+                       f"{job['id']} --out DIR` fetches it")
+            raise
         print(f"job {job['id']} {final['state']}: {len(names)} artifacts -> {args.out}")
     return 0
 
@@ -538,7 +602,7 @@ def _interrupted(c: Client, job_id: str) -> int:
 
 def cmd_jobs(args) -> int:
     with Client(args.url, args.key) as c:
-        if getattr(args, "id", None):
+        if getattr(args, "id", None) is not None:
             args.id = c.resolve(args.id)
         if args.jobs == "list":
             page = c.list(args.offset, args.limit)

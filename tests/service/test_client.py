@@ -154,8 +154,14 @@ def test_jobs_cancel(stack, tiny_seq, tmp_path):
     assert r.returncode != 0 and f"409 Conflict: job '{job_id}' already cancelled" in r.stderr, r.stderr
     r = _hoi("jobs", "fetch", job_id, "--out", tmp_path / "out", *gw)
     assert r.returncode != 0 and f"job {job_id} was cancelled" in r.stderr and not (tmp_path / "out").exists()
-    r = _hoi("jobs", "show", "nope", *gw)
-    assert r.returncode != 0 and "404 Not Found: job 'nope' not found" in r.stderr
+    r = _hoi("jobs", "show", "0" * 32, *gw)
+    assert r.returncode != 0 and f"404 Not Found: job '{'0' * 32}' not found" in r.stderr
+    # an id goes into the URL's path: what is not one is refused here, where '../../healthz' reached /healthz
+    for bad in ("nope", "../../healthz", "", "?limit=1", "b82"):
+        r = _hoi("jobs", "show", bad, *gw)
+        assert r.returncode == 2 and f"{bad!r} is not a job id" in r.stderr, (bad, r.stdout, r.stderr)
+    r = _hoi("jobs", "show", "ffff", *gw)
+    assert r.returncode == 2 and "no job of yours has an id that starts 'ffff'" in r.stderr, r.stderr
 
 
 def test_video_with_masks(stack, tiny_seq, tmp_path):
@@ -228,7 +234,7 @@ class _Scripted(http.server.BaseHTTPRequestHandler):
 def scripted():
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Scripted)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    _Scripted.script, _Scripted.seen = [], []
+    _Scripted.script, _Scripted.seen, _Scripted.server = [], [], server
     yield f"http://127.0.0.1:{server.server_address[1]}", _Scripted
     server.shutdown()
     server.server_close()
@@ -275,6 +281,65 @@ def test_event_stream_is_followed_when_the_gateway_has_one(scripted):
     with Client(url) as c:
         assert c.wait("j")["state"] == "succeeded"
     assert [s[2] for s in handler.seen[1:]] == ["/v1/jobs/j/events", "/v1/jobs/j", "/v1/jobs/j"]
+
+
+def test_a_fetch_whose_output_is_gone_leaves_out_as_it_was(scripted, tmp_path):
+    # `hoi stack up`'s object store keeps nothing over a restart, while Redis still lists the job as succeeded: the
+    # gateway then lists no artifacts, and the fetch wrote an empty folder over the earlier output, exit 0
+    from services.client import Client, ServiceError
+
+    url, handler = scripted
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "manifest.json").write_text('{"status": "succeeded"}')
+    listing = json.dumps({"id": "a" * 32, "state": "succeeded", "artifacts": []}).encode()
+    handler.script = [(200, {"content-type": "application/json"}, listing)]
+    with Client(url) as c, pytest.raises(ServiceError, match="output is not in the object store") as e:
+        c.fetch("a" * 32, out)
+    assert f"{out} is left as it was" in str(e.value)
+    assert [p.name for p in out.iterdir()] == ["manifest.json"] and [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+def test_an_api_key_is_stripped_and_a_broken_one_refused_unechoed(scripted):
+    from services.client import Client, ServiceError
+
+    url, handler = scripted
+    handler.script = [(200, {"content-type": "application/json"}, b'{"jobs": [], "total": 0}')]
+    with Client(url, " k3y\n") as c:  # a key read from a file keeps its newline
+        c.list()
+    assert handler.seen[-1][3] == "Bearer k3y"
+    for bad in ("k3y with space", "k3y\nsecond line", "ключ"):
+        with pytest.raises(ServiceError, match="has spaces, line breaks or characters outside ASCII") as e:
+            Client(url, bad)
+        assert bad not in str(e.value)
+
+
+def test_wait_rides_out_a_gateway_that_restarts(scripted):
+    from services.client import Client
+
+    url, handler = scripted
+    port = int(url.rsplit(":", 1)[1])
+    running, done = ({"id": "j", "state": s, "stage": "flow", "frames": 4, "progress": {}} for s in
+                     ("running", "succeeded"))
+    handler.script = [(404, {}, b'{"detail": "Not Found"}')] + [(200, {}, json.dumps(running).encode())] * 2
+    later = []
+
+    def restart():  # the gateway goes away after its second answer and is back 1.5 s later, on the same port
+        while len(handler.seen) < 3:
+            time.sleep(0.01)
+        handler.server.shutdown()
+        handler.server.server_close()
+        time.sleep(1.5)
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", port), _Scripted)
+        handler.script = [(200, {}, json.dumps(done).encode())]
+        later.append(server)
+        server.serve_forever()
+
+    threading.Thread(target=restart, daemon=True).start()
+    with Client(url, max_backoff=1) as c:
+        assert c.wait("j")["state"] == "succeeded"
+    later[0].shutdown()
+    later[0].server_close()
 
 
 def _follow(stack, tiny_seq, tmp_path, stdin):
