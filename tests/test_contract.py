@@ -445,6 +445,20 @@ def test_a_killed_runs_staging_is_removed_by_the_next_run_onto_its_out(seq_copy,
     assert sorted(p.name for p in tmp_path.glob(".out.partial-*")) == sorted([live.name, elsewhere.name])
 
 
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc: a folder no one can make one in")
+def test_an_out_whose_folder_cannot_be_written_is_refused_before_any_work(tmp_path):
+    # permissions alone do not tell (root writes anywhere they allow; a read-only mount): `hoi submit --wait` ran the
+    # whole job and then failed on a bare "[Errno 2] ... '/proc/.hoi_out.partial-...'"
+    from hoi.contract import check_output_dir, staging_dir
+
+    for check in (check_output_dir, staging_dir):
+        with pytest.raises(InputError, match=r"^/proc: cannot write there \(No such file or directory\); a run "
+                                             r"stages its output beside hoi_out"):
+            check(Path("/proc/hoi_out"))
+    check_output_dir(tmp_path / "new" / "out")  # a new folder in a writable one: fine, and nothing left behind
+    assert not list(tmp_path.iterdir())
+
+
 def test_an_out_with_a_long_name_is_written_and_replaced(seq_copy, tmp_path):
     # the staging name beside OUT, and the earlier output's while it is set aside, carry OUT's name, this host's, a
     # process id and more: with a name of 224 characters the second run failed, "File name too long"
@@ -690,6 +704,11 @@ def test_a_target_mask_drawn_over_the_occluder_is_read_as_the_visible_part_and_s
 
     right = run_sequence(seq_copy, tmp_path / "right")
     assert right["status"] == "succeeded" and input_notes(seq_copy) == []
+    gap = seq_copy / "masks" / "occluder" / frame_name(7)
+    kept = gap.read_bytes()
+    gap.unlink()  # the masks were paired by place: every target mask after the gap met the next frame's occluder
+    assert input_notes(seq_copy) == []
+    gap.write_bytes(kept)
     for t in range(16):
         name = frame_name(t)
         target, occluder = (cv2.imread(str(seq_copy / "masks" / k / name), 0) for k in ("target", "occluder"))

@@ -474,7 +474,10 @@ def _mask_notes(root: Path) -> list[str]:
         base = root / "masks" if target.name is None else root / "masks" / target.name
         if not (base / "target").is_dir() or not (base / "occluder").is_dir():
             continue
-        pairs = list(zip(_list_images(base / "target"), _list_images(base / "occluder")))
+        target_files, occluder_files = _list_images(base / "target"), _list_images(base / "occluder")
+        if len(target_files) != len(occluder_files):  # paired by place, each mask after a gap meets the wrong
+            continue  # frame's; the count is load_sequence's to say
+        pairs = list(zip(target_files, occluder_files))
         overlapping, most, seen = 0, 0.0, False
         for a, b in pairs:
             tm, om = (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in (a, b))
@@ -941,6 +944,13 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
         src, dst = Path(source).resolve(), out.resolve()
         if dst == src or dst in src.parents:
             raise InputError(f"{out}: holds the input {source}; writing the output there would replace it")
+    # the output is staged beside OUT (put_in_place renames it): tried now, not after the work (a job's, hours
+    # long), by making a folder where the first one would go; permissions alone do not say (root, a read-only mount)
+    holder = next((d for d in out.absolute().parents if d.exists()), Path(out.absolute().anchor))
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".hoi-probe-", dir=holder))
+    except OSError as e:
+        raise InputError(_cannot_stage(out, holder, e.strerror or type(e).__name__)) from None
     if not out.is_dir():
         return
     names = sorted(p.name for p in out.iterdir() if not _litter(p.name))
@@ -952,6 +962,11 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
         listed = ", ".join(others[:5]) + (f" and {len(others) - 5} more" if len(others) > 5 else "")
         raise InputError(f"{out}: an earlier output, but it also holds {listed}, which no run writes; the output "
                          "replaces its directory whole, so move what is yours out or name another output directory")
+
+
+def _cannot_stage(out: Path, where: Path, why: str) -> str:
+    return (f"{where}: cannot write there ({why}); a run stages its output beside {out.name} and puts it in place at "
+            "the end, so the folder that holds it must be writable")
 
 
 def run_manifest(out: Path) -> dict | None:
@@ -1011,10 +1026,8 @@ def staging_dir(out: Path) -> Path:
         out.parent.mkdir(parents=True, exist_ok=True)
         _remove_orphaned_stages(out)
         stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(out)}{os.getpid()}-", dir=out.parent))
-    except PermissionError as e:
-        raise InputError(f"{out.parent}: cannot write there ({e.strerror}); a run stages its output beside "
-                         f"{out.name} and puts it in place at the end, so the folder that holds it must be writable") \
-            from None
+    except OSError as e:  # not permitted, a read-only file system, a folder (/proc) that holds no new ones
+        raise InputError(_cannot_stage(out, out.parent, e.strerror or type(e).__name__)) from None
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(stage, (out.stat().st_mode & 0o7777 if out.is_dir() else 0o777 & ~umask) | 0o700)
