@@ -109,8 +109,8 @@ def _power(dx, dy, conic) -> torch.Tensor:
 def _power_of_tiles(pix, mean, conic) -> torch.Tensor:
     """_power for pixels pix [B, P, 2] and Gaussians mean [B, K, 2], conic [B, K, 3] -> [B, P, K], as one batched
     product: the exponent is a quadratic in the pixel's (x, y), so it is [x^2, xy, y^2, x, y, 1] . psi_k, with psi
-    from each Gaussian alone. Eight products and sums over [B, P, K] and their gradients had been a third of the
-    training's time. In float64 and about the pixels' own centre, so the expansion's terms (a mean many pixels away
+    from each Gaussian alone. Eight products and sums over [B, P, K] and their gradients had been a quarter of a
+    training step. In float64 and about the pixels' own centre, so the expansion's terms (a mean many pixels away
     under a thin Gaussian) do not cancel away float32's digits."""
     centre = pix.mean(1, keepdim=True).detach()  # [B, 1, 2]
     x, y = (pix - centre).double().unbind(-1)
