@@ -100,7 +100,10 @@ class Settings(BaseSettings):
                                "(backoff 0.1 s doubling to 1 s: about 5 s)")
     redis_timeout: float = Field(5, gt=0, description="seconds a Redis connect or reply may take")
     s3_connect_timeout: float = Field(3, gt=0, description="seconds an S3 connect may take")
-    s3_read_timeout: float = Field(20, gt=0, description="seconds an S3 reply may take")
+    s3_read_timeout: float = Field(20, gt=0, description="seconds an S3 reply to a worker may take")
+    gateway_s3_timeout: float = Field(5, gt=0, description="seconds an S3 reply to the gateway may take; it is not "
+                                      "retried: the gateway answers 503 with Retry-After, well within a client's "
+                                      "timeout")
     retry_after: int = Field(5, ge=1, description="Retry-After of a 503 while Redis or S3 is unreachable")
 
 

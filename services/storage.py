@@ -83,15 +83,15 @@ def decode_npz(data: bytes) -> dict:
         return {k: z[k] for k in z.files}
 
 
-def _client(s: Settings, endpoint: str | None):
+def _client(s: Settings, endpoint: str | None, read_timeout: float, attempts: int):
     """Short connect and read timeouts: a hanging S3 fails a call in seconds (a chunk retries it, the gateway answers
     503) instead of holding a worker or a gateway thread. Signature V4, which every region accepts (presigned URLs
     too: V2 is refused by newer regions)."""
     return boto3.client("s3", endpoint_url=endpoint, region_name=s.s3_region, aws_access_key_id=s.s3_access_key,
                         aws_secret_access_key=s.s3_secret_key,
                         config=Config(max_pool_connections=max(10, s.transfer_threads * 2), signature_version="s3v4",
-                                      connect_timeout=s.s3_connect_timeout, read_timeout=s.s3_read_timeout,
-                                      retries={"max_attempts": 3, "mode": "standard"}))
+                                      connect_timeout=s.s3_connect_timeout, read_timeout=read_timeout,
+                                      retries={"total_max_attempts": attempts, "mode": "standard"}))
 
 
 def unavailable(e: BaseException) -> bool:
@@ -104,14 +104,26 @@ def unavailable(e: BaseException) -> bool:
     return False
 
 
+class Missing(KeyError):
+    """An object that is not in the bucket. A KeyError, as a mapping's missing key is; its message is the plain
+    sentence (KeyError's own str() quotes it, and a failed job's error would read as a repr)."""
+
+    def __str__(self) -> str:
+        return f"{self.args[0]} is not in the object store"
+
+
 class Store:
     """One bucket. Every byte it moves is counted in hoi_s3_bytes_total (the benchmark's bytes per frame)."""
 
-    def __init__(self, s: Settings | None = None):
+    def __init__(self, s: Settings | None = None, waited_on: bool = False):
+        """waited_on: the gateway's, whose every call someone waits on: one attempt of HOI_GATEWAY_S3_TIMEOUT, so
+        that a frozen S3 gets a 503 in seconds (a worker's four attempts of 20 s took 80 s, past a client's
+        timeout)."""
         self.s = s or settings()
         self.bucket = self.s.s3_bucket
-        self.client = _client(self.s, self.s.s3_endpoint_url)
-        self._presigner = _client(self.s, self.s.s3_public_endpoint_url or self.s.s3_endpoint_url)
+        timing = (self.s.gateway_s3_timeout, 1) if waited_on else (self.s.s3_read_timeout, 4)
+        self.client = _client(self.s, self.s.s3_endpoint_url, *timing)
+        self._presigner = _client(self.s, self.s.s3_public_endpoint_url or self.s.s3_endpoint_url, *timing)
 
     def ensure_bucket(self) -> None:
         """Create the bucket when it is missing (a fresh or restarted S3); the gateway and every worker call this
@@ -169,7 +181,7 @@ class Store:
             data = self.client.get_object(Bucket=self.bucket, Key=key)["Body"].read()
         except ClientError as e:
             if e.response.get("Error", {}).get("Code") in ("NoSuchKey", "404"):
-                raise KeyError(f"s3://{self.bucket}/{key} does not exist") from None
+                raise Missing(f"s3://{self.bucket}/{key}") from None
             raise
         S3_BYTES.labels("in").inc(len(data))
         return data
@@ -232,11 +244,19 @@ class Store:
 
 
 _shared: Store | None = None
+_waited_on = False
 
 
 def shared_store() -> Store:
     """The process's one Store (boto3 clients are thread-safe and pool their connections)."""
     global _shared
     if _shared is None:
-        _shared = Store()
+        _shared = Store(waited_on=_waited_on)
     return _shared
+
+
+def wait_less() -> None:
+    """The gateway's start: from now on the process's Store is waited_on (every S3 call of the process, the
+    manifests and clean-ups it shares with the workers' code included)."""
+    global _shared, _waited_on
+    _waited_on, _shared = True, None

@@ -31,12 +31,13 @@ from hoi.amodal.btf_warping import unpack_motions
 from hoi.amodal.deformable import body_motions
 from hoi.amodal.pipeline import PipelineConfig, backends, versions
 from hoi.amodal.shape_memory import ShapeMemory
-from hoi.contract import Sequence, encode_png, open_described
+from hoi.contract import InputError, Sequence, encode_png, open_described
 
 from . import jobs, metrics
 from .queue import enqueue
 from .settings import settings
 from .storage import (
+    Missing,
     Store,
     decode_npz,
     encode_npz,
@@ -282,10 +283,17 @@ def remove_dead_dirs(root: Path | None = None) -> list[str]:
     return gone
 
 
+def lost_input(e: BaseException) -> bool:
+    """An input object gone from S3: the gateway stored it whole before queuing the job, so it was lost since."""
+    return isinstance(e, Missing) and "/input/" in str(e.args[0])
+
+
 def public_message(e: BaseException) -> str:
     """A chunk's error as the client sees it: the worker's own folders (its cache, its scratch folders) are cut
     from the paths, which then read as the input's own names (input/frames/00010.png)."""
     m = f"{type(e).__name__}: {e}"
+    if lost_input(e):
+        m = f"the job's input is lost: {e} (an object store restarted without its data?); submit the job again"
     m = re.sub(re.escape(str(cache_base())) + r"/[0-9a-f]+/input/", "input/", m)
     m = re.sub(r"(?:/[^\s'\"]*)?/hoi-cache-\d+/[0-9a-f]+/input/", "input/", m)
     m = re.sub(r"(?:/[^\s'\"]*)?/hoi-[a-z_]+-\d+-[^/\s'\"]+/", "", m)
@@ -371,7 +379,8 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
 
 def chunk_failed(task, stage: str, job_id: str, index: int, attempt: int, e: Exception) -> None:
     """A chunk raised: retry it (S3 or Redis unreachable: without using up an attempt, for up to
-    HOI_OUTAGE_SECONDS), or fail the job once its attempts are used up. A Redis outage here leaves it to its lease."""
+    HOI_OUTAGE_SECONDS), or fail the job once its attempts are used up, or at once when a retry would meet the same
+    error (bad input, or input lost from S3). A Redis outage here leaves it to its lease."""
     from celery.exceptions import Retry
 
     s = settings()
@@ -393,7 +402,7 @@ def chunk_failed(task, stage: str, job_id: str, index: int, attempt: int, e: Exc
                 jobs.hold_lease(job_id, stage, index, countdown + s.lease_seconds)
                 raise task.retry(exc=e, countdown=countdown, max_retries=None)
             message = f"{message} (storage unreachable for over {s.outage_seconds:g} s)"
-        if attempt < s.task_max_retries + 1:
+        if attempt < s.task_max_retries + 1 and not (isinstance(e, InputError) or lost_input(e)):  # these recur
             metrics.RETRIES.labels(stage).inc()
             jobs.chunk_update(job_id, stage, index, state="retrying", error=message)
             log.warning("chunk %s:%d of job %s failed (attempt %d), retrying: %s", stage, index, job_id, attempt,

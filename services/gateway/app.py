@@ -25,7 +25,7 @@ from pydantic import BaseModel, Field, ValidationError
 from hoi import __version__
 from hoi.contract import InputError, loads_bounded
 
-from .. import auth, jobs, metrics
+from .. import auth, jobs, metrics, storage
 from ..settings import settings
 from ..storage import job_prefix, shared_store
 from . import ingest, limits, schema
@@ -93,6 +93,7 @@ class _Lifecycle:
         from ..worker import remove_dead_dirs
 
         remove_dead_dirs()
+        storage.wait_less()
         try:
             store().ensure_bucket()
         except Exception as e:  # S3 down at start: /readyz says so, requests get 503 until it is back

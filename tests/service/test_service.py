@@ -5,11 +5,13 @@ import io
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tarfile
 import time
 import zipfile
+from contextlib import contextmanager
 
 import cv2
 import httpx
@@ -234,8 +236,18 @@ def test_bad_requests(stack, tiny_seq, tmp_path):
     assert _job_count_and_objects(stack) == before
 
 
-def test_failing_chunk_is_retried_then_fails_the_job_and_others_go_on(stack, tiny_seq, tmp_path):
-    # frame 10 is corrupt: the gateway decodes only the first frame, so a flow worker meets it (chunk 2 of 4)
+def _flow_counts(stack) -> tuple[float, float]:
+    """The flow worker's retries and failures so far (its counters run over the whole test session)."""
+    text = httpx.get(f"http://127.0.0.1:{stack.worker_metrics_ports()['flow1']}/metrics").text
+    return tuple(float(next((line.split()[-1] for line in text.splitlines()
+                             if line.startswith(f'hoi_task_{kind}_total{{stage="flow"}}')), 0))
+                 for kind in ("retries", "failures"))
+
+
+def test_bad_input_fails_the_job_at_once_and_others_go_on(stack, tiny_seq, tmp_path):
+    # frame 10 is corrupt: the gateway decodes only the first frame, so a flow worker meets it (chunk 2 of 4). A
+    # retry would meet the same bytes: the job fails on the first attempt.
+    before = _flow_counts(stack)
     archive = _broken(tiny_seq, tmp_path, lambda d: (d / "frames" / frame_name(10)).write_bytes(b"\x89PNG broken"))
     bad = _submit(stack, archive, chunk_size=4).json()["id"]
     good = _submit(stack, _tar(tiny_seq, tiny_seq.name), chunk_size=8).json()["id"]
@@ -243,14 +255,76 @@ def test_failing_chunk_is_retried_then_fails_the_job_and_others_go_on(stack, tin
     assert job["state"] == "failed"
     assert job["error"]["stage"] == "flow" and job["error"]["chunk"] == 2
     assert "00010.png: cannot decode image" in job["error"]["message"]
-    assert job["progress"]["flow"]["per_chunk"][2]["attempt"] == 3  # two retries, then failed
+    assert job["progress"]["flow"]["per_chunk"][2]["attempt"] == 1
     assert _wait(stack, good)["state"] == "succeeded"
     names = set(_artifacts(stack, bad))
     assert names == {"manifest.json"}  # nothing half-written
     assert json.loads(_artifacts(stack, bad)["manifest.json"])["error"]["chunk"] == 2
-    metrics = httpx.get(f"http://127.0.0.1:{stack.worker_metrics_ports()['flow1']}/metrics").text
-    assert 'hoi_task_retries_total{stage="flow"} 2.0' in metrics
-    assert 'hoi_task_failures_total{stage="flow"} 1.0' in metrics
+    retries, failures = _flow_counts(stack)
+    assert (retries - before[0], failures - before[1]) == (0, 1)
+
+
+@contextmanager
+def _flow_paused(stack):
+    """The flow worker stopped (SIGSTOP to its process group) while the body runs: what is queued waits."""
+    pids = [p["pid"] for p in stack.processes if p["name"] == "flow1"]
+    for pid in pids:
+        os.killpg(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for pid in pids:
+            os.killpg(pid, signal.SIGCONT)
+
+
+def test_failing_chunk_is_retried_then_fails_the_job(stack, tiny_seq):
+    # the job's stored input pack is overwritten with bytes that are no tar before a worker reads it: no input
+    # error, so the chunk (the job's one) is retried twice before the job fails
+    before = _flow_counts(stack)
+    with _flow_paused(stack):
+        job_id = _submit(stack, _tar(tiny_seq, tiny_seq.name), chunk_size=16).json()["id"]
+        for o in stack.store().list(f"jobs/{job_id}/input/packs/"):
+            stack.store().put(o["Key"], b"not a tar")
+    job = _wait(stack, job_id)
+    assert job["state"] == "failed" and job["error"]["stage"] == "flow" and job["error"]["chunk"] == 0, job
+    assert job["progress"]["flow"]["per_chunk"][0]["attempt"] == 3  # two retries, then failed
+    assert "ReadError" in job["error"]["message"]
+    retries, failures = _flow_counts(stack)
+    assert (retries - before[0], failures - before[1]) == (2, 1)
+
+
+def test_input_lost_from_storage_fails_the_job_saying_so(stack, tiny_seq):
+    # an object store restarted without its data (moto, or MinIO without a volume) loses a queued job's input: the
+    # job fails at once, and says what was lost and what to do, not a KeyError's repr
+    with _flow_paused(stack):
+        job_id = _submit(stack, _tar(tiny_seq, tiny_seq.name), chunk_size=8).json()["id"]
+        stack.store().delete_prefix(f"jobs/{job_id}/input/packs/")
+    job = _wait(stack, job_id)
+    assert job["state"] == "failed" and job["error"]["stage"] == "flow", job
+    message = job["error"]["message"]
+    assert message.startswith("the job's input is lost: s3://hoi/jobs/") and "submit the job again" in message
+    assert "is not in the object store" in message and "KeyError" not in message and "'s3:" not in message
+    assert job["progress"]["flow"]["per_chunk"][0]["attempt"] == 1
+
+
+def test_a_frozen_s3_gets_a_503_well_within_a_clients_timeout(stack, tiny_seq):
+    # an S3 that takes connections and never answers (here: its process stopped) is what a hung MinIO looks like;
+    # the gateway tries once for HOI_GATEWAY_S3_TIMEOUT (5 s), where four tries of the workers' 20 s took 80 s
+    job, _ = _run_and_fetch(stack, _tar(tiny_seq, tiny_seq.name), chunk_size=16)
+    s3 = next(p["pid"] for p in stack.processes if p["name"] == "s3")
+    os.killpg(s3, signal.SIGSTOP)
+    try:
+        r = httpx.get(f"{stack.gateway_url}/v1/jobs/{job['id']}/artifacts", timeout=30)
+        assert r.status_code == 503 and "(S3) is unavailable" in r.json()["detail"] and "Retry-After" in r.headers
+        r = httpx.get(f"{stack.gateway_url}/readyz", timeout=30)
+        assert r.status_code == 503 and r.json()["checks"]["redis"] == "ok" and r.json()["checks"]["s3"] != "ok"
+        r = httpx.post(stack.gateway_url + "/v1/jobs", files={"archive": ("s.tar.gz", _tar(tiny_seq, "s"))},
+                       data={"reconstruction": "false"}, timeout=30)
+        assert r.status_code == 503, r.text
+        assert httpx.get(f"{stack.gateway_url}/v1/jobs/{job['id']}", timeout=30).json()["state"] == "succeeded"
+    finally:
+        os.killpg(s3, signal.SIGCONT)
+    assert httpx.get(f"{stack.gateway_url}/v1/jobs/{job['id']}/artifacts", timeout=30).status_code == 200
 
 
 def test_cancel(stack, tiny_seq):
