@@ -156,14 +156,20 @@ class Client:
                     raise FileNotFoundError(f"{masks}: no such file or directory")
                 fields["prompt"] = prompt if prompt is not None else _prompt_beside(path)
                 uploads = {"video": (path.name, path), "masks": (masks.name, masks)}
-            return self._upload(uploads, fields, progress)
+            try:
+                return self._upload(uploads, fields, progress)
+            except ServiceError as e:
+                if path.is_dir():  # the gateway names the tar made here: name the user's directory instead
+                    packed = f"{uploads['archive'][0]}:{path.resolve().name}"
+                    e.args = (str(e).replace(packed + "/", f"{path}/").replace(packed, str(path)),)
+                raise
 
     def _upload(self, uploads: dict, fields: dict, progress: bool) -> dict:
         import httpx
-        from tqdm import tqdm
+        from hoi.progress import bar as progress_bar
 
         total = sum(p.stat().st_size for _, p in uploads.values())
-        with tqdm(total=total, unit="B", unit_scale=True, unit_divisor=1024, desc="upload", disable=not progress,
+        with progress_bar(total=total, unit="B", unit_scale=True, unit_divisor=1024, desc="upload", disable=not progress,
                   file=sys.stderr, leave=False) as bar:
             files = {}
             try:
@@ -283,14 +289,14 @@ class Client:
     def wait(self, job_id: str, progress: bool = False, raise_on_failure: bool = True) -> dict:
         """Follow the job until it ends (one progress bar per stage when `progress`); return its last status.
         A failed or cancelled job is a ServiceError naming the stage and chunk, unless raise_on_failure is False."""
-        from tqdm import tqdm
+        from hoi.progress import bar as progress_bar
 
         bars: dict = {}
         job = None
         try:
             for job in self.events(job_id):
                 if progress:
-                    _draw(bars, job, tqdm)
+                    _draw(bars, job, progress_bar)
         finally:
             for bar in bars.values():
                 bar.close()
@@ -305,7 +311,7 @@ class Client:
         an earlier output (a manifest.json, and nothing a run does not write) is replaced, any other non-empty
         directory is refused. Returns the artifact names."""
         from hoi.contract import check_output_dir, put_in_place, staging_dir
-        from tqdm import tqdm
+        from hoi.progress import bar as progress_bar
 
         out = Path(out)
         check_output_dir(out)
@@ -316,7 +322,7 @@ class Client:
                                f"(`hoi stack up`'s) was restarted; {out} is left as it was")
         stage = staging_dir(out)
         try:
-            with tqdm(total=sum(a["size"] for a in listing), unit="B", unit_scale=True, unit_divisor=1024,
+            with progress_bar(total=sum(a["size"] for a in listing), unit="B", unit_scale=True, unit_divisor=1024,
                       desc="download", disable=not progress, file=sys.stderr, leave=False) as bar:
                 for a in listing:
                     self._download(a, stage, bar)
@@ -398,15 +404,26 @@ class _Counted:
 
 
 def _detail(r) -> str:
-    """The gateway's message: FastAPI's {"detail": "..."} as sent, else the body's text."""
+    """The gateway's message: FastAPI's {"detail": "..."} as sent, its own validation errors (a list) as sentences,
+    else the body's text."""
     try:
         body = r.json()
     except ValueError:
         return r.text.strip() or "(empty body)"
     if isinstance(body, dict) and "detail" in body:
         d = body["detail"]
+        if isinstance(d, list) and d and all(isinstance(e, dict) and "msg" in e for e in d):
+            return "; ".join(_validation_error(e) for e in d)
         return d if isinstance(d, str) else json.dumps(d)
     return json.dumps(body)
+
+
+def _validation_error(e: dict) -> str:
+    """{"loc": ["query", "limit"], "msg": "...", "input": "0"} -> "query parameter 'limit' = '0': ..." """
+    where, *path = [str(p) for p in e.get("loc") or ["request"]]
+    name = f" {'.'.join(path)!r}" if path else ""
+    got = f" = {e['input']!r:.60}" if "input" in e and e.get("type") != "missing" else ""
+    return f"{where}{' parameter' if where in ('query', 'path', 'header') else ''}{name}{got}: {e['msg']}"
 
 
 def describe_failure(job: dict) -> str:
@@ -461,7 +478,8 @@ def _unpack(tar: Path, dest: Path) -> None:
         t.extractall(dest, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
 
 
-def _draw(bars: dict, job: dict, tqdm) -> None:
+def _draw(bars: dict, job: dict, make) -> None:
+    """One bar per stage that started, made by make(total=, desc=, unit=, ...): hoi.progress.bar."""
     frames = job.get("frames") or 0
     for i, (stage, p) in enumerate(job.get("progress", {}).items()):
         started = p["frames_done"] or p["chunks_done"] or any(c.get("state") not in ("pending", "queued")
@@ -471,7 +489,7 @@ def _draw(bars: dict, job: dict, tqdm) -> None:
         # the flow stage counts frame pairs, as the web page does
         total = max(frames - 1, 0) if stage == "flow" else frames
         if stage not in bars:
-            bars[stage] = tqdm(total=total, desc=f"{stage:<14}", unit="pair" if stage == "flow" else "frame",
+            bars[stage] = make(total=total, desc=f"{stage:<14}", unit="pair" if stage == "flow" else "frame",
                                position=i, file=sys.stderr, leave=True, dynamic_ncols=True)
         bar = bars[stage]
         done = total if p["chunks"] and p["chunks_done"] == p["chunks"] else min(p["frames_done"], total)
@@ -512,8 +530,8 @@ def add_commands(sub, bench) -> None:
     j = sub.add_parser("jobs", help="list, show, cancel or fetch the job service's jobs")
     js = j.add_subparsers(dest="jobs", required=True)
     jl = js.add_parser("list", help="jobs, newest first")
-    jl.add_argument("--limit", type=int, default=20)
-    jl.add_argument("--offset", type=int, default=0)
+    jl.add_argument("--limit", type=int, default=20, help="jobs to list, 1 to 200 (default 20)")
+    jl.add_argument("--offset", type=int, default=0, help="newest jobs to skip (default 0)")
     jsh = js.add_parser("show", help="one job's status as JSON (state, per-stage and per-chunk progress, error)")
     jc = js.add_parser("cancel", help="cancel a job")
     jf = js.add_parser("fetch", help="download a finished job's artifacts (SHA-256 checked, tars unpacked)")

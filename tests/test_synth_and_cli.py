@@ -54,6 +54,24 @@ def test_run_shows_the_progress_of_each_stage(tiny_seq, tmp_path):
     assert r.returncode == 0, r.stderr
     for shown in ("flow: 100%", "15/15", "memory: 100%", "32/32", "completing: 100%", "16/16"):
         assert shown in r.stderr, shown
+    # stderr is no terminal here (a log): lines, not tqdm's carriage-return redraws; each bar starts and ends
+    assert "\r" not in r.stderr and "\x1b[" not in r.stderr, repr(r.stderr[-300:])
+    assert [line.split(":")[0] for line in r.stderr.splitlines() if "%|" in line] == \
+        ["flow", "flow", "memory", "memory", "completing", "completing"], r.stderr
+
+
+def test_a_bar_without_a_terminal_writes_a_line_at_most_every_log_seconds():
+    import io
+
+    from hoi import progress
+
+    f = io.StringIO()
+    b = progress.bar(total=1000, desc="upload", file=f, position=3)  # no position: its escapes move a terminal's cursor
+    for _ in range(1000):
+        b.update(1)
+    b.close()
+    lines = f.getvalue().splitlines()
+    assert len(lines) == 2 and "0/1000" in lines[0] and "1000/1000" in lines[1], lines
 
 
 def test_run_says_which_of_frames_and_video_it_reads_and_eval_refuses_an_output_of_more_frames(tiny_seq, tmp_path):

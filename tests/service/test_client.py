@@ -181,8 +181,9 @@ def test_bad_input_prints_the_gateways_message(stack, tiny_seq, tmp_path):
     before = httpx.get(stack.gateway_url + "/v1/jobs").json()["total"]
     r = _hoi("submit", bad, "--url", stack.gateway_url, "--wait", "--out", tmp_path / "out")
     assert r.returncode != 0 and not (tmp_path / "out").exists()
-    assert "422 Unprocessable" in r.stderr and "broken/masks/occluder/00004.png: mask is 10x10, expected 128x96" \
-        in r.stderr, r.stderr
+    # named as the user named the directory, not as the tar the client made of it (broken.tar:broken/...)
+    assert "422 Unprocessable" in r.stderr and f"{bad}/masks/occluder/00004.png: mask is 10x10, expected 128x96" \
+        in r.stderr and ".tar:" not in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and httpx.get(stack.gateway_url + "/v1/jobs").json()["total"] == before
     (bad / "config.json").write_text("{not json")
     r = _hoi("submit", tiny_seq, "--url", stack.gateway_url, "--config", bad / "config.json")
@@ -191,6 +192,10 @@ def test_bad_input_prints_the_gateways_message(stack, tiny_seq, tmp_path):
     assert r.returncode != 0 and "absent: no such file or directory" in r.stderr
     r = _hoi("submit", tiny_seq / "frames" / frame_name(0), "--url", stack.gateway_url)  # not a sequence
     assert r.returncode != 0 and "needs --masks" in r.stderr
+    # the gateway's own validation errors (FastAPI's list of them) read as a sentence, not as JSON
+    r = _hoi("jobs", "list", "--limit", "0", "--url", stack.gateway_url)
+    assert r.returncode == 2 and "query parameter 'limit' = '0': Input should be greater than or equal to 1" \
+        in r.stderr and '"loc"' not in r.stderr, r.stderr
 
 
 def test_wrong_url_is_a_clear_connection_error(tiny_seq, tmp_path):

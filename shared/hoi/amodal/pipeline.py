@@ -564,10 +564,10 @@ class StageBar:
 
     def __call__(self, stage: str, total: int) -> None:
         if stage != self.stage:
-            from tqdm import tqdm
+            from ..progress import bar
 
             self.close()
-            self.stage, self.bar = stage, tqdm(total=total, desc=stage, unit="pair" if stage == "flow" else "frame")
+            self.stage, self.bar = stage, bar(total=total, desc=stage, unit="pair" if stage == "flow" else "frame")
         self.bar.update(1)
 
     def close(self) -> None:

@@ -139,7 +139,7 @@ def segment_sequence(root: str | Path, segmenter: SAM2Segmenter, frame: int, pro
                      force: bool = False, progress: bool = True) -> Path:
     """Write masks/target and masks/occluder of the sequence at root (frames/ or video.mp4, and meta.json).
     Existing masks are kept unless force; the new ones appear whole or not at all."""
-    from tqdm import tqdm
+    from ..progress import bar as progress_bar
 
     seq = check_request(root, frame, prompts, force)
     root, masks_dir = seq.root, seq.root / "masks"
@@ -149,13 +149,13 @@ def segment_sequence(root: str | Path, segmenter: SAM2Segmenter, frame: int, pro
         tmp = Path(tmp)
         jpegs = tmp / "jpeg"
         jpegs.mkdir()
-        for t in tqdm(range(seq.n_frames), desc="frames to JPEG", disable=not progress):
+        for t in progress_bar(range(seq.n_frames), desc="frames to JPEG", disable=not progress):
             cv2.imwrite(str(jpegs / f"{t:05d}.jpg"), cv2.cvtColor(seq.frame(t), cv2.COLOR_RGB2BGR),
                         [cv2.IMWRITE_JPEG_QUALITY, 95])
         staged = tmp / "masks"
         for role in ROLES:
             (staged / role).mkdir(parents=True)
-        bar = tqdm(total=seq.n_frames, desc="SAM 2", disable=not progress)
+        bar = progress_bar(total=seq.n_frames, desc="SAM 2", disable=not progress)
 
         def write(t, target, occluder):
             for role, m in zip(ROLES, (target, occluder)):

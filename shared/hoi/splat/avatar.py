@@ -336,9 +336,9 @@ def render_avatar_video(avatar: Avatar, body, K: np.ndarray, size: tuple[int, in
     (camera-from-object, one per body frame) in the same scene when given; to a video. Returns the frame count."""
     it = range(body.n_frames)
     if progress:
-        from tqdm import tqdm
+        from ..progress import bar
 
-        it = tqdm(it, unit="frame", desc="rendering")
+        it = bar(it, unit="frame", desc="rendering")
     frames = []
     for t in it:
         splats = [(pose(avatar, body.vertices(t)), np.eye(4))]
@@ -403,9 +403,9 @@ def reconstruct_avatar(frames: Callable[[int], np.ndarray], body, K: np.ndarray,
     check_views(views, name)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from ..progress import bar as progress_bar
 
-        bar = tqdm(total=cfg.iterations, unit="it", desc="avatar")
+        bar = progress_bar(total=cfg.iterations, unit="it", desc="avatar")
     avatar, stats = train_avatar(views, verts, body.faces, cfg, name, (lambda it, loss: bar.update(1)) if bar else None,
                                  should_stop)
     if bar is not None:

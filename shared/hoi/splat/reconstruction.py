@@ -333,9 +333,9 @@ def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarra
     check_views(views, name)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from ..progress import bar as progress_bar
 
-        bar = tqdm(total=cfg.iterations, unit="it", desc="splatting")
+        bar = progress_bar(total=cfg.iterations, unit="it", desc="splatting")
     g, stats = train(views, cfg, name, points, (lambda it, loss: bar.update(1)) if bar else None, should_stop)
     if bar is not None:
         bar.close()
@@ -396,9 +396,9 @@ def render_trajectory(g: Gaussians, K: np.ndarray, poses: np.ndarray, size: tupl
     h, w = size
     it = range(len(poses))
     if progress:
-        from tqdm import tqdm
+        from ..progress import bar
 
-        it = tqdm(it, unit="frame", desc="rendering")
+        it = bar(it, unit="frame", desc="rendering")
     write_video([render_view(g, full_frame_camera(K, poses[t], h, w), rasterizer) for t in it], out, fps)
 
 
