@@ -362,6 +362,27 @@ def test_out_is_never_a_mount_point_or_the_current_directory(seq_copy, tmp_path,
     assert run_sequence(seq_copy, "out")["status"] == "succeeded"
 
 
+def test_a_bind_mounted_out_is_refused_before_any_work(tmp_path):
+    """`docker run -v ./out:/out`: a bind mount of a folder on the same file system, which os.path.ismount does not
+    see; the run did all its work, then failed to rename it with 'Device or resource busy'."""
+    import subprocess
+
+    from hoi.contract import check_output_dir
+
+    src, out = tmp_path / "host out", tmp_path / "out in a container"
+    src.mkdir()
+    out.mkdir()
+    r = subprocess.run(["mount", "--bind", str(src), str(out)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot bind-mount here (needs root with CAP_SYS_ADMIN): {r.stderr.strip()}")
+    try:
+        with pytest.raises(InputError, match="a mount point"):
+            check_output_dir(out)
+        check_output_dir(out / "out")  # a folder inside it is fine
+    finally:
+        subprocess.run(["umount", str(out)], check=True)
+
+
 def test_a_run_keeps_the_mode_of_its_output_directory(seq_copy, tmp_path):
     """A results folder a group shares stays shared: the staging directory (mkdtemp's, owner-only) takes OUT's mode,
     or a new folder's."""

@@ -922,6 +922,22 @@ def _not_written_by_a_run(out: Path) -> list[str]:
     return found
 
 
+def _is_mount(d: Path) -> bool:
+    """os.path.ismount compares devices, so it misses the bind mount of a folder of the same file system (`docker run
+    -v ./out:/out`); Linux lists every mount point in /proc/self/mountinfo (its fifth field, octal-escaped)."""
+    if os.path.ismount(d):
+        return True
+    try:
+        lines = Path("/proc/self/mountinfo").read_text().splitlines()
+    except OSError:  # not Linux
+        return False
+    def unescaped(field: str) -> str:
+        return re.sub(r"\\([0-7]{3})", lambda m: chr(int(m.group(1), 8)), field)
+
+    real = os.path.realpath(d)
+    return any(len(f) > 4 and unescaped(f[4]) == real for f in (line.split() for line in lines))
+
+
 def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None:
     """An output directory is replaced whole, so it may only be new, empty (file browsers' litter aside), or an
     earlier output (its manifest.json) holding only what a run writes: never a file, a link, a folder of other things,
@@ -933,7 +949,7 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
     below = next((d for d in out.parents if d.exists() and not d.is_dir()), None)
     if below is not None:
         raise InputError(f"{out}: {below} is a file, not a folder to hold the output")
-    if out.is_dir() and os.path.ismount(out):
+    if out.is_dir() and _is_mount(out):
         raise InputError(f"{out}: a mount point (a container's volume?), which the output cannot replace as it "
                          f"replaces its directory whole; name a folder inside it, e.g. {out / 'out'}")
     cwd = Path.cwd()
