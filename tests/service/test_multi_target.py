@@ -163,5 +163,6 @@ def test_bad_multi_target_input_is_refused(stack, pair, tmp_path, breakage, expe
     before = httpx.get(stack.gateway_url + "/v1/jobs").json()["total"]
     with Client(stack.gateway_url) as c, pytest.raises(ServiceError) as e:
         c.submit(bad, chunk_size=4, reconstruction=False)
-    assert e.value.status == 422 and expected in str(e.value) and "/tmp" not in str(e.value)
+    # named as the caller named the directory; the gateway's own folder (hoi-upload-*) is not the caller's business
+    assert e.value.status == 422 and f"{bad}/{expected}" in str(e.value) and "hoi-upload-" not in str(e.value)
     assert httpx.get(stack.gateway_url + "/v1/jobs").json()["total"] == before
