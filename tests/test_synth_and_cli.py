@@ -135,6 +135,34 @@ def test_synth_writes_only_into_a_new_empty_or_earlier_synthetic_folder(tmp_path
     assert len(list((footage / "frames").iterdir())) == 3
 
 
+def test_synth_keeps_what_it_did_not_write_and_a_failed_synth_leaves_out_as_it_was(tmp_path):
+    """An earlier sequence was deleted whole, a user's notes and a .git with it; and a synth that failed part way
+    (a frame that does not decode) had already deleted it, leaving a half-written folder it then refused."""
+    from hoi.synth.from_video import synth_from_video
+    from hoi.synth.scene import synth_sequence
+
+    def files(d):
+        return {p.relative_to(d): p.read_bytes() for p in d.rglob("*") if p.is_file()}
+
+    earlier = synth_sequence(tmp_path / "s", frames=3, size=(32, 32))
+    (earlier / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match=r"also holds notes\.txt, which hoi synth does not write"):
+        synth_sequence(earlier, frames=2, size=(32, 32))
+    (earlier / "notes.txt").unlink()
+    (tmp_path / "repo" / ".git").mkdir(parents=True)
+    with pytest.raises(InputError, match="not empty and not an earlier sequence"):
+        synth_sequence(tmp_path / "repo", frames=2, size=(32, 32))
+    assert (tmp_path / "repo" / ".git").is_dir()
+    footage = tmp_path / "footage"
+    shutil.copytree(earlier / "frames", footage / "frames")
+    shutil.copytree(earlier / "masks" / "target", footage / "masks")
+    (footage / "frames" / "00001.png").write_bytes(b"\x89PNG broken")
+    before = files(earlier)
+    with pytest.raises(InputError, match="frames/00001.png: cannot decode image"):
+        synth_from_video(footage / "frames", footage / "masks", earlier)
+    assert files(earlier) == before and sorted(p.name for p in tmp_path.iterdir()) == ["footage", "repo", "s"]
+
+
 def test_an_interrupt_during_the_reconstruction_leaves_the_earlier_output(tiny_seq, tmp_path, monkeypatch, capsys):
     """Ctrl-C while the splat trains: OUT is as it was (the completion had already replaced it, its manifest saying
     succeeded, before the reconstruction was staged with it)."""

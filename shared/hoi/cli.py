@@ -688,7 +688,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if argv is None and args.command == "run":  # a run on the command line (a caller's process keeps its signals)
+    if argv is None and args.command in ("run", "synth"):  # on the command line (a caller keeps its signals); both
+        # put a staged folder in place of OUT
         from .contract import interrupted
 
         # SIGTERM unwinds like Ctrl-C, so a run removes what it had staged; and either one is remembered, so a run

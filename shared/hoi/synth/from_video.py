@@ -17,12 +17,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..contract import _list_images, frame_name, read_mask
+from ..contract import _list_images, _read_image, frame_name, read_mask
 from .scene import (
     PANTS,
     SHIRT,
     SKIN,
-    _fresh,
+    staged_sequence,
     _write_png,
     figure_parts,
     procedural_texture,
@@ -65,65 +65,65 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
         raise ValueError(f"{frames_dir}: no frames")
     if len(mask_files) != len(frame_files):
         raise ValueError(f"{masks_dir}: {len(mask_files)} masks for {len(frame_files)} frames")
-    out = _fresh(out, sources=(frames_dir, masks_dir))
-    rng = np.random.default_rng(seed)
-    first = cv2.imread(str(frame_files[0]))
-    H, W = first.shape[:2]
-    masks = [read_mask(m, H, W) for m in mask_files]
-    T = len(frame_files)
-    # a smooth track of the target's box, so the composited figure moves smoothly too
-    boxes = np.array([[*np.argwhere(m).mean(0), *np.ptp(np.argwhere(m), 0)] if m.any() else [H / 2, W / 2, H / 3, W / 3]
-                      for m in masks])
-    kernel = np.exp(-0.5 * (np.arange(-6, 7) / 3.0) ** 2)
-    kernel /= kernel.sum()
-    boxes = np.stack([np.convolve(np.pad(boxes[:, i], 6, mode="edge"), kernel, "valid") for i in range(4)], 1)
-    f = 1.0 * W
-    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
-    textures = {SHIRT: procedural_texture(rng, 128, base=rng.uniform(0.1, 0.9, 3), stripes=True),
-                SKIN: procedural_texture(rng, 64, base=(0.85, 0.65, 0.5), stripes=True),
-                PANTS: procedural_texture(rng, 128, base=rng.uniform(0.05, 0.4, 3), stripes=True)}
-    ph = rng.uniform(0, 2 * np.pi, 3)
-    z = 3.0
-    stats = []
-    if occluder in ("hand", "grip"):  # skin with texture that moves with the hand, so flow can follow it
-        skin = procedural_texture(rng, 256, base=rng.uniform((0.55, 0.35, 0.25), (0.9, 0.7, 0.55)), stripes=True)
-        yy, xx = np.mgrid[:H, :W].astype(np.float32)
-        side = rng.choice((-1.0, 1.0))  # which way it slides
-        grip = rng.uniform(-0.15, 0.15)  # where across the target's height it holds
-        # where along the target's width it is, as a share of the width from the middle: sliding, or held there
-        held = rng.uniform(0.0, 0.42) if occluder == "grip" else None
-    for t in range(T):
-        cy, cx, bh, bw = boxes[t]
-        s = t / max(T - 1, 1)
-        frame = cv2.cvtColor(cv2.imread(str(frame_files[t])), cv2.COLOR_BGR2RGB)
-        if occluder in ("hand", "grip"):
-            size = 0.45 * min(bw, 1.6 * bh)
-            hx, hy = cx + side * ((0.3 - 0.6 * s) if held is None else held) * bw, cy + grip * bh
-            angle = 0.35 * np.sin(2 * np.pi * s + ph[0]) + (0 if side > 0 else np.pi / 8)
-            occ = hand_mask(hx, hy, size, angle, H, W)
-            ca, sa = np.cos(angle), np.sin(angle)
-            u = ((xx - hx) * ca + (yy - hy) * sa) / size  # the hand's own coordinates: the texture moves with it
-            v = (-(xx - hx) * sa + (yy - hy) * ca) / size
-            tex = cv2.remap(skin, (((u * 0.5 + 0.5) * 255) % 255).astype(np.float32),
-                            (((v * 0.5 + 0.5) * 255) % 255).astype(np.float32), cv2.INTER_LINEAR)
-            shade = np.clip(1.1 - 0.35 * (u * u + v * v), 0.6, 1.1)[..., None]
-            rgb = np.clip(tex * shade, 0, 1)
-        else:
-            u = cx + 0.3 * bw * np.sin(2 * np.pi * 4.0 * s + ph[0])
-            scale = 0.85 * bh * z / f / 1.4  # the figure is about 1.4 units tall at scale 1
-            root = np.array([(u - W / 2) * z / f, (cy - H / 2) * z / f, z])
-            rgb, mat = render(figure_parts(root, scale, 2 * np.pi * 2 * s + ph[1],
-                                           0.5 + 0.5 * np.sin(2 * np.pi * s + ph[2])), textures, K, H, W)
-            occ = mat >= SHIRT
-        composite = np.where(occ[..., None], (rgb * 255).round().astype(np.uint8), frame)
-        name = frame_name(t)
-        _write_png(out / "frames" / name, composite)
-        _write_png(out / "masks" / "target" / name, masks[t] & ~occ)
-        _write_png(out / "masks" / "occluder" / name, occ)
-        _write_png(out / "gt" / "amodal" / name, masks[t])
-        _write_png(out / "gt" / "target_rgb" / name, frame)
-        stats.append(float((masks[t] & occ).sum() / max(masks[t].sum(), 1)))
-    name = f"{frames_dir.parent.name}-{occluder}{seed}"
-    (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": fps, "name": name,
-                                               "occlusion_ratio": [round(r, 4) for r in stats]}))
-    return out
+    final = Path(out)
+    with staged_sequence(final, sources=(frames_dir, masks_dir)) as out:
+        rng = np.random.default_rng(seed)
+        H, W = _read_image(frame_files[0]).shape[:2]
+        masks = [read_mask(m, H, W) for m in mask_files]
+        T = len(frame_files)
+        # a smooth track of the target's box, so the composited figure moves smoothly too
+        boxes = np.array([[*np.argwhere(m).mean(0), *np.ptp(np.argwhere(m), 0)] if m.any() else [H / 2, W / 2, H / 3, W / 3]
+                          for m in masks])
+        kernel = np.exp(-0.5 * (np.arange(-6, 7) / 3.0) ** 2)
+        kernel /= kernel.sum()
+        boxes = np.stack([np.convolve(np.pad(boxes[:, i], 6, mode="edge"), kernel, "valid") for i in range(4)], 1)
+        f = 1.0 * W
+        K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+        textures = {SHIRT: procedural_texture(rng, 128, base=rng.uniform(0.1, 0.9, 3), stripes=True),
+                    SKIN: procedural_texture(rng, 64, base=(0.85, 0.65, 0.5), stripes=True),
+                    PANTS: procedural_texture(rng, 128, base=rng.uniform(0.05, 0.4, 3), stripes=True)}
+        ph = rng.uniform(0, 2 * np.pi, 3)
+        z = 3.0
+        stats = []
+        if occluder in ("hand", "grip"):  # skin with texture that moves with the hand, so flow can follow it
+            skin = procedural_texture(rng, 256, base=rng.uniform((0.55, 0.35, 0.25), (0.9, 0.7, 0.55)), stripes=True)
+            yy, xx = np.mgrid[:H, :W].astype(np.float32)
+            side = rng.choice((-1.0, 1.0))  # which way it slides
+            grip = rng.uniform(-0.15, 0.15)  # where across the target's height it holds
+            # where along the target's width it is, as a share of the width from the middle: sliding, or held there
+            held = rng.uniform(0.0, 0.42) if occluder == "grip" else None
+        for t in range(T):
+            cy, cx, bh, bw = boxes[t]
+            s = t / max(T - 1, 1)
+            frame = _read_image(frame_files[t], H, W)
+            if occluder in ("hand", "grip"):
+                size = 0.45 * min(bw, 1.6 * bh)
+                hx, hy = cx + side * ((0.3 - 0.6 * s) if held is None else held) * bw, cy + grip * bh
+                angle = 0.35 * np.sin(2 * np.pi * s + ph[0]) + (0 if side > 0 else np.pi / 8)
+                occ = hand_mask(hx, hy, size, angle, H, W)
+                ca, sa = np.cos(angle), np.sin(angle)
+                u = ((xx - hx) * ca + (yy - hy) * sa) / size  # the hand's own coordinates: the texture moves with it
+                v = (-(xx - hx) * sa + (yy - hy) * ca) / size
+                tex = cv2.remap(skin, (((u * 0.5 + 0.5) * 255) % 255).astype(np.float32),
+                                (((v * 0.5 + 0.5) * 255) % 255).astype(np.float32), cv2.INTER_LINEAR)
+                shade = np.clip(1.1 - 0.35 * (u * u + v * v), 0.6, 1.1)[..., None]
+                rgb = np.clip(tex * shade, 0, 1)
+            else:
+                u = cx + 0.3 * bw * np.sin(2 * np.pi * 4.0 * s + ph[0])
+                scale = 0.85 * bh * z / f / 1.4  # the figure is about 1.4 units tall at scale 1
+                root = np.array([(u - W / 2) * z / f, (cy - H / 2) * z / f, z])
+                rgb, mat = render(figure_parts(root, scale, 2 * np.pi * 2 * s + ph[1],
+                                               0.5 + 0.5 * np.sin(2 * np.pi * s + ph[2])), textures, K, H, W)
+                occ = mat >= SHIRT
+            composite = np.where(occ[..., None], (rgb * 255).round().astype(np.uint8), frame)
+            name = frame_name(t)
+            _write_png(out / "frames" / name, composite)
+            _write_png(out / "masks" / "target" / name, masks[t] & ~occ)
+            _write_png(out / "masks" / "occluder" / name, occ)
+            _write_png(out / "gt" / "amodal" / name, masks[t])
+            _write_png(out / "gt" / "target_rgb" / name, frame)
+            stats.append(float((masks[t] & occ).sum() / max(masks[t].sum(), 1)))
+        name = f"{frames_dir.parent.name}-{occluder}{seed}"
+        (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": fps, "name": name,
+                                                   "occlusion_ratio": [round(r, 4) for r in stats]}))
+    return final

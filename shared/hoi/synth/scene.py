@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -171,9 +172,19 @@ def _write_png(path: Path, img) -> None:
     path.write_bytes(encode_png(img))
 
 
-def _fresh(out: Path, sources: tuple[Path, ...] = ()) -> Path:
-    """`out`, made empty for a new sequence. Only a new or empty folder, or an earlier sequence of hoi synth's, is
-    taken: anything else (a project's folder, the footage --from-video reads) is refused before a file is touched."""
+# what hoi synth writes at the top of a sequence (one target, or several): an earlier sequence holding anything else
+# (a user's notes, a .git) is refused, not deleted with it
+SEQUENCE_NAMES = {"meta.json", "camera.json", "camera", "frames", "masks", "gt", "points", "body.npz"}
+
+
+@contextmanager
+def staged_sequence(out: Path, sources: tuple[Path, ...] = ()):
+    """A staging folder beside `out` for a new sequence, which takes out's place when the block ends; an error or
+    Ctrl-C in it leaves out as it was. Only a new or empty folder, or an earlier sequence of hoi synth's holding
+    only what it writes, is taken: anything else (a project's folder, the footage --from-video reads) is refused
+    before a file is touched."""
+    from ..contract import _is_mount, _litter, _staged, put_in_place, staging_dir
+
     out = Path(out)
     if out.is_symlink() or (out.exists() and not out.is_dir()):
         raise InputError(f"{out}: not a directory; name a new or empty one for the sequence")
@@ -181,13 +192,25 @@ def _fresh(out: Path, sources: tuple[Path, ...] = ()) -> Path:
         s, d = Path(src).resolve(), out.resolve()
         if d == s or d in s.parents:
             raise InputError(f"{out}: holds the footage {src}; writing the sequence there would replace it")
-    if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
-        if not _earlier_sequence(out):
-            raise InputError(f"{out}: not empty and not an earlier sequence of hoi synth's (meta.json with its "
-                             "occlusion_ratio, and gt/); the sequence replaces its folder whole, so name a new one")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    if out.is_dir() and (_is_mount(out) or out.resolve() in (Path.cwd(), *Path.cwd().parents)):
+        raise InputError(f"{out}: a mount point or the current directory, which the sequence cannot replace as it "
+                         f"replaces its folder whole; name a folder inside it, e.g. {out / 'seq'}")
+    names = sorted(p.name for p in out.iterdir() if not _litter(p.name)) if out.is_dir() else []
+    if names and not _earlier_sequence(out):
+        raise InputError(f"{out}: not empty and not an earlier sequence of hoi synth's (meta.json with its "
+                         "occlusion_ratio, and gt/); the sequence replaces its folder whole, so name a new one")
+    others = [n + ("/" if (out / n).is_dir() else "") for n in names if n not in SEQUENCE_NAMES]
+    if others:
+        raise InputError(f"{out}: an earlier sequence that also holds {', '.join(others)}, which hoi synth does "
+                         "not write; replacing the folder would delete them, so move them or name a new folder")
+    stage = staging_dir(out)
+    _staged.add(stage)
+    try:
+        yield stage
+        put_in_place(stage, out)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+        _staged.discard(stage)
 
 
 def _earlier_sequence(out: Path) -> bool:
@@ -229,66 +252,67 @@ def synth_sequence(out: str | Path, frames: int = 48, seed: int = 0, size: tuple
     prompt = prompt or ("a box" if target == "object" else "a person")
     human = target == "human"
 
-    out = _fresh(out)
-    H, W = size
-    rng = np.random.default_rng(seed)
-    f = 1.1 * W
-    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
-    box = rng.uniform([0.7, 0.55, 0.4], [0.9, 0.7, 0.55])
-    textures = scene_textures(rng)
-    z_bg, z_obj, z_fig = (9.0, 2.3, 3.2) if human else (9.0, 3.2, 2.3)
-    if human:  # a smaller box, held in front of the figure: it hides part of the body, not all of it
-        box = box * 0.6
-    bg = background_part(H, W, f, z_bg)
-    ph = rng.uniform(0, 2 * np.pi, 6)
-    surface = sample_box_surface(box, 3000, rng)
-    # the estimator's errors from a generator of their own, so the frames do not depend on `points`
-    estimated = estimated_points(surface, np.random.default_rng([seed, 3]))
-    poses, stats, body = [], [], []
-    span = 0.5 * z_obj * W / (2 * f)
-    for t in range(frames):
-        s = t / max(frames - 1, 1)
-        # mostly frontal, as a carried box is: in-plane turns and a mild out-of-plane swing
-        R = rotation(0.2 + 0.15 * np.sin(2 * np.pi * 0.7 * s + ph[0]), 0.1 * np.sin(2 * np.pi * 0.5 * s + ph[1]),
-                     0.25 * np.sin(2 * np.pi * 0.6 * s + ph[2]))
-        tr = np.array([span * (2 * s - 1), 0.15 * np.sin(2 * np.pi * s + ph[3]), z_obj + 0.3 * np.sin(2 * np.pi * s)])
-        pose = _T(R, tr)
-        poses.append(pose)
-        obj = _box_part(box, pose, OBJECT)
-        # the figure walks with the object, drifting across it so the hidden part changes
-        fig_x = tr[0] * z_fig / z_obj + 0.3 * np.sin(2 * np.pi * 4.0 * s + ph[4])
-        fig = figure_parts(np.array([fig_x, 0.1, z_fig]), 1.0, 2 * np.pi * 2.0 * s + ph[5],
-                           reach=0.5 + 0.5 * np.sin(2 * np.pi * 0.9 * s + ph[4]))
-        rgb, mat = render([bg, obj] + fig, textures, K, H, W)
-        body.append(np.concatenate([p.verts for p in fig]))
+    final = Path(out)
+    with staged_sequence(final) as out:
+        H, W = size
+        rng = np.random.default_rng(seed)
+        f = 1.1 * W
+        K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+        box = rng.uniform([0.7, 0.55, 0.4], [0.9, 0.7, 0.55])
+        textures = scene_textures(rng)
+        z_bg, z_obj, z_fig = (9.0, 2.3, 3.2) if human else (9.0, 3.2, 2.3)
+        if human:  # a smaller box, held in front of the figure: it hides part of the body, not all of it
+            box = box * 0.6
+        bg = background_part(H, W, f, z_bg)
+        ph = rng.uniform(0, 2 * np.pi, 6)
+        surface = sample_box_surface(box, 3000, rng)
+        # the estimator's errors from a generator of their own, so the frames do not depend on `points`
+        estimated = estimated_points(surface, np.random.default_rng([seed, 3]))
+        poses, stats, body = [], [], []
+        span = 0.5 * z_obj * W / (2 * f)
+        for t in range(frames):
+            s = t / max(frames - 1, 1)
+            # mostly frontal, as a carried box is: in-plane turns and a mild out-of-plane swing
+            R = rotation(0.2 + 0.15 * np.sin(2 * np.pi * 0.7 * s + ph[0]), 0.1 * np.sin(2 * np.pi * 0.5 * s + ph[1]),
+                         0.25 * np.sin(2 * np.pi * 0.6 * s + ph[2]))
+            tr = np.array([span * (2 * s - 1), 0.15 * np.sin(2 * np.pi * s + ph[3]), z_obj + 0.3 * np.sin(2 * np.pi * s)])
+            pose = _T(R, tr)
+            poses.append(pose)
+            obj = _box_part(box, pose, OBJECT)
+            # the figure walks with the object, drifting across it so the hidden part changes
+            fig_x = tr[0] * z_fig / z_obj + 0.3 * np.sin(2 * np.pi * 4.0 * s + ph[4])
+            fig = figure_parts(np.array([fig_x, 0.1, z_fig]), 1.0, 2 * np.pi * 2.0 * s + ph[5],
+                               reach=0.5 + 0.5 * np.sin(2 * np.pi * 0.9 * s + ph[4]))
+            rgb, mat = render([bg, obj] + fig, textures, K, H, W)
+            body.append(np.concatenate([p.verts for p in fig]))
+            if human:
+                gt_rgb, gt_mat = render([bg] + fig, textures, K, H, W)
+                amodal, visible, occluder = gt_mat >= SHIRT, mat >= SHIRT, mat == OBJECT
+            else:
+                gt_rgb, gt_mat = render([bg, obj], textures, K, H, W)
+                amodal, visible, occluder = gt_mat == OBJECT, mat == OBJECT, mat >= SHIRT
+            name = frame_name(t)
+            _write_png(out / "frames" / name, (rgb * 255).round().astype(np.uint8))
+            _write_png(out / "masks" / "target" / name, visible)
+            _write_png(out / "masks" / "occluder" / name, occluder)
+            _write_png(out / "gt" / "amodal" / name, amodal)
+            _write_png(out / "gt" / "target_rgb" / name, (gt_rgb * 255).round().astype(np.uint8))
+            if not human:
+                for d, pts in (("points", estimated if points == "estimated" else surface), ("gt/points", surface)):
+                    (out / d).mkdir(parents=True, exist_ok=True)
+                    PointCloud(pts).export(out / d / f"{t:05d}.ply")
+            stats.append(1 - visible.sum() / max(amodal.sum(), 1))
         if human:
-            gt_rgb, gt_mat = render([bg] + fig, textures, K, H, W)
-            amodal, visible, occluder = gt_mat >= SHIRT, mat >= SHIRT, mat == OBJECT
-        else:
-            gt_rgb, gt_mat = render([bg, obj], textures, K, H, W)
-            amodal, visible, occluder = gt_mat == OBJECT, mat == OBJECT, mat >= SHIRT
-        name = frame_name(t)
-        _write_png(out / "frames" / name, (rgb * 255).round().astype(np.uint8))
-        _write_png(out / "masks" / "target" / name, visible)
-        _write_png(out / "masks" / "occluder" / name, occluder)
-        _write_png(out / "gt" / "amodal" / name, amodal)
-        _write_png(out / "gt" / "target_rgb" / name, (gt_rgb * 255).round().astype(np.uint8))
-        if not human:
-            for d, pts in (("points", estimated if points == "estimated" else surface), ("gt/points", surface)):
-                (out / d).mkdir(parents=True, exist_ok=True)
-                PointCloud(pts).export(out / d / f"{t:05d}.ply")
-        stats.append(1 - visible.sum() / max(amodal.sum(), 1))
-    if human:
-        poses = [np.eye(4)] * frames
-        faces = np.concatenate([p.faces + 24 * i for i, p in enumerate(fig)])  # every part is a 24-vertex box
-        exact = np.array(body, np.float32)
-        given = estimated_body(exact, np.random.default_rng([seed, 5])) if points == "estimated" else exact
-        np.savez(out / "body.npz", vertices=given, faces=faces.astype(np.int32))
-        (out / "gt").mkdir(exist_ok=True)
-        np.savez(out / "gt" / "body.npz", vertices=exact, faces=faces.astype(np.int32))
-    (out / "camera.json").write_text(json.dumps({"K": K.tolist(), "poses": [p.tolist() for p in poses],
-                                                 "points_frame": "object"}))
-    name = f"synth-{seed}" if not human else f"synth-human-{seed}"
-    (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": 15, "name": name,
-                                               "occlusion_ratio": [round(float(r), 4) for r in stats]}))
-    return out
+            poses = [np.eye(4)] * frames
+            faces = np.concatenate([p.faces + 24 * i for i, p in enumerate(fig)])  # every part is a 24-vertex box
+            exact = np.array(body, np.float32)
+            given = estimated_body(exact, np.random.default_rng([seed, 5])) if points == "estimated" else exact
+            np.savez(out / "body.npz", vertices=given, faces=faces.astype(np.int32))
+            (out / "gt").mkdir(exist_ok=True)
+            np.savez(out / "gt" / "body.npz", vertices=exact, faces=faces.astype(np.int32))
+        (out / "camera.json").write_text(json.dumps({"K": K.tolist(), "poses": [p.tolist() for p in poses],
+                                                     "points_frame": "object"}))
+        name = f"synth-{seed}" if not human else f"synth-human-{seed}"
+        (out / "meta.json").write_text(json.dumps({"prompt": prompt, "fps": 15, "name": name,
+                                                   "occlusion_ratio": [round(float(r), 4) for r in stats]}))
+    return final
