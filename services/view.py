@@ -182,6 +182,18 @@ def cmd_view(args) -> int:
     return 0
 
 
+def _port(text: str) -> int:
+    import argparse
+
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is a whole number from 1 to 65535 (0: a free one), not {text!r}")
+    return port
+
+
 def add_commands(sub, bench) -> None:
     v = sub.add_parser("view", help="show a `hoi run` output in the browser: the result and 3D views, no services",
                        description="Serve OUT (a `hoi run` output directory) with the job service's web page: the "
@@ -191,6 +203,6 @@ def add_commands(sub, bench) -> None:
     v.add_argument("out", help="output directory of `hoi run` (or of `hoi jobs fetch`)")
     v.add_argument("--input", metavar="DIR", help="the input OUT was made from, to show beside it (default: the one "
                    "OUT's manifest names; a fetched job's names none)")
-    v.add_argument("--port", type=int, default=0, help="port to listen on (default: a free one)")
+    v.add_argument("--port", type=_port, default=0, help="port to listen on, 1 to 65535 (default: a free one)")
     v.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     v.set_defaults(func=cmd_view)

@@ -1,4 +1,5 @@
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -272,3 +273,35 @@ def test_the_usual_slips_get_a_pointer(tiny_seq, tmp_path, capsys):
     for argv, message in cases:
         assert main([str(a) for a in argv]) == 2, argv
         assert message in capsys.readouterr().err, argv
+
+
+def test_outputs_and_sizes_that_cannot_be_written_are_refused_up_front(tiny_seq, tmp_path):
+    """helper-26's sweep: hoi render printed "4 frames of object.splat -> OUT" and wrote nothing for a folder, another
+    extension, a missing parent or --fps 0; a name that is not UTF-8 crashed OpenCV (rc 139); --size 20000x20000
+    grew to 24 GB before the OOM killer; --port 99999 was a traceback."""
+    (tmp_path / "folder").mkdir()
+    render = ("render", tmp_path / "object.splat", "--poses", tiny_seq / "camera.json", "--quiet", "--out")
+    for out, said in ((tmp_path / "folder", "--out is a .mp4 file"), (tmp_path / "x.txt", "--out is a .mp4 file"),
+                      (tmp_path / "absent" / "x.mp4", "no such folder to hold --out")):
+        r = _hoi(*render, out)
+        assert r.returncode == 2 and said in r.stderr and "Traceback" not in r.stderr, r.stderr
+    for args, said in ((("--fps", "0"), "a frame rate is a number > 0"), (("--size", "20000x20000"), "over the limit")):
+        r = _hoi(*render, tmp_path / "x.mp4", *args)
+        assert r.returncode == 2 and said in r.stderr, r.stderr
+    assert not list(tmp_path.glob("x*"))
+    r = _hoi("synth", tmp_path / "s", "--size", "100000x100000")
+    assert r.returncode == 2 and "over the limit of 16777216 (4096x4096)" in r.stderr and not (tmp_path / "s").exists()
+    r = subprocess.run([sys.executable, "-m", "hoi.cli", "run", str(tiny_seq), "--out", os.fsencode(tmp_path) + b"/o\xff",
+                        "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2 and "the name is not valid UTF-8" in r.stderr, r.stderr
+    r = _hoi("view", tmp_path, "--port", "99999")
+    assert r.returncode == 2 and "a port is a whole number from 1 to 65535" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_models_pull_offline_into_a_folder_with_files_is_an_error(tmp_path):
+    """Offline, huggingface_hub's snapshot_download returns a non-empty local_dir as if fetched: pull printed
+    "sd-inpainting -> DIR" and exited 0 with nothing downloaded. HF_HUB_OFFLINE: the test never downloads."""
+    pytest.importorskip("huggingface_hub")
+    (tmp_path / "notes.txt").write_text("mine")
+    r = _hoi("models", "pull", "sd-inpainting", tmp_path, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert r.returncode == 2 and "cannot fetch sd-inpainting" in r.stderr and "Offline?" in r.stderr, r.stdout + r.stderr

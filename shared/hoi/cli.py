@@ -43,7 +43,13 @@ def _size(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"size must look like 854x480, not {text!r}") from None
     if w < 1 or h < 1:
         raise argparse.ArgumentTypeError(f"size must be at least 1x1, not {text!r}")
+    if w * h > MAX_SIZE_PIXELS:  # 100000x100000 asked numpy for 74 GiB; 20000x20000 grew to 24 GB before the OOM killer
+        raise argparse.ArgumentTypeError(f"size {text!r} is {w * h} pixels, over the limit of {MAX_SIZE_PIXELS} "
+                                         "(4096x4096)")
     return h, w
+
+
+MAX_SIZE_PIXELS = 4096 * 4096  # the service's HOI_MAX_FRAME_PIXELS default
 
 
 def _whole(least: int, what: str):
@@ -215,6 +221,22 @@ def _read_splat_file(path: Path):
     return read_splat(path) if path.suffix == ".splat" else read_ply(path)
 
 
+def _video_out(out: Path, also: tuple[str, ...] = ()) -> Path:
+    """--out of hoi render, checked before any work: OpenCV's writer writes nothing, and says nothing, for a folder,
+    another extension or a missing parent, and crashes on a name that is not UTF-8."""
+    from .contract import check_path_encodes
+
+    check_path_encodes(out)
+    kinds = " or ".join((".mp4",) + also)
+    if out.suffix.lower() not in (".mp4",) + also:
+        raise InputError(f"{out}: --out is a {kinds} file")
+    if out.is_dir():
+        raise InputError(f"{out}: a directory; --out is a {kinds} file")
+    if not out.parent.is_dir():
+        raise InputError(f"{out.parent}: no such folder to hold --out")
+    return out
+
+
 def cmd_render(args) -> int:
     from .splat.reconstruction import render_trajectory
 
@@ -226,13 +248,15 @@ def cmd_render(args) -> int:
             raise ValueError("--object needs --poses camera.json: the object splat's poses in the avatar's scene")
         k_file = args.camera or args.poses
         obj = (_read_splat_file(Path(args.object)), _camera_file(args.poses)) if args.object else None
-        print(render_avatar_command(path, args.body, _camera_file(k_file) if k_file else None, obj, Path(args.out),
+        out = _video_out(Path(args.out), also=(".ply", ".splat"))
+        print(render_avatar_command(path, args.body, _camera_file(k_file) if k_file else None, obj, out,
                                     args.size, args.fps, args.frame, progress=not args.quiet))
         return 0
     if args.body or args.object or args.camera:
         raise ValueError("--body, --camera and --object go with an avatar (avatar.npz); a splat takes --poses")
     if not args.poses:
         raise ValueError("rendering a splat needs --poses camera.json")
+    _video_out(Path(args.out))
     g = _read_splat_file(path)
     cam = _camera_file(args.poses)
     n = len(cam.poses)
@@ -544,7 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "pose is written (default 0)")
     rd.add_argument("--out", required=True, help="video file (.mp4); for an avatar also a posed splat (.ply, .splat)")
     rd.add_argument("--size", type=_size, help="WxH (default: twice the principal point)")
-    rd.add_argument("--fps", type=float, default=15.0)
+    rd.add_argument("--fps", type=_fps, default=15.0, help="frames per second of the video (default 15)")
     rd.add_argument("--quiet", action="store_true")
     rd.set_defaults(func=cmd_render)
 

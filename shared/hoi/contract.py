@@ -922,6 +922,16 @@ def _not_written_by_a_run(out: Path) -> list[str]:
     return found
 
 
+def check_path_encodes(path: Path) -> None:
+    """OpenCV takes file names as UTF-8: a name that is not (bytes a shell passed through) crashed its video writer
+    with a segmentation fault."""
+    try:
+        os.fspath(path).encode("utf-8")
+    except UnicodeEncodeError:
+        raise InputError(f"{os.fsdecode(path)!a}: the name is not valid UTF-8; name the file or folder in UTF-8") \
+            from None
+
+
 def _is_mount(d: Path) -> bool:
     """os.path.ismount compares devices, so it misses the bind mount of a folder of the same file system (`docker run
     -v ./out:/out`); Linux lists every mount point in /proc/self/mountinfo (its fifth field, octal-escaped)."""
@@ -942,6 +952,7 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
     """An output directory is replaced whole, so it may only be new, empty (file browsers' litter aside), or an
     earlier output (its manifest.json) holding only what a run writes: never a file, a link, a folder of other things,
     the input or a folder that holds it, nor a folder that cannot be replaced (a mount point, the current one)."""
+    check_path_encodes(out)
     if out.is_symlink():
         raise InputError(f"{out}: a symbolic link; name the directory it points to, or a new one")
     if out.exists() and not out.is_dir():

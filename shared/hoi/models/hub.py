@@ -114,9 +114,12 @@ def pull(name: str, out: str | Path) -> Path:
     try:
         if source == "hf":
             try:
-                from huggingface_hub import snapshot_download
+                from huggingface_hub import model_info, snapshot_download
             except ImportError:
                 raise ValueError("downloading needs huggingface_hub: pip install 'hoi-amodal[diffusion]'") from None
+            # offline, snapshot_download returns a non-empty local_dir as if it had fetched it (with a warning):
+            # asking the hub first makes that the clear error below
+            model_info(ref)
             return Path(snapshot_download(repo_id=ref, local_dir=str(out)))
         try:
             from torchvision.models import optical_flow

@@ -269,6 +269,8 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
 
     h, w = frames[0].shape[:2]
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w + w % 2, h + h % 2))  # preview_frame's
+    if not vw.isOpened():
+        raise OSError(f"{path}: OpenCV cannot write an mp4 video there")
     try:
         for f in frames:
             rgba = f.copy()
