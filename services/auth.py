@@ -236,6 +236,23 @@ def _redis_errors(cmd):
     return run
 
 
+def _at_least_one(text: str) -> int:
+    """A tenant's limit: 0 or less would let it submit nothing (-1 was taken, and 0 listed as the default)."""
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"a limit is a whole number >= 1, not {text!r}")
+    return n
+
+
+def _or_default(limit) -> str:
+    return "default" if limit is None else str(limit)
+
+
 def _cmd_create(args) -> int:
     key = create(args.name, args.grant, args.jobs_in_flight, args.frames_per_day)
     print(f"tenant {args.name} created; its API key (shown only now, only its SHA-256 is kept):\n{key}")
@@ -252,7 +269,7 @@ def _cmd_list(args) -> int:
     for r in rows:
         created = dt.datetime.fromtimestamp(r["created"], dt.timezone.utc).isoformat(timespec="seconds")
         print(f"{r['name']:<24} key {r['key_id']}…  created {created}  jobs in flight "
-              f"{r['jobs_in_flight'] or 'default'}  frames/day {r['frames_per_day'] or 'default'}  "
+              f"{_or_default(r['jobs_in_flight'])}  frames/day {_or_default(r['frames_per_day'])}  "
               f"grants {' '.join(r['grants'])}")
     return 0
 
@@ -274,9 +291,9 @@ def add_commands(sub, bench) -> None:
     c.add_argument("--grant", action="append", default=[], metavar="PREFIX",
                    help="also let it read s3:// input under this key prefix of the bucket (repeatable; its own "
                         "uploads/NAME/ is always granted)")
-    c.add_argument("--jobs-in-flight", type=int, help="its limit of queued + running jobs "
+    c.add_argument("--jobs-in-flight", type=_at_least_one, help="its limit of queued + running jobs "
                    "(default HOI_TENANT_JOBS_IN_FLIGHT)")
-    c.add_argument("--frames-per-day", type=int, help="its limit of frames per UTC day "
+    c.add_argument("--frames-per-day", type=_at_least_one, help="its limit of frames per UTC day "
                    "(default HOI_TENANT_FRAMES_PER_DAY)")
     c.set_defaults(func=_redis_errors(_cmd_create))
     ls = ks.add_parser("list", help="tenants, with a key id (the digest's start), never the key")

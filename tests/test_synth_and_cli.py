@@ -305,3 +305,17 @@ def test_models_pull_offline_into_a_folder_with_files_is_an_error(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     r = _hoi("models", "pull", "sd-inpainting", tmp_path, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert r.returncode == 2 and "cannot fetch sd-inpainting" in r.stderr and "Offline?" in r.stderr, r.stdout + r.stderr
+
+
+def test_an_empty_splat_a_json_path_that_cannot_be_written_and_a_limit_under_one_are_refused(tiny_seq, tmp_path):
+    (tmp_path / "zero.splat").write_bytes(b"")
+    r = _hoi("render", tmp_path / "zero.splat", "--poses", tiny_seq / "camera.json", "--out", tmp_path / "z.mp4")
+    assert r.returncode == 2 and "zero.splat: an empty file, no splats" in r.stderr and not (tmp_path / "z.mp4").exists()
+    # checked before the scoring, not after it
+    for given, said in (("", "--json: an empty path"), (str(tmp_path), "a directory; --json names the file"),
+                        (str(tmp_path / "absent" / "s.json"), "no such folder to hold --json's file")):
+        r = _hoi("eval", tiny_seq, tmp_path / "no-output", "--json", given)
+        assert r.returncode == 2 and said in r.stderr and "no such output directory" not in r.stderr, r.stderr
+    for limit in ("0", "-1"):  # a tenant that could submit nothing; 0 was listed as the default
+        r = _hoi("keys", "create", "t", "--jobs-in-flight", limit)
+        assert r.returncode == 2 and "a limit is a whole number >= 1" in r.stderr, r.stderr

@@ -710,6 +710,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _json_out(given: str) -> None:
+    path = Path(given)
+    if not given.strip():
+        raise InputError("--json: an empty path; name the file the results go to")
+    if path.is_dir():
+        raise InputError(f"{path}: a directory; --json names the file the results go to")
+    if not path.parent.is_dir():
+        raise InputError(f"{path.parent}: no such folder to hold --json's file")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if argv is None and args.command in ("run", "synth"):  # on the command line (a caller keeps its signals); both
@@ -721,6 +731,9 @@ def main(argv=None) -> int:
         signal.signal(signal.SIGTERM, interrupted)
         signal.signal(signal.SIGINT, interrupted)
     try:
+        if isinstance(getattr(args, "json", None), str):  # a file (not keys list's flag), checked before the work
+            # (a scoring, a benchmark) whose results it holds
+            _json_out(args.json)
         return args.func(args)
     except (InputError, ValueError, OSError, RuntimeError) as e:  # OSError: a full disk, a read-only folder
         print(f"hoi {args.command}: error: {e}", file=sys.stderr)

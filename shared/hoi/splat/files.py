@@ -92,6 +92,8 @@ def write_splat(g: Gaussians, path: str | Path) -> None:
 
 def read_splat(path: str | Path) -> Gaussians:
     raw = Path(path).read_bytes()
+    if not raw:
+        raise ValueError(f"{path}: an empty file, no splats")
     if len(raw) % SPLAT_DTYPE.itemsize:
         raise ValueError(f"{path}: {len(raw)} bytes is not a whole number of 32-byte splats")
     a = np.frombuffer(raw, SPLAT_DTYPE)
