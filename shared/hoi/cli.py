@@ -290,24 +290,32 @@ def cmd_synth(args) -> int:
     from .synth.from_video import synth_from_video
     from .synth.scene import synth_sequence
 
+    # an option of the other kind of sequence is refused, not ignored (the output was the default's, byte for byte)
+    procedural = [o for o, v in (("--size", args.size), ("--target", args.target), ("--targets", args.targets),
+                                 ("--points", args.points)) if v is not None]
     if args.from_video:
+        if procedural:
+            raise ValueError(f"{', '.join(procedural)}: for a procedural sequence; --from-video takes the footage's "
+                             "size and its one target")
         frames, masks = args.from_video
         out = synth_from_video(frames, masks, args.out, seed=args.seed, max_frames=args.frames,
-                               occluder=args.occluder,  # synth_from_video's defaults where not given
-                               **{k: v for k, v in (("prompt", args.prompt), ("fps", args.fps)) if v is not None})
-    elif args.prompt is not None or args.fps is not None:
-        raise ValueError("--prompt and --fps go with --from-video (a procedural sequence has its own)")
-    elif min(args.size) < MIN_FRAME_SIDE:  # a sequence hoi run would refuse
+                               **{k: v for k, v in (("prompt", args.prompt), ("fps", args.fps),
+                                                    ("occluder", args.occluder)) if v is not None})
+    elif args.prompt is not None or args.fps is not None or args.occluder is not None:
+        raise ValueError("--prompt, --fps and --occluder go with --from-video (a procedural sequence has its own)")
+    elif args.targets and args.target:
+        raise ValueError("--target or --targets, not both")
+    elif min(args.size or (240, 320)) < MIN_FRAME_SIDE:  # a sequence hoi run would refuse
         raise ValueError(f"--size {args.size[1]}x{args.size[0]}: hoi run needs at least {MIN_FRAME_SIDE} pixels on "
                          "each side")
     elif args.targets:
         from .synth.multi import synth_targets
 
         out = synth_targets(args.out, kinds=args.targets.split(","), frames=args.frames or 48, seed=args.seed,
-                            size=args.size, points=args.points)
+                            size=args.size or (240, 320), points=args.points or "estimated")
     else:
-        out = synth_sequence(args.out, frames=args.frames or 48, seed=args.seed, size=args.size, target=args.target,
-                             points=args.points)
+        out = synth_sequence(args.out, frames=args.frames or 48, seed=args.seed, size=args.size or (240, 320),
+                             target=args.target or "object", points=args.points or "estimated")
     meta = json.loads((Path(out) / "meta.json").read_text())
     ratios = meta["occlusion_ratio"] if "targets" in meta else {"the target": meta["occlusion_ratio"]}
     for name, r in ratios.items():
@@ -579,10 +587,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=_count, help="number of frames (default 48; with --from-video: all)")
     s.add_argument("--seed", type=_seed, default=0, help="draws the scene, or with --from-video the composited "
                    "occluder's track and textures (default 0)")
-    s.add_argument("--size", type=_size, default=(240, 320), help="WxH of a procedural sequence (default 320x240)")
+    s.add_argument("--size", type=_size, help="WxH of a procedural sequence (default 320x240)")
     s.add_argument("--from-video", nargs=2, metavar=("FRAMES", "MASKS"),
                    help="directories of real frames and target masks (0/255 PNG)")
-    s.add_argument("--target", choices=("object", "human"), default="object",
+    s.add_argument("--target", choices=("object", "human"),
                    help="procedural: the box is the target, carried by the figure (default), or the figure is the "
                    "target, hidden by the box it holds (non-rigid; its posed mesh per frame as body.npz, camera.json with "
                    "identity poses, no points/)")
@@ -590,11 +598,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="procedural: several targets in one sequence, the multi-target layout: the box (hidden by "
                    "the forearms that carry it) and the figure (hidden by the box), each with its own masks/NAME/, "
                    "gt/NAME/ and camera/NAME.json (box: points/box/; person: body/person.npz)")
-    s.add_argument("--points", choices=("estimated", "exact"), default="estimated",
+    s.add_argument("--points", choices=("estimated", "exact"),
                    help="procedural object: points/ with an estimator's errors (scale, offset, noise, a missing part; "
                    "the exact ones go to gt/points/) (default), or exact; procedural human: body.npz likewise (scale, "
                    "offset, per-frame jitter; the exact one in gt/body.npz)")
-    s.add_argument("--occluder", choices=("bars", "hand", "grip"), default="bars",
+    s.add_argument("--occluder", choices=("bars", "hand", "grip"),
                    help="with --from-video: 'bars', the articulated figure sweeping across the target (default); "
                    "'hand', a hand that grips the target, moves with it and slides slowly across it; 'grip', the "
                    "hand holding it at one place for the whole clip, so a part is never seen")

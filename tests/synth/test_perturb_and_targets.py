@@ -143,9 +143,13 @@ def test_synth_from_video_writes_the_prompt_and_frame_rate_it_is_given(tmp_path)
     assert (meta["prompt"], meta["fps"]) == ("a red box", 25.0)
     r = synth("--from-video", frames, masks, tmp_path / "out2", "--fps", "0")
     assert r.returncode == 2 and "a frame rate is a number > 0" in r.stderr and not (tmp_path / "out2").exists()
-    r = synth(tmp_path / "out3", "--prompt", "a box")
-    assert r.returncode == 2 and "--prompt and --fps go with --from-video" in r.stderr
-    assert not (tmp_path / "out3").exists()
+    for args, said in ((("--prompt", "a box"), "--prompt, --fps and --occluder go with --from-video"),
+                       (("--occluder", "hand"), "--prompt, --fps and --occluder go with --from-video"),
+                       (("--from-video", frames, masks, "--target", "human", "--size", "96x72"),
+                        "--size, --target: for a procedural sequence")):
+        r = synth(tmp_path / "out3", *args)  # refused, not ignored: the output was the default's, byte for byte
+        assert r.returncode == 2 and said in r.stderr, r.stderr
+        assert not (tmp_path / "out3").exists()
     defaults = synth_from_video(frames, masks, tmp_path / "out4")
     meta = json.loads((defaults / "meta.json").read_text())
     assert (meta["prompt"], meta["fps"]) == ("the target", 30.0)
