@@ -153,3 +153,9 @@ def test_synth_from_video_writes_the_prompt_and_frame_rate_it_is_given(tmp_path)
     defaults = synth_from_video(frames, masks, tmp_path / "out4")
     meta = json.loads((defaults / "meta.json").read_text())
     assert (meta["prompt"], meta["fps"]) == ("the target", 30.0)
+    other = tmp_path / "other-masks"  # another clip's masks, as many: paired by name, as the data contract does
+    other.mkdir()
+    for i, m in enumerate(sorted(masks.iterdir())):
+        (other / f"{10000 + i:05d}.png").write_bytes(m.read_bytes())
+    r = synth("--from-video", frames, other, tmp_path / "out5")
+    assert r.returncode == 2 and "10000.png: does not pair with frame 00000.png" in r.stderr, r.stderr

@@ -65,6 +65,9 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
         raise ValueError(f"{frames_dir}: no frames")
     if len(mask_files) != len(frame_files):
         raise ValueError(f"{masks_dir}: {len(mask_files)} masks for {len(frame_files)} frames")
+    for f, m in zip(frame_files, mask_files):  # as the data contract pairs them: a wrong folder is not taken
+        if f.stem != m.stem:
+            raise ValueError(f"{m}: does not pair with frame {f.name} (names must match)")
     final = Path(out)
     with staged_sequence(final, sources=(frames_dir, masks_dir)) as out:
         rng = np.random.default_rng(seed)
