@@ -169,17 +169,33 @@ def cmd_view(args) -> int:
     import uvicorn
 
     from .gateway.web import LOOPBACK_NAMES
-    from .stack import free_port
 
     app = make_app(args.out, local=args.host in LOOPBACK_NAMES, input_dir=args.input)
-    port = args.port or free_port()
+    sock = _listening(args.host, args.port)  # bound before the URL is printed: a script waiting for it gets one
+    port = sock.getsockname()[1]
     print(f"hoi view: {Path(args.out).resolve()} at http://{args.host}:{port}/#/jobs/{JOB_ID}  (Ctrl-C stops)",
           flush=True)
     if args.input is None and "input" not in json.loads((Path(args.out) / "manifest.json").read_text()):
         print(f"hoi view: {args.out}'s manifest names no input (a fetched job's does not), so the page shows no input "
               "frames; give them with --input DIR", file=sys.stderr, flush=True)
-    uvicorn.run(app, host=args.host, port=port, log_level="warning")
+    uvicorn.Server(uvicorn.Config(app, log_level="warning")).run(sockets=[sock])
     return 0
+
+
+def _listening(host: str, port: int):
+    """A socket bound to host:port (0: a free port): a host that does not resolve or a port in use is an error
+    here, not after the URL was printed."""
+    import socket
+
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
+                                                          flags=socket.AI_PASSIVE)[0]
+        sock = socket.socket(family, kind, proto)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+    except OSError as e:
+        raise InputError(f"--host {host} --port {port}: cannot listen there ({e.strerror or e})") from None
+    return sock
 
 
 def _port(text: str) -> int:

@@ -6,7 +6,7 @@ import cv2
 import httpx
 import numpy as np
 from conftest import video_clip
-from local_stack import hoi_view
+from local_stack import hoi, hoi_view
 from hoi.amodal.pipeline import run_sequence
 from hoi.contract import load_sequence
 
@@ -119,3 +119,17 @@ def test_a_fetched_output_shows_the_input_given_with_input(tiny_seq, tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert "8 frames of 128 x 96" in r.stderr and "made from an input of 16 frames of 128 x 96" in r.stderr
+
+
+def test_a_port_in_use_or_a_host_that_does_not_resolve_is_an_error_before_any_url(tiny_seq, tmp_path):
+    """The URL was printed first, then uvicorn failed to bind: a script waiting for that line got a dead address."""
+    import socket
+
+    run_sequence(tiny_seq, tmp_path)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        r = hoi("view", tmp_path, "--port", taken.getsockname()[1], timeout=60)
+    assert r.returncode == 2 and "cannot listen there" in r.stderr and "http://" not in r.stdout, r.stdout + r.stderr
+    r = hoi("view", tmp_path, "--host", "256.1.1.1", timeout=60)
+    assert r.returncode == 2 and "cannot listen there" in r.stderr and "http://" not in r.stdout, r.stdout + r.stderr
