@@ -79,14 +79,20 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
             loaded.update(key=(source, stamp), seq=load_sequence(source, check_masks=False, masks=False))
         return loaded["seq"]
 
-    if input_dir is not None:  # checked against what the output was made from, now, not on the first frame
-        input_dir = str(Path(input_dir).resolve())
-        given = input_sequence(input_dir)
+    def not_the_input(source: str, given) -> str | None:
+        """Why `given` is not the input OUT was made from (its frames' count and size), or None."""
         made = json.loads((out / "manifest.json").read_text())
         shape = [given.n_frames, given.height, given.width]
         if made.get("frames") and made.get("size") and shape != [made["frames"], *made["size"]]:
-            raise InputError(f"{input_dir}: {given.n_frames} frames of {given.width} x {given.height}, but {out} was "
-                             f"made from an input of {made['frames']} frames of {made['size'][1]} x {made['size'][0]}")
+            return (f"{source}: {given.n_frames} frames of {given.width} x {given.height}, but {out} was made from "
+                    f"an input of {made['frames']} frames of {made['size'][1]} x {made['size'][0]}")
+        return None
+
+    if input_dir is not None:  # checked against what the output was made from, now, not on the first frame
+        input_dir = str(Path(input_dir).resolve())
+        wrong = not_the_input(input_dir, input_sequence(input_dir))
+        if wrong:
+            raise InputError(wrong)
     app = FastAPI(title=f"hoi view {out}", description="A `hoi run` output directory, read-only, through the job "
                   "service's routes (one job, 'local').", docs_url=None, redoc_url=None)
     if local:  # before secure, which then wraps its refusals in the same headers
@@ -156,6 +162,9 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
                 seq = input_sequence(source)
             except Exception as e:
                 raise HTTPException(404, f"the input {source!r} this output was made from can't be read: {e}") from None
+            wrong = not_the_input(source, seq)  # the manifest's input, changed since the run
+            if wrong:
+                raise HTTPException(409, f"{wrong}: it changed since; start `hoi view` with --input DIR")
             if not 0 <= t < seq.n_frames:
                 raise HTTPException(404, f"the input has frames 0..{seq.n_frames - 1}, not {t}")
             if seq.frame_files is not None:

@@ -33,14 +33,18 @@ def test_view_serves_a_video_inputs_frames_in_any_order_and_at_once(tiny_seq, tm
         r = httpx.get(f"{base}/v1/jobs/local/input/frames/16", timeout=30)
         assert r.status_code == 404 and "frames 0..15" in r.json()["detail"]
         # the input changed since it was loaded: read again, not the frames of before
-        vw = cv2.VideoWriter(str(clip / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, expected[0].shape[1::-1])
-        for t in range(8):
-            vw.write(cv2.cvtColor(np.ascontiguousarray(expected[t][::-1]), cv2.COLOR_RGB2BGR))
-        vw.release()
+        def rewrite(n):
+            vw = cv2.VideoWriter(str(clip / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, expected[0].shape[1::-1])
+            for t in range(n):
+                vw.write(cv2.cvtColor(np.ascontiguousarray(expected[t][::-1]), cv2.COLOR_RGB2BGR))
+            vw.release()
+
+        rewrite(16)
         again = load_sequence(clip, check_masks=False, masks=False)
-        assert again.n_frames == 8 and np.array_equal(frame(3), again.frame(3))
-        r = httpx.get(f"{base}/v1/jobs/local/input/frames/10", timeout=30)
-        assert r.status_code == 404 and "frames 0..7" in r.json()["detail"]
+        assert again.n_frames == 16 and np.array_equal(frame(3), again.frame(3))
+        rewrite(8)  # no longer the input the output was made from: not served as if it were
+        r = httpx.get(f"{base}/v1/jobs/local/input/frames/3", timeout=30)
+        assert r.status_code == 409 and "8 frames of 128 x 96, but" in r.json()["detail"], r.text
 
 
 def test_the_page_runs_only_its_own_scripts_and_an_outputs_files_are_data(tiny_seq, tmp_path):
@@ -133,3 +137,19 @@ def test_a_port_in_use_or_a_host_that_does_not_resolve_is_an_error_before_any_ur
     assert r.returncode == 2 and "cannot listen there" in r.stderr and "http://" not in r.stdout, r.stdout + r.stderr
     r = hoi("view", tmp_path, "--host", "256.1.1.1", timeout=60)
     assert r.returncode == 2 and "cannot listen there" in r.stderr and "http://" not in r.stdout, r.stdout + r.stderr
+
+
+def test_an_input_changed_since_the_run_is_not_served_as_its_frames(tiny_seq, tmp_path):
+    """The manifest's input, rewritten since (another hoi synth into it): its frames were served beside the output
+    as if they were its input, where --input DIR checks the same thing and refuses."""
+    import shutil
+
+    from hoi.synth.scene import synth_sequence
+
+    seq, out = tmp_path / "seq", tmp_path / "out"
+    shutil.copytree(tiny_seq, seq)
+    run_sequence(seq, out)
+    synth_sequence(seq, frames=4, size=(120, 160), seed=5)
+    with hoi_view(out) as (_, base, _):
+        r = httpx.get(f"{base}/v1/jobs/local/input/frames/0", timeout=30)
+        assert r.status_code == 409 and "4 frames of 160 x 120, but" in r.json()["detail"], r.text
