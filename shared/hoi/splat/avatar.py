@@ -251,7 +251,7 @@ def train_avatar(views, vertices: list[np.ndarray], faces: np.ndarray, config: R
             with torch.no_grad():
                 _onto_triangles(params["means"], face_id, rest)
         if progress is not None:
-            progress(it, float(loss))
+            progress(it, float(loss.detach()))  # float() of a tensor that needs grad warns on every run
     seconds = time.perf_counter() - started
     out = Avatar(avatar.faces, avatar.rest_vertices, face_id,
                  Gaussians(**{k: v.detach() for k, v in params.items()}, degree=0))

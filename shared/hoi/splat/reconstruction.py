@@ -174,7 +174,7 @@ def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray 
                                                         degree=config.sh_degree), gen)
             params = _carry_optimizer(opt, new, origin)
         if progress is not None:
-            progress(it, float(loss))
+            progress(it, float(loss.detach()))  # float() of a tensor that needs grad warns on every run
     seconds = time.perf_counter() - started
     stats = {"iterations": config.iterations, "gaussians": len(params["means"]), "train_seconds": round(seconds, 2),
              "iterations_per_second": round(config.iterations / seconds, 2), "final_loss": float(np.mean(losses[-50:])),
