@@ -236,19 +236,6 @@ def _redis_errors(cmd):
     return run
 
 
-def _at_least_one(text: str) -> int:
-    """A tenant's limit: 0 or less would let it submit nothing (-1 was taken, and 0 listed as the default)."""
-    import argparse
-
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"a limit is a whole number >= 1, not {text!r}")
-    return n
-
-
 def _or_default(limit) -> str:
     return "default" if limit is None else str(limit)
 
@@ -282,6 +269,9 @@ def _cmd_revoke(args) -> int:
 
 
 def add_commands(sub, bench) -> None:
+    from hoi.cli import whole_number
+
+    _limit = whole_number("a limit", 1)  # 0 or less would let the tenant submit nothing
     k = sub.add_parser("keys", help="API keys of the job service's tenants (admin; talks to HOI_REDIS_URL)",
                        description="Each tenant has one API key, stored as its SHA-256 in Redis (HOI_REDIS_URL). "
                        "Clients send it as 'Authorization: Bearer KEY' on every /v1 request.")
@@ -291,9 +281,9 @@ def add_commands(sub, bench) -> None:
     c.add_argument("--grant", action="append", default=[], metavar="PREFIX",
                    help="also let it read s3:// input under this key prefix of the bucket (repeatable; its own "
                         "uploads/NAME/ is always granted)")
-    c.add_argument("--jobs-in-flight", type=_at_least_one, help="its limit of queued + running jobs "
+    c.add_argument("--jobs-in-flight", type=_limit, help="its limit of queued + running jobs "
                    "(default HOI_TENANT_JOBS_IN_FLIGHT)")
-    c.add_argument("--frames-per-day", type=_at_least_one, help="its limit of frames per UTC day "
+    c.add_argument("--frames-per-day", type=_limit, help="its limit of frames per UTC day "
                    "(default HOI_TENANT_FRAMES_PER_DAY)")
     c.set_defaults(func=_redis_errors(_cmd_create))
     ls = ks.add_parser("list", help="tenants, with a key id (the digest's start), never the key")

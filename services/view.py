@@ -207,19 +207,9 @@ def _listening(host: str, port: int):
     return sock
 
 
-def _port(text: str) -> int:
-    import argparse
-
-    try:
-        port = int(text)
-    except ValueError:
-        port = -1
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"a port is a whole number from 1 to 65535 (0: a free one), not {text!r}")
-    return port
-
-
 def add_commands(sub, bench) -> None:
+    from hoi.cli import whole_number
+
     v = sub.add_parser("view", help="show a `hoi run` output in the browser: the result and 3D views, no services",
                        description="Serve OUT (a `hoi run` output directory) with the job service's web page: the "
                        "input beside the completed target, the mask overlays, the manifest's figures, downloads, "
@@ -228,6 +218,7 @@ def add_commands(sub, bench) -> None:
     v.add_argument("out", help="output directory of `hoi run` (or of `hoi jobs fetch`)")
     v.add_argument("--input", metavar="DIR", help="the input OUT was made from, to show beside it (default: the one "
                    "OUT's manifest names; a fetched job's names none)")
-    v.add_argument("--port", type=_port, default=0, help="port to listen on, 1 to 65535 (default: a free one)")
+    v.add_argument("--port", type=whole_number("a port", 0, 65535), default=0,
+                   help="port to listen on (default 0: a free one)")
     v.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     v.set_defaults(func=cmd_view)

@@ -295,7 +295,7 @@ def test_outputs_and_sizes_that_cannot_be_written_are_refused_up_front(tiny_seq,
                         "--quiet"], capture_output=True, text=True)
     assert r.returncode == 2 and "the name is not valid UTF-8" in r.stderr, r.stderr
     r = _hoi("view", tmp_path, "--port", "99999")
-    assert r.returncode == 2 and "a port is a whole number from 1 to 65535" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "a port is a whole number from 0 to 65535" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_models_pull_offline_into_a_folder_with_files_is_an_error(tmp_path):

@@ -52,20 +52,21 @@ def _size(text: str) -> tuple[int, int]:
 MAX_SIZE_PIXELS = 4096 * 4096  # the service's HOI_MAX_FRAME_PIXELS default
 
 
-def _whole(least: int, what: str):
-    """An argparse type: a whole number of at least `least`."""
+def whole_number(what: str, least: int, most: int | None = None):
+    """An argparse type: a whole number from `least` (to `most`); `what` names it in the refusal."""
     def parse(text: str) -> int:
         try:
             n = int(text)
         except ValueError:
             n = least - 1
-        if n < least:
-            raise argparse.ArgumentTypeError(f"{what} is a whole number >= {least}, not {text!r}")
+        if n < least or (most is not None and n > most):
+            bound = f">= {least}" if most is None else f"from {least} to {most}"
+            raise argparse.ArgumentTypeError(f"{what} is a whole number {bound}, not {text!r}")
         return n
     return parse
 
 
-_count, _seed = _whole(1, "a count"), _whole(0, "a seed")
+_count, _seed = whole_number("a count", 1), whole_number("a seed", 0)
 
 
 def _fps(text: str) -> float:
