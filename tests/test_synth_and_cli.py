@@ -316,6 +316,13 @@ def test_an_empty_splat_a_json_path_that_cannot_be_written_and_a_limit_under_one
                         (str(tmp_path / "absent" / "s.json"), "no such folder to hold --json's file")):
         r = _hoi("eval", tiny_seq, tmp_path / "no-output", "--json", given)
         assert r.returncode == 2 and said in r.stderr and "no such output directory" not in r.stderr, r.stderr
+    # a camera file's problem in words, not as a KeyError's or TypeError's repr
+    for name, text, said in (("nop", '{"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}', "no field 'poses'"),
+                             ("list", "[1, 2]", "a JSON list, expected an object"),
+                             ("none", '{"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "poses": []}', "'poses' is empty")):
+        (tmp_path / f"{name}.json").write_text(text)
+        r = _hoi("render", tmp_path / "zero.splat", "--poses", tmp_path / f"{name}.json", "--out", tmp_path / "z.mp4")
+        assert r.returncode == 2 and said in r.stderr and "Error(" not in r.stderr, r.stderr
     for limit in ("0", "-1"):  # a tenant that could submit nothing; 0 was listed as the default
         r = _hoi("keys", "create", "t", "--jobs-in-flight", limit)
         assert r.returncode == 2 and "a limit is a whole number >= 1" in r.stderr, r.stderr

@@ -207,11 +207,7 @@ def _camera_file(path):
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such camera file")
-    try:
-        n = len(json.loads(path.read_text())["poses"])
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise InputError(f"{path}: expected {{\"K\": 3x3, \"poses\": [T x 4x4]}} ({e!r})") from None
-    return read_camera(path, n)
+    return read_camera(path, None)
 
 
 def _read_splat_file(path: Path):
@@ -258,8 +254,8 @@ def cmd_render(args) -> int:
     if not args.poses:
         raise ValueError("rendering a splat needs --poses camera.json")
     _video_out(Path(args.out))
-    g = _read_splat_file(path)
     cam = _camera_file(args.poses)
+    g = _read_splat_file(path)
     n = len(cam.poses)
     h, w = args.size or (int(round(2 * cam.K[1, 2])), int(round(2 * cam.K[0, 2])))  # as --help says
     render_trajectory(g, cam.K, cam.poses, (h, w), Path(args.out), args.fps, progress=not args.quiet)

@@ -837,17 +837,26 @@ def frames_from_video(seq: Sequence) -> None:
     seq.frame_files, seq._video = files, None
 
 
-def read_camera(path: Path, n: int, limits: Limits = DEFAULT_LIMITS) -> Camera:
+def read_camera(path: Path, n: int | None, limits: Limits = DEFAULT_LIMITS) -> Camera:
+    """camera.json: K and one pose per frame (n of them; None: as many as it holds, at least one)."""
     cam = read_json_file(path, limits)
+    expected = '{"K": 3x3, "poses": [T x 4x4]}'
+    if not isinstance(cam, dict):
+        raise InputError(f"{path}: a JSON {type(cam).__name__}, expected an object {expected}")
+    missing = [k for k in ("K", "poses") if k not in cam]
+    if missing:
+        raise InputError(f"{path}: no field {' or '.join(repr(k) for k in missing)}; expected {expected}")
     try:
         K = np.asarray(cam["K"], dtype=np.float64)
         poses = np.asarray(cam["poses"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise InputError(f"{path}: expected {{\"K\": 3x3, \"poses\": [T x 4x4]}} ({e!r})") from None
+    except (TypeError, ValueError) as e:  # ragged or not numbers
+        raise InputError(f"{path}: expected {expected}, numbers only ({e})") from None
     if K.shape != (3, 3):
         raise InputError(f"{path}: field 'K' has shape {K.shape}, expected 3x3")
-    if poses.shape != (n, 4, 4):
-        raise InputError(f"{path}: field 'poses' has shape {poses.shape}, expected ({n}, 4, 4)")
+    if n is None and len(poses) == 0:
+        raise InputError(f"{path}: field 'poses' is empty; expected one 4x4 pose per frame")
+    if poses.shape != (len(poses) if n is None else n, 4, 4):
+        raise InputError(f"{path}: field 'poses' has shape {poses.shape}, expected ({n or 'T'}, 4, 4)")
     if not np.isfinite(K).all():
         raise InputError(f"{path}: field 'K' holds NaN or infinity")
     if not np.isfinite(poses).all():
