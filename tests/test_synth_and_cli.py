@@ -73,6 +73,15 @@ def test_a_bar_without_a_terminal_writes_a_line_at_most_every_log_seconds():
     b.close()
     lines = f.getvalue().splitlines()
     assert len(lines) == 2 and "0/1000" in lines[0] and "1000/1000" in lines[1], lines
+    # several bars at once (hoi submit --wait has one a stage): tqdm stacked them by cursor escapes, which a log keeps
+    f = io.StringIO()
+    bars = [progress.bar(total=4, desc=name, file=f) for name in ("flow", "memory", "masking")]
+    for b in bars:
+        b.update(4)
+    for b in bars:
+        b.close()
+    assert "\x1b" not in f.getvalue() and "\r" not in f.getvalue(), repr(f.getvalue())
+    assert [line.split(":")[0] for line in f.getvalue().splitlines()] == ["flow", "memory", "masking"] * 2
 
 
 def test_run_says_which_of_frames_and_video_it_reads_and_eval_refuses_an_output_of_more_frames(tiny_seq, tmp_path):
