@@ -26,6 +26,8 @@ JOB_ID = "local"
 def _job(out: Path) -> dict:
     """The output's manifest, as GET /v1/jobs/{id} would describe the job."""
     path = out / "manifest.json"
+    if out.is_file():
+        raise InputError(f"{out}: a file; `hoi view` takes the output directory of `hoi run`")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; `hoi view` takes the output directory of `hoi run`")
     m = run_manifest(out)

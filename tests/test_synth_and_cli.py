@@ -101,6 +101,18 @@ def test_cli_bad_input_is_a_clear_error(tmp_path):
     (tmp_path / "in").mkdir()
     r = _hoi("run", tmp_path / "in", "--out", tmp_path / "out")
     assert r.returncode == 2 and "meta.json: missing" in r.stderr and "Traceback" not in r.stderr
+    # a file where a folder goes, or a folder where a file goes, is named as such (it read 'in/meta.json/meta.json:
+    # missing', 'FILE/manifest.json: not found', 'DIR: no such splat file')
+    (tmp_path / "in" / "meta.json").write_text("{}")
+    for args, said in ((("eval", tmp_path / "in" / "meta.json", tmp_path), "meta.json: a file, not an input directory"),
+                       (("eval", tmp_path / "in", tmp_path / "in" / "meta.json"), "a file, not an output directory"),
+                       (("view", tmp_path / "in" / "meta.json"), "meta.json: a file; `hoi view` takes the output"),
+                       (("render", tmp_path, "--poses", tmp_path / "c.json", "--out", tmp_path / "x.mp4"),
+                        "a directory, not a splat file")):
+        (tmp_path / "c.json").write_text('{"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "poses": [%s]}'
+                                         % str(np.eye(4).tolist()))
+        r = _hoi(*args)
+        assert r.returncode == 2 and said in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def test_eval_of_one_frame_says_what_is_undefined_and_writes_valid_json(tmp_path):

@@ -213,6 +213,8 @@ def _camera_file(path):
 def _read_splat_file(path: Path):
     from .splat.files import read_ply, read_splat
 
+    if path.is_dir():
+        raise InputError(f"{path}: a directory, not a splat file (.ply or .splat)")
     if not path.is_file():
         raise InputError(f"{path}: no such splat file")
     return read_splat(path) if path.suffix == ".splat" else read_ply(path)
@@ -316,7 +318,7 @@ def cmd_synth(args) -> int:
     meta = json.loads((Path(out) / "meta.json").read_text())
     ratios = meta["occlusion_ratio"] if "targets" in meta else {"the target": meta["occlusion_ratio"]}
     for name, r in ratios.items():
-        print(f"wrote {len(r)} frames to {out}; occlusion ratio of {name} {min(r):.0%}..{max(r):.0%}, "
+        print(f"wrote {len(r)} frame{'s' * (len(r) != 1)} to {out}; occlusion ratio of {name} {min(r):.0%}..{max(r):.0%}, "
               f"mean {sum(r) / len(r):.0%}")
     return 0
 
@@ -330,12 +332,16 @@ def cmd_eval(args) -> int:
     from .eval.metrics import SequenceScorer
 
     output = Path(args.output)
+    for given, what in ((Path(args.input), "input"), (output, "output")):
+        if given.is_file():
+            raise InputError(f"{given}: a file, not an {what} directory")
     if not output.is_dir():
         raise InputError(f"{output}: no such output directory (hoi run INPUT --out {output} makes one)")
     run = run_manifest(output)
     if run is None:  # another tool's frames in this layout are scored as they are, said once
-        print(f"hoi eval: note: {output} has no manifest.json of hoi run's; scoring the frames it holds",
-              file=sys.stderr)
+        what = "a manifest.json that is not hoi run's" if (output / "manifest.json").exists() else \
+            "no manifest.json of hoi run's"
+        print(f"hoi eval: note: {output} has {what}; scoring the frames it holds", file=sys.stderr)
         run = {}
     if run.get("status") == "failed":  # its frames were never written: say why instead
         raise InputError(f"{output}: that run failed, so there is nothing to score: {run.get('error')}")
