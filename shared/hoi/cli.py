@@ -687,7 +687,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "INPUT/masks/occluder. Coordinates are pixels of the frame, x then y.")
     sg.add_argument("input", help="input directory: frames/ or video.mp4, and meta.json")
     sg.add_argument("--sam2", required=True, metavar="CHECKPOINT",
-                    help="SAM 2 checkpoint file (`hoi models pull sam2.1-hiera-tiny DIR`)")
+                    help="SAM 2 checkpoint file, or the folder `hoi models pull sam2.1-hiera-tiny DIR` made")
     sg.add_argument("--sam2-config", help="its model config (default: from the file name)")
     sg.add_argument("--frame", type=int, default=0, help="the frame the prompts are on (default 0)")
     for role in ("target", "occluder"):

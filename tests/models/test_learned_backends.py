@@ -146,6 +146,19 @@ def test_sam2_clear_errors(sam2_file, tmp_path):
 
 
 # -- model bookkeeping (no model packages needed) --------------------------------------------------------------
+def test_sam2_takes_the_folder_models_pull_made_and_refuses_one_it_cannot_choose_in(tmp_path):
+    """--sam2 DIR, the folder `hoi models pull sam2.1-hiera-tiny DIR` wrote, was 'no SAM 2 checkpoint there'.
+    (No sam2 package is needed: the folder is read before the model is built.)"""
+    from hoi.models.segmentation import SAM2Segmenter
+
+    with pytest.raises(ValueError, match="a folder holding 0 SAM 2 checkpoints"):
+        SAM2Segmenter(tmp_path)
+    for name in ("sam2.1_hiera_tiny.pt", "sam2.1_hiera_large.pt"):
+        (tmp_path / name).write_bytes(b"")
+    with pytest.raises(ValueError, match="a folder holding 2 SAM 2 checkpoints .*; name one of them"):
+        SAM2Segmenter(tmp_path)
+
+
 def test_backend_names_and_what_each_stage_needs(tmp_path):
     from hoi.amodal.pipeline import PipelineConfig
     from hoi.models.hub import check, parse, required, scan

@@ -72,6 +72,12 @@ class SAM2Segmenter:
         import torch
 
         checkpoint = Path(checkpoint)
+        if checkpoint.is_dir():  # the folder `hoi models pull` made: its one checkpoint
+            found = sorted(checkpoint.glob("sam2*.pt"))
+            if len(found) != 1:
+                raise ValueError(f"{checkpoint}: a folder holding {len(found)} SAM 2 checkpoints (sam2*.pt); "
+                                 + ("name one of them" if found else "see `hoi models pull sam2.1-hiera-tiny DIR`"))
+            checkpoint = found[0]
         if not checkpoint.is_file():
             raise ValueError(f"{checkpoint}: no SAM 2 checkpoint there; weights are not downloaded at run time "
                              "(see `hoi models pull sam2.1-hiera-tiny DIR`)")
