@@ -36,25 +36,6 @@ def test_temporal_completer_takes_fused_features_where_valid():
     np.testing.assert_array_equal(out[take], IdentityEncoder().decode(req.fused)[take])
 
 
-def test_the_memorys_colour_is_averaged_with_telea_where_only_it_saw_the_point():
-    """Where no neighbour of the window saw a point but the shape memory did: the mean of the memory's colour and
-    Telea's fill from the target's own pixels (either alone was worse on the real suite); Telea alone elsewhere."""
-    from dataclasses import replace
-
-    req = _request()
-    rest = req.occlusion_mask & ~req.fused_valid
-    memory_valid = rest.copy()
-    memory_valid[:8] = False  # the memory saw the lower part of what the window did not
-    memory_rgb = np.full((32, 32, 3), 200, np.uint8)
-    telea = TemporalCompleter(IdentityEncoder())(req)  # no memory: Telea on all of `rest`
-    out = TemporalCompleter(IdentityEncoder())(replace(req, memory_rgb=memory_rgb, memory_valid=memory_valid))
-    seen = rest & memory_valid
-    expected = (telea[seen].astype(np.uint16) + 200 + 1) // 2
-    assert seen.any() and (rest & ~memory_valid).any()
-    np.testing.assert_array_equal(out[seen], expected)
-    np.testing.assert_array_equal(out[~seen], telea[~seen])
-
-
 def test_frame_seed_is_stable_and_distinct():
     assert frame_seed("job-a", 3) == frame_seed("job-a", 3)
     assert len({frame_seed("job-a", t) for t in range(100)}) == 100

@@ -54,8 +54,8 @@ def spatial_fill(frame: np.ndarray, hole: np.ndarray, radius: int = 5) -> np.nda
 
 
 class TemporalCompleter:
-    """Default CPU completer: fused features where a neighbour in the window saw the point, Telea from the target's
-    own pixels for the rest, averaged with the shape memory's colour where only a frame beyond the window saw it."""
+    """Default CPU completer: fused features where a neighbour in the window saw the point, the shape memory's colour
+    where only a frame beyond the window did, Telea from the target's own pixels for the rest."""
 
     name = "temporal"
     margin = 16  # pixels around the unfilled region that Telea sees (3x its radius)
@@ -68,6 +68,10 @@ class TemporalCompleter:
         take = req.occlusion_mask & req.fused_valid
         decoded = self.encoder.decode(req.fused)
         out[take] = decoded[take]
+        if req.memory_valid is not None:
+            remembered = req.occlusion_mask & ~take & req.memory_valid
+            out[remembered] = req.memory_rgb[remembered]
+            take = take | remembered
         rest = req.occlusion_mask & ~take
         if rest.any():
             # fill what no neighbour saw from the target alone (its visible and temporally filled pixels):
@@ -80,13 +84,6 @@ class TemporalCompleter:
             box = np.s_[max(0, ys.min() - m):ys.max() + 1 + m, max(0, xs.min() - m):xs.max() + 1 + m]
             filled = spatial_fill(out[box], ~known[box])  # returns a new image; `out` is not touched
             out[rest] = filled[rest[box]]
-            if req.memory_valid is not None:
-                # where only a frame beyond the window saw the point: the mean of what it saw and Telea's fill. The
-                # memory's colour comes through motions chained over dozens of frames, so it is often a little
-                # misplaced or differently lit; its error and Telea's are partly independent, and their mean beat
-                # either on the real suite (BENCHMARKS.md, session 21)
-                seen = rest & req.memory_valid
-                out[seen] = ((req.memory_rgb[seen].astype(np.uint16) + out[seen] + 1) // 2).astype(np.uint8)
         return out
 
 
