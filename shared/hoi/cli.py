@@ -226,14 +226,18 @@ def _video_out(out: Path, also: tuple[str, ...] = ()) -> Path:
     from .contract import check_path_encodes
 
     check_path_encodes(out)
-    kinds = " or ".join((".mp4",) + also)
     if out.suffix.lower() not in (".mp4",) + also:
-        raise InputError(f"{out}: --out is a {kinds} file")
-    if out.is_dir():
-        raise InputError(f"{out}: a directory; --out is a {kinds} file")
-    if not out.parent.is_dir():
-        raise InputError(f"{out.parent}: no such folder to hold --out")
+        raise InputError(f"{out}: --out is a {' or '.join(('.mp4',) + also)} file")
+    _file_out(out, "--out")
     return out
+
+
+def _file_out(path: Path, option: str) -> None:
+    """A file `option` names, before the work whose result it holds: not a folder, and in one that exists."""
+    if path.is_dir():
+        raise InputError(f"{path}: a directory; {option} names the file to write")
+    if not path.parent.is_dir():
+        raise InputError(f"{path.parent}: no such folder to hold {option}'s file")
 
 
 def cmd_render(args) -> int:
@@ -722,13 +726,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _json_out(given: str) -> None:
-    path = Path(given)
     if not given.strip():
         raise InputError("--json: an empty path; name the file the results go to")
-    if path.is_dir():
-        raise InputError(f"{path}: a directory; --json names the file the results go to")
-    if not path.parent.is_dir():
-        raise InputError(f"{path.parent}: no such folder to hold --json's file")
+    _file_out(Path(given), "--json")
 
 
 def main(argv=None) -> int:

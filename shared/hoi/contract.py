@@ -950,6 +950,7 @@ def _is_mount(d: Path) -> bool:
         lines = Path("/proc/self/mountinfo").read_text().splitlines()
     except OSError:  # not Linux
         return False
+
     def unescaped(field: str) -> str:
         return re.sub(r"\\([0-7]{3})", lambda m: chr(int(m.group(1), 8)), field)
 
@@ -957,25 +958,31 @@ def _is_mount(d: Path) -> bool:
     return any(len(f) > 4 and unescaped(f[4]) == real for f in (line.split() for line in lines))
 
 
+def check_replaceable(out: Path, what: str) -> None:
+    """What put_in_place needs of the `what` (a folder) it replaces whole: not a link or a file, and, where it
+    exists, neither a mount point nor the current directory or one that holds it (neither can be renamed aside)."""
+    if out.is_symlink():
+        raise InputError(f"{out}: a symbolic link; name the directory it points to, or a new one")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: is a file, not an {what}")
+    if out.is_dir() and _is_mount(out):
+        raise InputError(f"{out}: a mount point (a container's volume?), which the {what} cannot replace as it "
+                         f"replaces its folder whole; name a folder inside it, e.g. {out / 'out'}")
+    cwd = Path.cwd()
+    if out.resolve() in (cwd, *cwd.parents):
+        raise InputError(f"{out}: the current directory or one that holds it, which the {what} cannot replace as "
+                         "it replaces its folder whole; name a folder inside it")
+
+
 def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None:
     """An output directory is replaced whole, so it may only be new, empty (file browsers' litter aside), or an
     earlier output (its manifest.json) holding only what a run writes: never a file, a link, a folder of other things,
     the input or a folder that holds it, nor a folder that cannot be replaced (a mount point, the current one)."""
     check_path_encodes(out)
-    if out.is_symlink():
-        raise InputError(f"{out}: a symbolic link; name the directory it points to, or a new one")
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: is a file, not an output directory")
     below = next((d for d in out.parents if d.exists() and not d.is_dir()), None)
     if below is not None:
         raise InputError(f"{out}: {below} is a file, not a folder to hold the output")
-    if out.is_dir() and _is_mount(out):
-        raise InputError(f"{out}: a mount point (a container's volume?), which the output cannot replace as it "
-                         f"replaces its directory whole; name a folder inside it, e.g. {out / 'out'}")
-    cwd = Path.cwd()
-    if out.resolve() in (cwd, *cwd.parents):
-        raise InputError(f"{out}: the current directory or one that holds it, which the output cannot replace as "
-                         "it replaces its directory whole; name a folder inside it")
+    check_replaceable(out, "output directory")
     if source is not None:
         src, dst = Path(source).resolve(), out.resolve()
         if dst == src or dst in src.parents:

@@ -183,18 +183,14 @@ def staged_sequence(out: Path, sources: tuple[Path, ...] = ()):
     Ctrl-C in it leaves out as it was. Only a new or empty folder, or an earlier sequence of hoi synth's holding
     only what it writes, is taken: anything else (a project's folder, the footage --from-video reads) is refused
     before a file is touched."""
-    from ..contract import _is_mount, _litter, _staged, put_in_place, staging_dir
+    from ..contract import _litter, _staged, check_replaceable, put_in_place, staging_dir
 
     out = Path(out)
-    if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise InputError(f"{out}: not a directory; name a new or empty one for the sequence")
+    check_replaceable(out, "sequence folder")
     for src in sources:
         s, d = Path(src).resolve(), out.resolve()
         if d == s or d in s.parents:
             raise InputError(f"{out}: holds the footage {src}; writing the sequence there would replace it")
-    if out.is_dir() and (_is_mount(out) or out.resolve() in (Path.cwd(), *Path.cwd().parents)):
-        raise InputError(f"{out}: a mount point or the current directory, which the sequence cannot replace as it "
-                         f"replaces its folder whole; name a folder inside it, e.g. {out / 'seq'}")
     names = sorted(p.name for p in out.iterdir() if not _litter(p.name)) if out.is_dir() else []
     if names and not _earlier_sequence(out):
         raise InputError(f"{out}: not empty and not an earlier sequence of hoi synth's (meta.json with its "
