@@ -81,9 +81,8 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
             loaded.update(key=(source, stamp), seq=load_sequence(source, check_masks=False, masks=False))
         return loaded["seq"]
 
-    def not_the_input(source: str, given) -> str | None:
-        """Why `given` is not the input OUT was made from (its frames' count and size), or None."""
-        made = json.loads((out / "manifest.json").read_text())
+    def not_the_input(source: str, given, made: dict) -> str | None:
+        """Why `given` is not the input OUT was made from (`made`, its manifest: frames' count and size), or None."""
         shape = [given.n_frames, given.height, given.width]
         if made.get("frames") and made.get("size") and shape != [made["frames"], *made["size"]]:
             return (f"{source}: {given.n_frames} frames of {given.width} x {given.height}, but {out} was made from "
@@ -92,7 +91,7 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
 
     if input_dir is not None:  # checked against what the output was made from, now, not on the first frame
         input_dir = str(Path(input_dir).resolve())
-        wrong = not_the_input(input_dir, input_sequence(input_dir))
+        wrong = not_the_input(input_dir, input_sequence(input_dir), json.loads((out / "manifest.json").read_text()))
         if wrong:
             raise InputError(wrong)
     app = FastAPI(title=f"hoi view {out}", description="A `hoi run` output directory, read-only, through the job "
@@ -155,7 +154,8 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
     @app.get("/v1/jobs/{job_id}/input/frames/{t}")
     def input_frame(job_id: str, t: int):
         job_or_404(job_id)
-        source = input_dir or json.loads((out / "manifest.json").read_text()).get("input")
+        made = json.loads((out / "manifest.json").read_text())
+        source = input_dir or made.get("input")
         if source is None:
             raise HTTPException(404, f"{out / 'manifest.json'} names no input (a fetched job's does not): start "
                                      "`hoi view` with --input DIR to see the input frames")
@@ -164,7 +164,7 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
                 seq = input_sequence(source)
             except Exception as e:
                 raise HTTPException(404, f"the input {source!r} this output was made from can't be read: {e}") from None
-            wrong = not_the_input(source, seq)  # the manifest's input, changed since the run
+            wrong = not_the_input(source, seq, made)  # the manifest's input, changed since the run
             if wrong:
                 raise HTTPException(409, f"{wrong}: it changed since; start `hoi view` with --input DIR")
             if not 0 <= t < seq.n_frames:
