@@ -249,6 +249,20 @@ def test_from_video_keeps_the_hidden_pixels(tmp_path):
     assert hidden.any() and not (seq.target_mask(t) & seq.occluder_mask(t)).any()
 
 
+def test_from_video_says_which_of_its_folders_is_wrong(tmp_path, capsys):
+    """It said "[Errno 2] No such file or directory: 'nope'", not which argument that was."""
+    from hoi.cli import main
+
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "a.txt").write_text("")
+    cases = [(tmp_path / "nope", tmp_path / "frames", "nope: does not exist (the frames folder"),
+             (tmp_path / "frames", tmp_path / "a.txt", "a.txt: not a folder (the masks folder")]
+    for frames, masks, message in cases:
+        assert main(["synth", "--from-video", str(frames), str(masks), str(tmp_path / "out")]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq, tmp_path, capsys):
     """Each of these printed a traceback (StopIteration, a numpy buffer error, TypeError, IndexError) before."""
     from hoi.cli import main

@@ -59,6 +59,10 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
     if occluder not in OCCLUDERS:
         raise ValueError(f"occluder {occluder!r}; expected one of {', '.join(OCCLUDERS)}")
     frames_dir, masks_dir = Path(frames_dir), Path(masks_dir)
+    for what, d in (("frames", frames_dir), ("masks", masks_dir)):
+        if not d.is_dir():
+            raise ValueError(f"{d}: {'not a folder' if d.exists() else 'does not exist'} (the {what} folder of "
+                             "--from-video FRAMES MASKS)")
     frame_files = _list_images(frames_dir)[:max_frames]
     mask_files = _list_images(masks_dir)[:max_frames]
     if not frame_files:
