@@ -65,8 +65,12 @@ def create(name: str, grants: list[str] | None = None, jobs_in_flight: int | Non
         raise ValueError(f"tenant name {name!r}: use 1-63 of a-z 0-9 _ - (starting with a letter or digit), "
                          f"not {LOCAL!r}")
     for g in grants or []:
-        if not g.endswith("/") or g.startswith("/") or ".." in g.split("/") or g.startswith("jobs/"):
-            raise ValueError(f"--grant {g!r}: a key prefix ending in '/', not under jobs/ (the service's own)")
+        why = ("a key prefix ends in '/'" if not g.endswith("/") else
+               "a key prefix does not start with '/'" if g.startswith("/") else
+               "'..' is not a folder in an object store: give the prefix itself" if ".." in g.split("/") else
+               "jobs/ is the service's own" if g.startswith("jobs/") else None)
+        if why:
+            raise ValueError(f"--grant {g!r}: {why}")
     key = f"hoi.{name}.{secrets.token_urlsafe(32)}"
     record = {"name": name, "key_sha256": _digest(key), "created": time.time(),
               "grants": json.dumps([upload_area(name), *(grants or [])]),
