@@ -4,6 +4,7 @@ from hoi.amodal.completion import (
     SpatialCompleter,
     TemporalCompleter,
     frame_seed,
+    smooth_fill,
 )
 from hoi.amodal.encoders import IdentityEncoder
 
@@ -34,6 +35,42 @@ def test_temporal_completer_takes_fused_features_where_valid():
     out = TemporalCompleter(IdentityEncoder())(req)
     take = req.occlusion_mask & req.fused_valid
     np.testing.assert_array_equal(out[take], IdentityEncoder().decode(req.fused)[take])
+
+
+def test_the_memorys_colour_is_averaged_with_a_smooth_fill_where_only_it_saw_the_point():
+    """Where no neighbour of the window saw a point but the shape memory did: the mean of the memory's colour and a
+    smooth fill from the target's own pixels (either alone was worse on the real suite); Telea for the rest."""
+    from dataclasses import replace
+
+    req = _request()
+    rest = req.occlusion_mask & ~req.fused_valid
+    memory_valid = rest.copy()
+    memory_valid[:8] = False  # the memory saw the lower part of what the window did not
+    memory_rgb = np.full((32, 32, 3), 200, np.uint8)
+    telea = TemporalCompleter(IdentityEncoder())(req)  # no memory: Telea on all of `rest`
+    out = TemporalCompleter(IdentityEncoder())(replace(req, memory_rgb=memory_rgb, memory_valid=memory_valid))
+    seen = rest & memory_valid
+    known = (req.union_mask & ~req.occlusion_mask) | (req.occlusion_mask & req.fused_valid)
+    smooth = smooth_fill(out, known)  # the box around `seen` with its margin covers this whole 32x32 frame
+    assert seen.any() and (rest & ~memory_valid).any()
+    np.testing.assert_array_equal(out[seen], np.rint((200 + smooth[seen]) / 2).astype(np.uint8))
+    assert np.abs(out[seen].astype(int) - 200).max() > 10  # not the memory's colour alone
+    untouched = ~req.occlusion_mask | (req.occlusion_mask & req.fused_valid)
+    np.testing.assert_array_equal(out[untouched], telea[untouched])
+
+
+def test_smooth_fill_keeps_the_known_pixels_and_interpolates_between_them():
+    image = np.zeros((40, 60, 3), np.uint8)
+    image[:, :30] = 100
+    image[:, 30:] = 200
+    known = np.ones((40, 60), bool)
+    known[10:30, 10:50] = False
+    image[~known] = 0  # what is unknown is not read
+    fill = smooth_fill(image, known)
+    np.testing.assert_array_equal(fill[known], image[known].astype(np.float32))
+    row = fill[20, 10:50, 0]
+    assert np.isfinite(fill).all() and row.min() >= 100 and row.max() <= 200
+    assert (np.diff(row) >= -1e-3).all() and row[0] < 120 and row[-1] > 180  # a ramp from one side to the other
 
 
 def test_frame_seed_is_stable_and_distinct():

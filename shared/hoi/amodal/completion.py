@@ -53,12 +53,30 @@ def spatial_fill(frame: np.ndarray, hole: np.ndarray, radius: int = 5) -> np.nda
     return cv2.inpaint(frame, hole.astype(np.uint8), radius, cv2.INPAINT_TELEA)
 
 
+def smooth_fill(image: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Fill the pixels outside `known` with a smooth interpolation of the known ones (push-pull: a pyramid of
+    weighted means, pulled back down with each level's known share as its weight). Its cost is a few image passes
+    whatever the hole's size, where Telea's grows with it. Returns float32 [h, w, 3]; `image` where known."""
+    colour, weight = image.astype(np.float32) * known[..., None], known.astype(np.float32)
+    levels = [(colour, weight)]
+    while (weight <= 0).any() and min(weight.shape) > 1:
+        colour, weight = cv2.pyrDown(colour), cv2.pyrDown(weight)
+        levels.append((colour, weight))
+    fill = colour / np.maximum(weight, 1e-6)[..., None]
+    for colour, weight in reversed(levels[:-1]):
+        up = cv2.pyrUp(fill, dstsize=weight.shape[::-1])
+        share = np.minimum(weight, 1.0)[..., None]
+        fill = colour / np.maximum(weight, 1e-6)[..., None] * share + up * (1 - share)
+    return fill
+
+
 class TemporalCompleter:
-    """Default CPU completer: fused features where a neighbour in the window saw the point, the shape memory's colour
-    where only a frame beyond the window did, Telea from the target's own pixels for the rest."""
+    """Default CPU completer: fused features where a neighbour in the window saw the point; where only a frame beyond
+    the window did, the mean of the shape memory's colour and a smooth fill from the target's own pixels; Telea from
+    the target's own pixels for the rest."""
 
     name = "temporal"
-    margin = 16  # pixels around the unfilled region that Telea sees (3x its radius)
+    margin = 16  # pixels around an unfilled region that its fill sees (3x Telea's radius)
 
     def __init__(self, encoder: Encoder):
         self.encoder = encoder
@@ -71,20 +89,34 @@ class TemporalCompleter:
         if req.memory_valid is not None:
             remembered = req.occlusion_mask & ~take & req.memory_valid
             out[remembered] = req.memory_rgb[remembered]
+            if remembered.any():
+                # the memory's colour comes through motions chained over dozens of frames, so it often belongs to a
+                # slightly misplaced point; that error is mostly independent of a fill from the current frame's
+                # target, and their mean beat either (BENCHMARKS.md, sessions 21 and 22). The fill is the smooth
+                # one, not Telea: Telea over these pixels made the completion step 4-6x slower
+                box = self._around(remembered)
+                known = ((req.union_mask & ~req.occlusion_mask) | take)[box]
+                if known.any():
+                    smooth = smooth_fill(out[box], known)[remembered[box]]
+                    mean = (req.memory_rgb[remembered].astype(np.float32) + smooth) / 2
+                    out[remembered] = np.clip(np.rint(mean), 0, 255).astype(np.uint8)
             take = take | remembered
         rest = req.occlusion_mask & ~take
         if rest.any():
             # fill what no neighbour saw from the target alone (its visible and temporally filled pixels):
             # the background is not the target's colour
             known = (req.union_mask & ~req.occlusion_mask) | take
-            # Telea only inside the box around `rest` with a margin: every other unknown pixel (most of the ROI
-            # is background) would be filled and thrown away; the margin keeps the known pixels that reach `rest`
-            ys, xs = np.nonzero(rest)
-            m = self.margin
-            box = np.s_[max(0, ys.min() - m):ys.max() + 1 + m, max(0, xs.min() - m):xs.max() + 1 + m]
+            box = self._around(rest)
             filled = spatial_fill(out[box], ~known[box])  # returns a new image; `out` is not touched
             out[rest] = filled[rest[box]]
         return out
+
+    def _around(self, hole: np.ndarray):
+        """The box around `hole` with a margin, where a fill runs: every other unknown pixel (most of the ROI is
+        background) would be filled and thrown away; the margin keeps the known pixels that reach the hole."""
+        ys, xs = np.nonzero(hole)
+        m = self.margin
+        return np.s_[max(0, ys.min() - m):ys.max() + 1 + m, max(0, xs.min() - m):xs.max() + 1 + m]
 
 
 class SpatialCompleter:
