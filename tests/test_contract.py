@@ -466,6 +466,30 @@ def test_a_killed_runs_staging_is_removed_by_the_next_run_onto_its_out(seq_copy,
     assert sorted(p.name for p in tmp_path.glob(".out.partial-*")) == sorted([live.name, elsewhere.name])
 
 
+def test_a_run_onto_an_out_another_live_run_is_writing_is_refused_and_leaves_it(seq_copy, tmp_path):
+    # two runs onto one OUT each wrote all their frames, and the last to finish replaced the other's output
+    import socket
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    run_sequence(seq_copy, out)
+    before = sorted(p.name for p in out.rglob("*"))
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        theirs = tmp_path / f".out.partial-{socket.gethostname()}-{other.pid}-x1"
+        (theirs / "completed").mkdir(parents=True)
+        with pytest.raises(InputError, match=rf"out: another run \(process {other.pid}\) is writing it now; wait"):
+            run_sequence(seq_copy, out)
+        assert theirs.is_dir() and [p.name for p in tmp_path.glob(".out.partial-*")] == [theirs.name]
+        assert sorted(p.name for p in out.rglob("*")) == before
+    finally:
+        other.kill()
+        other.wait()
+    run_sequence(seq_copy, out)  # its process gone, the next run goes on and removes what it left
+    assert not list(tmp_path.glob(".out.partial-*"))
+
+
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc: a folder no one can make one in")
 def test_an_out_whose_folder_cannot_be_written_is_refused_before_any_work(tmp_path):
     # permissions alone do not tell (root writes anywhere they allow; a read-only mount): `hoi submit --wait` ran the

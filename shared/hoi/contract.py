@@ -1042,24 +1042,29 @@ def _stage_prefix(out: Path) -> str:
     return f".{name}.partial-{socket.gethostname()}-"
 
 
-def _remove_orphaned_stages(out: Path) -> None:
+def _remove_orphaned_stages(out: Path) -> set[int]:
     """The staging directories of earlier runs onto `out` whose process is gone: a run killed outright (SIGKILL, a
     crash in native code) cannot remove its own. A live run's is left alone: its name carries its process id, and
-    its host's name, since another host's (or container's) processes cannot be seen from here."""
-    prefix = _stage_prefix(out)
+    its host's name, since another host's (or container's) processes cannot be seen from here. Returns the process
+    ids of the live ones."""
+    prefix, live = _stage_prefix(out), set()
     for d in out.parent.glob(glob.escape(prefix) + "*"):
         pid = d.name[len(prefix):].split("-", 1)[0]
         if not pid.isdecimal():
             continue
         try:
             os.kill(int(pid), 0)
+            live.add(int(pid))
         except ProcessLookupError:
             if d.name.endswith("-replaced") and not out.exists():  # killed between put_in_place's two renames
                 os.replace(d, out)
             else:
                 shutil.rmtree(d, ignore_errors=True)
-        except (PermissionError, OverflowError):  # another user's live process; no such process id at all
+        except PermissionError:  # another user's live process
+            live.add(int(pid))
+        except OverflowError:  # no such process id at all
             pass
+    return live
 
 
 def staging_dir(out: Path) -> Path:
@@ -1067,10 +1072,16 @@ def staging_dir(out: Path) -> Path:
     `out` has (or a new folder's), not mkdtemp's owner-only one: a group's shared results folder stays shared."""
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        _remove_orphaned_stages(out)
         stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(out)}{os.getpid()}-", dir=out.parent))
     except OSError as e:  # not permitted, a read-only file system, a folder (/proc) that holds no new ones
         raise InputError(_cannot_stage(out, out.parent, e.strerror or type(e).__name__)) from None
+    # the orphans go; another live run onto `out` is looked for once this one's stage exists, so of two that start
+    # together neither goes on: each would write all its frames, and the last to finish would replace the other's
+    others = _remove_orphaned_stages(out) - {os.getpid()}
+    if others:
+        os.rmdir(stage)
+        raise InputError(f"{out}: another run (process {min(others)}) is writing it now; wait for it to end, or give "
+                         "another output folder")
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(stage, (out.stat().st_mode & 0o7777 if out.is_dir() else 0o777 & ~umask) | 0o700)
