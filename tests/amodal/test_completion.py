@@ -77,3 +77,11 @@ def test_frame_seed_is_stable_and_distinct():
     assert frame_seed("job-a", 3) == frame_seed("job-a", 3)
     assert len({frame_seed("job-a", t) for t in range(100)}) == 100
     assert frame_seed("job-a", 3) != frame_seed("job-b", 3)
+
+
+def test_smooth_fill_reaches_every_pixel_of_a_thin_box():
+    # a 2-row box with its known pixels at one end: its rows run out at the pyramid's second level, its hole not
+    image = np.full((2, 200, 3), 100, np.uint8)
+    known = np.zeros((2, 200), bool)
+    known[:, :3] = True
+    np.testing.assert_allclose(smooth_fill(image * known[..., None], known), 100, rtol=1e-4)

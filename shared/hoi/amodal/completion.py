@@ -59,7 +59,7 @@ def smooth_fill(image: np.ndarray, known: np.ndarray) -> np.ndarray:
     whatever the hole's size, where Telea's grows with it. Returns float32 [h, w, 3]; `image` where known."""
     colour, weight = image.astype(np.float32) * known[..., None], known.astype(np.float32)
     levels = [(colour, weight)]
-    while (weight <= 0).any() and min(weight.shape) > 1:
+    while (weight <= 0).any() and max(weight.shape) > 1:  # down to 1x1 if need be: it holds every known pixel
         colour, weight = cv2.pyrDown(colour), cv2.pyrDown(weight)
         levels.append((colour, weight))
     fill = colour / np.maximum(weight, 1e-6)[..., None]
