@@ -476,18 +476,26 @@ def test_a_run_onto_an_out_another_live_run_is_writing_is_refused_and_leaves_it(
     run_sequence(seq_copy, out)
     before = sorted(p.name for p in out.rglob("*"))
     other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    from hoi.contract import _start_time, check_output_dir
+
     try:
-        theirs = tmp_path / f".out.partial-{socket.gethostname()}-{other.pid}-x1"
+        host = socket.gethostname()
+        theirs = tmp_path / f".out.partial-{host}-{other.pid}.{_start_time(other.pid)}-x1"
         (theirs / "completed").mkdir(parents=True)
-        with pytest.raises(InputError, match=rf"out: another run \(process {other.pid}\) is writing it now; wait"):
-            run_sequence(seq_copy, out)
-        assert theirs.is_dir() and [p.name for p in tmp_path.glob(".out.partial-*")] == [theirs.name]
-        assert sorted(p.name for p in out.rglob("*")) == before
+        message = rf"out: another run \(process {other.pid}\) is writing it now, staging beside it in {theirs.name}"
+        for attempt in (lambda: run_sequence(seq_copy, out), lambda: check_output_dir(out)):  # also before any work
+            with pytest.raises(InputError, match=message):
+                attempt()
+            assert theirs.is_dir() and [p.name for p in tmp_path.glob(".out.partial-*")] == [theirs.name]
+            assert sorted(p.name for p in out.rglob("*")) == before
+        # the same process id with another start time is a later process: what the earlier one left is an orphan
+        (theirs / "completed").rmdir()
+        theirs.rename(tmp_path / f".out.partial-{host}-{other.pid}.1-x1")
+        run_sequence(seq_copy, out)
+        assert not list(tmp_path.glob(".out.partial-*"))
     finally:
         other.kill()
         other.wait()
-    run_sequence(seq_copy, out)  # its process gone, the next run goes on and removes what it left
-    assert not list(tmp_path.glob(".out.partial-*"))
 
 
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc: a folder no one can make one in")

@@ -987,6 +987,11 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
         src, dst = Path(source).resolve(), out.resolve()
         if dst == src or dst in src.parents:
             raise InputError(f"{out}: holds the input {source}; writing the output there would replace it")
+    # another run writing `out` now is refused here too, before the work (a job's, hours long), not only when
+    # staging (which `hoi submit --wait` does at the end)
+    busy = next((d for d, state in _stages(out) if state == "live"), None) if out.parent.is_dir() else None
+    if busy is not None:
+        raise InputError(_being_written(out, busy))
     # the output is staged beside OUT (put_in_place renames it): tried now, not after the work (a job's, hours
     # long), by making a folder where the first one would go; permissions alone do not say (root, a read-only mount)
     holder = next((d for d in out.absolute().parents if d.exists()), Path(out.absolute().anchor))
@@ -1042,29 +1047,63 @@ def _stage_prefix(out: Path) -> str:
     return f".{name}.partial-{socket.gethostname()}-"
 
 
-def _remove_orphaned_stages(out: Path) -> set[int]:
-    """The staging directories of earlier runs onto `out` whose process is gone: a run killed outright (SIGKILL, a
-    crash in native code) cannot remove its own. A live run's is left alone: its name carries its process id, and
-    its host's name, since another host's (or container's) processes cannot be seen from here. Returns the process
-    ids of the live ones."""
-    prefix, live = _stage_prefix(out), set()
+def _owner() -> str:
+    """This process as its staging directories' names carry it: its id and, where /proc says, its start time, so
+    that a later process given the same id (a container's small ids come round again) is not taken for it."""
+    start = _start_time(os.getpid())
+    return f"{os.getpid()}" if start is None else f"{os.getpid()}.{start}"
+
+
+def _start_time(pid: int) -> str | None:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]  # field 22, after the name
+    except (OSError, IndexError):
+        return None
+
+
+def _stages(out: Path):
+    """This host's staging directories for `out`, each with its state: "mine" (this process's), "live" (another
+    live process's, or another user's) or "gone" (its process is). Another host's (or container's) processes cannot
+    be seen from here, so its name carries its host's name too."""
+    prefix = _stage_prefix(out)
     for d in out.parent.glob(glob.escape(prefix) + "*"):
-        pid = d.name[len(prefix):].split("-", 1)[0]
+        pid, _, start = d.name[len(prefix):].split("-", 1)[0].partition(".")
         if not pid.isdecimal():
             continue
         try:
             os.kill(int(pid), 0)
-            live.add(int(pid))
         except ProcessLookupError:
+            yield d, "gone"
+            continue
+        except PermissionError:  # another user's live process
+            pass
+        except OverflowError:  # no such process id at all
+            continue
+        if int(pid) == os.getpid():
+            yield d, "mine"
+        else:
+            yield d, "gone" if start and _start_time(int(pid)) not in (start, None) else "live"
+
+
+def _remove_orphaned_stages(out: Path) -> list[Path]:
+    """The staging directories of earlier runs onto `out` whose process is gone: a run killed outright (SIGKILL, a
+    crash in native code) cannot remove its own. Returns those of other live runs, which are left alone."""
+    live = []
+    for d, state in _stages(out):
+        if state == "live":
+            live.append(d)
+        elif state == "gone":
             if d.name.endswith("-replaced") and not out.exists():  # killed between put_in_place's two renames
                 os.replace(d, out)
             else:
                 shutil.rmtree(d, ignore_errors=True)
-        except PermissionError:  # another user's live process
-            live.add(int(pid))
-        except OverflowError:  # no such process id at all
-            pass
     return live
+
+
+def _being_written(out: Path, stage: Path) -> str:
+    pid = stage.name[len(_stage_prefix(out)):].split("-", 1)[0].partition(".")[0]
+    return (f"{out}: another run (process {pid}) is writing it now, staging beside it in {stage.name}; wait for it "
+            "to end, or give another output folder")
 
 
 def staging_dir(out: Path) -> Path:
@@ -1072,16 +1111,19 @@ def staging_dir(out: Path) -> Path:
     `out` has (or a new folder's), not mkdtemp's owner-only one: a group's shared results folder stays shared."""
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(out)}{os.getpid()}-", dir=out.parent))
+        stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(out)}{_owner()}-", dir=out.parent))
     except OSError as e:  # not permitted, a read-only file system, a folder (/proc) that holds no new ones
         raise InputError(_cannot_stage(out, out.parent, e.strerror or type(e).__name__)) from None
     # the orphans go; another live run onto `out` is looked for once this one's stage exists, so of two that start
     # together neither goes on: each would write all its frames, and the last to finish would replace the other's
-    others = _remove_orphaned_stages(out) - {os.getpid()}
+    try:
+        others = _remove_orphaned_stages(out)
+    except BaseException:
+        os.rmdir(stage)
+        raise
     if others:
         os.rmdir(stage)
-        raise InputError(f"{out}: another run (process {min(others)}) is writing it now; wait for it to end, or give "
-                         "another output folder")
+        raise InputError(_being_written(out, others[0]))
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(stage, (out.stat().st_mode & 0o7777 if out.is_dir() else 0o777 & ~umask) | 0o700)
