@@ -65,8 +65,8 @@ def create(name: str, grants: list[str] | None = None, jobs_in_flight: int | Non
         raise ValueError(f"tenant name {name!r}: use 1-63 of a-z 0-9 _ - (starting with a letter or digit), "
                          f"not {LOCAL!r}")
     for g in grants or []:
-        why = ("a key prefix ends in '/'" if not g.endswith("/") else
-               "a key prefix does not start with '/'" if g.startswith("/") else
+        why = ("a key prefix must end in '/'" if not g.endswith("/") else
+               "a key prefix must not start with '/'" if g.startswith("/") else
                "'..' is not a folder in an object store: give the prefix itself" if ".." in g.split("/") else
                "jobs/ is the service's own" if g.startswith("jobs/") else None)
         if why:
