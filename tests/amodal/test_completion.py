@@ -85,3 +85,14 @@ def test_smooth_fill_reaches_every_pixel_of_a_thin_box():
     known = np.zeros((2, 200), bool)
     known[:, :3] = True
     np.testing.assert_allclose(smooth_fill(image * known[..., None], known), 100, rtol=1e-4)
+
+
+def test_smooth_fill_is_the_known_colour_far_from_it_in_a_large_box():
+    # known pixels in a 3-column strip at one side of a 150x150 box: the coarse levels' weights far from it are
+    # under 1e-6, and a floor under them made the fill there as dark as 47 of a known 200
+    image = np.zeros((150, 150, 3), np.uint8)
+    known = np.zeros((150, 150), bool)
+    known[:, :3] = True
+    image[known] = 200
+    for box in (np.s_[:, :], np.s_[:40, :]):
+        np.testing.assert_allclose(smooth_fill(image[box], known[box]), 200, rtol=1e-4)

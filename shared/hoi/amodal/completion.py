@@ -62,11 +62,12 @@ def smooth_fill(image: np.ndarray, known: np.ndarray) -> np.ndarray:
     while (weight <= 0).any() and max(weight.shape) > 1:  # down to 1x1 if need be: it holds every known pixel
         colour, weight = cv2.pyrDown(colour), cv2.pyrDown(weight)
         levels.append((colour, weight))
-    fill = colour / np.maximum(weight, 1e-6)[..., None]
+    # the coarsest level's weighted mean, however small its weights (far from the known pixels they are 1e-7 and
+    # less: a floor under them darkened the fill); then each finer level's mean colour / weight, with its share
+    # `weight` (<= 1, a mean of 0/1), blended with the coarser fill: colour / weight * weight + up * (1 - weight)
+    fill = colour / np.where(weight > 0, weight, 1)[..., None]
     for colour, weight in reversed(levels[:-1]):
-        up = cv2.pyrUp(fill, dstsize=weight.shape[::-1])
-        share = np.minimum(weight, 1.0)[..., None]
-        fill = colour / np.maximum(weight, 1e-6)[..., None] * share + up * (1 - share)
+        fill = colour + cv2.pyrUp(fill, dstsize=weight.shape[::-1]) * (1 - weight)[..., None]
     return fill
 
 
