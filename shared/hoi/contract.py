@@ -989,9 +989,9 @@ def check_output_dir(out: Path, source: str | os.PathLike | None = None) -> None
             raise InputError(f"{out}: holds the input {source}; writing the output there would replace it")
     # another run writing `out` now is refused here too, before the work (a job's, hours long), not only when
     # staging (which `hoi submit --wait` does at the end)
-    busy = next((d for d, state in _stages(out) if state == "live"), None) if out.parent.is_dir() else None
+    busy = next(((d, pid) for d, state, pid in _stages(out) if state == "live"), None) if out.parent.is_dir() else None
     if busy is not None:
-        raise InputError(_being_written(out, busy))
+        raise InputError(_being_written(out, *busy))
     # the output is staged beside OUT (put_in_place renames it): tried now, not after the work (a job's, hours
     # long), by making a folder where the first one would go; permissions alone do not say (root, a read-only mount)
     holder = next((d for d in out.absolute().parents if d.exists()), Path(out.absolute().anchor))
@@ -1062,9 +1062,9 @@ def _start_time(pid: int) -> str | None:
 
 
 def _stages(out: Path):
-    """This host's staging directories for `out`, each with its state: "mine" (this process's), "live" (another
-    live process's, or another user's) or "gone" (its process is). Another host's (or container's) processes cannot
-    be seen from here, so its name carries its host's name too."""
+    """This host's staging directories for `out`, each with its state and its process id. The state is "mine"
+    (this process's), "live" (another live process's, or another user's) or "gone" (its process is). Another host's
+    (or container's) processes cannot be seen from here, so its name carries its host's name too."""
     prefix = _stage_prefix(out)
     for d in out.parent.glob(glob.escape(prefix) + "*"):
         pid, _, start = d.name[len(prefix):].split("-", 1)[0].partition(".")
@@ -1073,25 +1073,26 @@ def _stages(out: Path):
         try:
             os.kill(int(pid), 0)
         except ProcessLookupError:
-            yield d, "gone"
+            yield d, "gone", pid
             continue
         except PermissionError:  # another user's live process
             pass
         except OverflowError:  # no such process id at all
             continue
         if int(pid) == os.getpid():
-            yield d, "mine"
+            yield d, "mine", pid
         else:
-            yield d, "gone" if start and _start_time(int(pid)) not in (start, None) else "live"
+            yield d, "gone" if start and _start_time(int(pid)) not in (start, None) else "live", pid
 
 
 def _remove_orphaned_stages(out: Path) -> list[Path]:
     """The staging directories of earlier runs onto `out` whose process is gone: a run killed outright (SIGKILL, a
-    crash in native code) cannot remove its own. Returns those of other live runs, which are left alone."""
+    crash in native code) cannot remove its own. Returns those of other live runs, which are left alone, with
+    their process ids."""
     live = []
-    for d, state in _stages(out):
+    for d, state, pid in _stages(out):
         if state == "live":
-            live.append(d)
+            live.append((d, pid))
         elif state == "gone":
             if d.name.endswith("-replaced") and not out.exists():  # killed between put_in_place's two renames
                 os.replace(d, out)
@@ -1100,8 +1101,7 @@ def _remove_orphaned_stages(out: Path) -> list[Path]:
     return live
 
 
-def _being_written(out: Path, stage: Path) -> str:
-    pid = stage.name[len(_stage_prefix(out)):].split("-", 1)[0].partition(".")[0]
+def _being_written(out: Path, stage: Path, pid: str) -> str:
     return (f"{out}: another run (process {pid}) is writing it now, staging beside it in {stage.name}; wait for it "
             "to end, or give another output folder")
 
@@ -1123,7 +1123,7 @@ def staging_dir(out: Path) -> Path:
         raise
     if others:
         os.rmdir(stage)
-        raise InputError(_being_written(out, others[0]))
+        raise InputError(_being_written(out, *others[0]))
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(stage, (out.stat().st_mode & 0o7777 if out.is_dir() else 0o777 & ~umask) | 0o700)
