@@ -68,6 +68,7 @@ def create(name: str, grants: list[str] | None = None, jobs_in_flight: int | Non
         why = ("a key prefix must end in '/'" if not g.endswith("/") else
                "a key prefix must not start with '/'" if g.startswith("/") else
                "'..' is not a folder in an object store: give the prefix itself" if ".." in g.split("/") else
+               "'//' names a folder without a name: write one '/'" if "//" in g else
                "jobs/ is the service's own" if g.startswith("jobs/") else None)
         if why:
             raise ValueError(f"--grant {g!r}: {why}")

@@ -194,7 +194,8 @@ def test_a_bad_grant_is_refused_with_its_own_reason():
     """Each of these read "a key prefix ending in '/', not under jobs/", whichever was wrong."""
     env = {"HOI_REDIS_URL": "redis://127.0.0.1:6379/15"}
     for grant, why in (("../../", "'..' is not a folder"), ("shared", "a key prefix must end in '/'"),
-                       ("/shared/", "must not start with '/'"), ("jobs/x/", "jobs/ is the service's own")):
+                       ("/shared/", "must not start with '/'"), ("jobs/x/", "jobs/ is the service's own"),
+                       ("shared//", "'//' names a folder without a name")):
         r = hoi("keys", "create", "erin", "--grant", grant, env=env)
         assert r.returncode == 2 and f"--grant {grant!r}: " in r.stderr and why in r.stderr, r.stderr
     assert "erin" not in hoi("keys", "list", env=env).stdout
