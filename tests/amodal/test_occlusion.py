@@ -83,6 +83,25 @@ def test_temporal_estimate_trusts_the_neighbours_that_line_up_with_frame_t():
     assert not est[14:20, 10:13].any()  # where the strays put it
 
 
+def test_temporal_estimate_lets_one_neighbour_that_lines_up_outvote_two_that_line_up_less():
+    """Frame t sees the top of a 10 x 10 block; the rest is hidden. One neighbour lines up with it at IoU 0.8 and saw
+    the target under the occluder; two line up at 0.6 and saw background there. By IoU squared the two win (0.72
+    against 0.64); by IoU to the fourth the one does (0.41 against 0.26): a thin target's neighbours that are a few
+    pixels off (bmx-trees' rims) count for less against the one that lands on t."""
+    h, w = 24, 12
+    occluder = np.zeros((h, w), bool)
+    occluder[12:, :] = True
+    visible_t = np.zeros((h, w), bool)
+    visible_t[:10, :10] = True
+    visible = np.zeros((3, h, w), np.float32)
+    visible[0, :10, :8] = 1
+    visible[0, 12:, :10] = 1
+    visible[1:, :10, :6] = 1
+    est = temporal_projected_mask(WarpedSupport([0, 1, 2], None, visible, np.ones((3, h, w), np.float32)), visible_t,
+                                  occluder, occluder_dilation=1)
+    assert est[14:22, 1:9].all()
+
+
 def test_mesh_mask_clips_a_triangle_that_reaches_the_camera():
     """A corner 1 mm from the camera projects 100,000 px away: the triangle is clipped, not its corner clamped, so
     what shows in the frame is the triangle's own part (checked against ray casting through every pixel)."""

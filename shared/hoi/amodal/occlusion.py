@@ -110,10 +110,14 @@ def temporal_projected_mask(support: WarpedSupport, visible: np.ndarray, occlude
     """Amodal estimate from the window: the weighted share of observing neighbours that saw the target at each point;
     where no neighbour observed a point, `unobserved` (the clip's shape memory) decides, when given.
 
-    A neighbour's weight is its agreement with frame t itself, IoU squared between its warped visible mask and t's
-    visible mask over the points both frames see: one whose chain of pair motions went astray (the target deformed,
-    or hid for a few frames) hardly counts, instead of outvoting the neighbours that line up. With nothing to compare
-    (t's target wholly hidden) every neighbour counts the same.
+    A neighbour's weight is its agreement with frame t itself, the IoU between its warped visible mask and t's
+    visible mask over the points both frames see, to the fourth power: one whose chain of pair motions went astray
+    (the target deformed, or hid for a few frames) hardly counts, instead of outvoting the neighbours that line up.
+    The fourth power, not the square, because on a thin target the far neighbours still agree fairly well: on
+    bmx-trees' rims and tubes the median IoU falls from 0.72-0.76 a frame away to 0.35-0.43 seven frames away, so
+    squared a far one kept a fifth to a third of a near one's weight, and two of them outvoted it (real suite: IoU
+    +0.1 on average and up to +0.5 on bmx-trees over the square; the same with a segmenter's noisy masks;
+    BENCHMARKS.md, session 23). With nothing to compare (t's target wholly hidden) every neighbour counts the same.
     """
     if len(support.taus) == 0:
         return np.zeros(support.visible.shape[1:], bool) if unobserved is None else unobserved.copy()
@@ -122,7 +126,7 @@ def temporal_projected_mask(support: WarpedSupport, visible: np.ndarray, occlude
     V, O = support.visible, support.observed  # V implies O
     inter = np.einsum("khw,hw->k", V, vis_t)
     union = np.einsum("khw,hw->k", O, vis_t) + np.einsum("khw,hw->k", V, seen) - inter
-    weight = np.where(union > 0, (inter / np.maximum(union, 1e-9)) ** 2, 1.0).astype(np.float32)
+    weight = np.where(union > 0, (inter / np.maximum(union, 1e-9)) ** 4, 1.0).astype(np.float32)
     votes = np.tensordot(weight, V, 1)
     observed = np.tensordot(weight, O, 1)
     est = (observed > 1e-6) & (votes >= min_share * observed)
