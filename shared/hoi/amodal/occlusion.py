@@ -116,7 +116,7 @@ def temporal_projected_mask(support: WarpedSupport, visible: np.ndarray, occlude
     The fourth power, not the square, because on a thin target the far neighbours still agree fairly well: on
     bmx-trees' rims and tubes the median IoU falls from 0.72-0.76 a frame away to 0.35-0.43 seven frames away, so
     squared a far one kept a fifth to a third of a near one's weight, and two of them outvoted it (real suite: IoU
-    +0.1 on average and up to +0.5 on bmx-trees over the square; the same with a segmenter's noisy masks;
+    +0.1 on average and up to +0.5 on bmx-trees over the square, and no IoU lost with a segmenter's noisy masks;
     BENCHMARKS.md, session 23). With nothing to compare (t's target wholly hidden) every neighbour counts the same.
     """
     if len(support.taus) == 0:
