@@ -1085,7 +1085,7 @@ def _stages(out: Path):
             yield d, "gone" if start and _start_time(int(pid)) not in (start, None) else "live", pid
 
 
-def _remove_orphaned_stages(out: Path) -> list[Path]:
+def _remove_orphaned_stages(out: Path) -> list[tuple[Path, str]]:
     """The staging directories of earlier runs onto `out` whose process is gone: a run killed outright (SIGKILL, a
     crash in native code) cannot remove its own. Returns those of other live runs, which are left alone, with
     their process ids."""

@@ -87,6 +87,7 @@ class TemporalCompleter:
         take = req.occlusion_mask & req.fused_valid
         decoded = self.encoder.decode(req.fused)
         out[take] = decoded[take]
+        shown = req.union_mask & ~req.occlusion_mask  # the target where the frame itself shows it
         if req.memory_valid is not None:
             remembered = req.occlusion_mask & ~take & req.memory_valid
             out[remembered] = req.memory_rgb[remembered]
@@ -96,7 +97,7 @@ class TemporalCompleter:
                 # target, and their mean beat either (BENCHMARKS.md, sessions 21 and 22). The fill is the smooth
                 # one, not Telea: Telea over these pixels made the completion step 4-6x slower
                 box = self._around(remembered)
-                known = ((req.union_mask & ~req.occlusion_mask) | take)[box]
+                known = (shown | take)[box]
                 if known.any():
                     smooth = smooth_fill(out[box], known)[remembered[box]]
                     mean = (req.memory_rgb[remembered].astype(np.float32) + smooth) / 2
@@ -106,7 +107,7 @@ class TemporalCompleter:
         if rest.any():
             # fill what no neighbour saw from the target alone (its visible and temporally filled pixels):
             # the background is not the target's colour
-            known = (req.union_mask & ~req.occlusion_mask) | take
+            known = shown | take
             box = self._around(rest)
             filled = spatial_fill(out[box], ~known[box])  # returns a new image; `out` is not touched
             out[rest] = filled[rest[box]]
