@@ -87,6 +87,26 @@ def test_warp_support_brings_neighbours_into_frame_t():
     assert sup.visible[:, :, 2:-2].all()
 
 
+def test_a_neighbour_that_saw_the_target_observed_it_on_its_grown_occluders_edge():
+    """The pipeline hands warp_support each neighbour's occluder grown by a pixel, which covers the edge of its visible
+    target beside the occluder. A point landing there is target to the vote, so it must count among the observers:
+    otherwise the share of target among them exceeds 1 and the window claims the occluder's edge."""
+    h, w = 20, 30
+    still = {k: _const(h, w, 0.0, 0.0) for k in range(2)}
+    visible = np.zeros((h, w), bool)
+    visible[5:15, 5:15] = True
+    occluder = np.zeros((h, w), bool)
+    occluder[:, 15:25] = True
+    grown = np.zeros((h, w), bool)
+    grown[:, 14:26] = True
+    visible_f = {k: visible.astype(np.float32) for k in range(3)}
+    sup = warp_support(1, [0, 2], (0, h, 0, w), (h, w), still, still, None, visible_f,
+                       {k: grown.astype(np.float32) for k in range(3)})
+    assert sup.visible[:, 5:15, 14].all()  # the target's edge column, under the grown occluder
+    assert (sup.observed >= sup.visible).all()
+    assert not sup.observed[:, :, 15:25].any()  # the occluder itself stays unobserved
+
+
 def _bicycle(h, w, H):
     """Two wheel rims and a frame bar (thin, like the parts that flow misses), moved by the 3x3 motion H."""
     import cv2

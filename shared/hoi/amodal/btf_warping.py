@@ -357,7 +357,7 @@ class WarpedSupport:
     taus: list[int]
     features: np.ndarray | None  # warped z^tau (None when only the masks were warped)
     visible: np.ndarray  # float32 0/1: the point lands on the target's visible mask in tau, flow consistent
-    observed: np.ndarray  # float32 0/1: the point lands where tau saw target or background (not the occluder)
+    observed: np.ndarray  # float32 0/1: the point lands where tau saw target or background; 1 wherever visible is
 
 
 def compose_positions(steps: list[PairMotion], checks: list[PairMotion], x: np.ndarray, y: np.ndarray,
@@ -441,4 +441,8 @@ def warp_support(t: int, taus: list[int], roi: tuple[int, int, int, int], size: 
         np.logical_and(sample > 0.5, ok, out=vis[i], casting="unsafe")
         sample_at(np.asarray(occluder[tau], np.float32), x, y, out=sample)
         np.logical_and(sample < 0.5, ok, out=obs[i], casting="unsafe")
+        # the occluder is grown by a pixel, so a point on the edge of tau's visible target beside it falls on both:
+        # tau saw the target there, so it observed the point (else the vote's share of target among the observers
+        # could exceed 1, and a neighbour's agreement with t have an intersection but no union)
+        np.maximum(obs[i], vis[i], out=obs[i])
     return WarpedSupport(list(taus), feats, vis, obs)
