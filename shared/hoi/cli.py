@@ -424,12 +424,16 @@ def cmd_bench_speed(args) -> int:
     def show(r, what):
         shares = ", ".join(f"{k} {v:.0%}" for k, v in r["stage_share"].items())
         print(f"{what}: {r['size'][1]}x{r['size'][0]}, {r['frames']} frames, window {r['config']['window']}, flow "
-              f"{r['config']['flow']}: {r['fps']:.2f} frames/s on one core, peak RSS {r['peak_rss_mb']:.0f} MB\n"
-              f"  time: {shares}")
+              f"{r['config']['flow']}: {r['fps']:.2f} frames/s on one core{spread(r['fps_runs'])}, peak RSS "
+              f"{r['peak_rss_mb']:.0f} MB\n  time: {shares}")
 
-    r = bench_speed(size=args.size, frames=args.frames, data=Path(args.data) if args.data else None)
+    def spread(runs):
+        return f" (median of {len(runs)}: {min(runs):.2f}-{max(runs):.2f})" if len(runs) > 1 else ""
+
+    r = bench_speed(size=args.size, frames=args.frames, data=Path(args.data) if args.data else None,
+                    repeat=args.repeat)
     show(r, args.data or "procedural")
-    real = [] if args.data or args.no_real else bench_speed_real()
+    real = [] if args.data or args.no_real else bench_speed_real(repeat=args.repeat)
     for row in real:
         show(row, row["sequence"])
     if not real and not args.data and not args.no_real:
@@ -645,6 +649,8 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--frames", type=_count, default=60)
     bs.add_argument("--data", help="use this sequence instead of synthesising one")
     bs.add_argument("--no-real", action="store_true", help="skip the real 854x480 sequences of ../shared/data")
+    bs.add_argument("--repeat", type=_count, default=3,
+                    help="runs of each sequence, each in its own process; the median is reported (default 3)")
     bs.add_argument("--json", help="write the results here")
     bs.set_defaults(func=cmd_bench_speed)
     bv = b.add_parser("service", help="throughput, latency and S3 bytes through a local stack, W=1 and W=2",

@@ -76,3 +76,14 @@ def test_seed_is_for_the_suites_own_sequences(tiny_seq, capsys):
     with pytest.raises(SystemExit):
         main(["bench", "amodal", "--seed", "-1"])
     assert "whole number >= 0" in capsys.readouterr().err
+
+
+def test_speed_reports_the_median_of_its_runs(tiny_seq, tmp_path, capsys):
+    """`hoi bench speed --repeat 3`: three runs in their own processes, the middle one reported; the machine's speed
+    drifts, so the figures are checked for their relation, not their size."""
+    out = tmp_path / "s.json"
+    assert main(["bench", "speed", "--data", str(tiny_seq), "--repeat", "3", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert len(r["fps_runs"]) == 3 and all(f > 0 for f in r["fps_runs"])
+    assert r["fps"] == sorted(r["fps_runs"])[1]
+    assert "frames/s on one core (median of 3: " in capsys.readouterr().out
