@@ -650,7 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--data", help="use this sequence instead of synthesising one")
     bs.add_argument("--no-real", action="store_true", help="skip the real 854x480 sequences of ../shared/data")
     bs.add_argument("--repeat", type=_count, default=3,
-                    help="runs of each sequence, each in its own process; the median is reported (default 3)")
+                    help="runs of each sequence, each in its own process; the median is reported (the lower "
+                    "of the middle two when even) and the largest peak RSS (default 3)")
     bs.add_argument("--json", help="write the results here")
     bs.set_defaults(func=cmd_bench_speed)
     bv = b.add_parser("service", help="throughput, latency and S3 bytes through a local stack, W=1 and W=2",

@@ -12,9 +12,12 @@ from .amodal import run_isolated
 def bench_speed(size: tuple[int, int] = (480, 854), frames: int = 60, config: dict | None = None,
                 data: Path | None = None, repeat: int = 3) -> dict:
     """Frames/s of the default pipeline on one core at `size` (height, width), with the time per stage: the median
-    of `repeat` runs, each in its own process. One run is at the mercy of the machine: on the shared development
-    machine the same code gave 4.6 to 6.6 frames/s on blackswan-hand within minutes, so a single figure could not
-    say whether a target of 6 was met; the median of three is not moved by one slow run."""
+    of `repeat` runs (the lower of the middle two when even), each in its own process; the peak RSS is the largest
+    run's. One run is at the mercy of the machine: on the shared development machine the same code gave 4.6 to 6.9
+    frames/s on blackswan-hand within minutes (BENCHMARKS.md, sessions 23 and 24), so a single figure could not say
+    whether a target of 6 was met; the median of three is not moved by one slow run."""
+    if repeat < 1:
+        raise ValueError(f"repeat must be at least 1, not {repeat}")
     from ..synth.scene import synth_sequence
 
     tmp = None
