@@ -96,3 +96,33 @@ def test_smooth_fill_is_the_known_colour_far_from_it_in_a_large_box():
     image[known] = 200
     for box in (np.s_[:, :], np.s_[:40, :]):
         np.testing.assert_allclose(smooth_fill(image[box], known[box]), 200, rtol=1e-4)
+
+
+def test_fused_colour_is_blended_with_a_smooth_fill_where_even_the_best_neighbour_lines_up_badly():
+    """fused_residual (fusion_attention's best local residual) at or under RESIDUAL_LOW keeps the window's colour;
+    at RESIDUAL_HIGH and over, the mean of it and a smooth fill from the rest of the target; inf (no visible context
+    near the point) says nothing, so the window's colour stays."""
+    from dataclasses import replace
+
+    req = _request()
+    c = TemporalCompleter(IdentityEncoder())
+    take = req.occlusion_mask & req.fused_valid
+    residual = np.zeros((32, 32), np.float32)
+    residual[:, 16:] = 1.0  # far over RESIDUAL_HIGH: the right half of the fused pixels is doubtful
+    residual[26:, :16] = np.inf
+    out = c(replace(req, fused_residual=residual))
+    fused = IdentityEncoder().decode(req.fused)
+    doubtful = take & (residual > c.RESIDUAL_HIGH) & np.isfinite(residual)
+    kept = take & ~doubtful
+    assert doubtful.any() and (kept & np.isinf(residual)).any()
+    np.testing.assert_array_equal(out[kept], fused[kept])
+    before = req.occludee.copy()
+    before[take] = fused[take]
+    known = (req.union_mask & ~req.occlusion_mask) | kept
+    smooth = smooth_fill(before, known)  # the box with its margin covers this whole 32x32 frame
+    half = np.float32(0.5)
+    expected = np.rint(half * fused[doubtful] + half * smooth[doubtful]).astype(np.uint8)
+    np.testing.assert_array_equal(out[doubtful], expected)
+    assert np.abs(out[doubtful].astype(int) - fused[doubtful]).max() > 10  # not the window's colour alone
+    # without a residual (the paper's and the mean attention give none) nothing changes
+    np.testing.assert_array_equal(c(req)[take], fused[take])

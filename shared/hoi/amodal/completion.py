@@ -38,6 +38,9 @@ class CompletionRequest:
     # point hidden throughout the window looked like when it was last in view
     memory_rgb: np.ndarray | None = None  # uint8 [h, w, 3]
     memory_valid: np.ndarray | None = None  # bool [h, w]
+    # how well the best neighbour that saw each point lines up with frame t around it (fusion_attention's local
+    # residual; inf where none has visible context nearby; None when the attention gives none)
+    fused_residual: np.ndarray | None = None  # float32 [h, w]
 
 
 class Completer(Protocol):
@@ -74,10 +77,18 @@ def smooth_fill(image: np.ndarray, known: np.ndarray) -> np.ndarray:
 class TemporalCompleter:
     """Default CPU completer: fused features where a neighbour in the window saw the point; where only a frame beyond
     the window did, the mean of the shape memory's colour and a smooth fill from the target's own pixels; Telea from
-    the target's own pixels for the rest."""
+    the target's own pixels for the rest.
+
+    Where even the best neighbour lines up badly with frame t around a point (its local residual over RESIDUAL_LOW),
+    the fused colour is blended with a smooth fill from the target's other pixels, up to half and half at
+    RESIDUAL_HIGH: on a thin or fast target (a bicycle, or footage at a third of the frame rate) the neighbours'
+    colours come from beside the point, and that error is mostly independent of a fill from frame t itself. Telea in
+    place of the smooth fill did as well but made the completion step 2-4x slower (BENCHMARKS.md, session 24)."""
 
     name = "temporal"
     margin = 16  # pixels around an unfilled region that its fill sees (3x Telea's radius)
+    # squared RGB distance in [0, 1] units, summed over the channels, averaged over the visible pixels around a point
+    RESIDUAL_LOW, RESIDUAL_HIGH = 0.04, 0.12
 
     def __init__(self, encoder: Encoder):
         self.encoder = encoder
@@ -88,6 +99,11 @@ class TemporalCompleter:
         decoded = self.encoder.decode(req.fused)
         out[take] = decoded[take]
         shown = req.union_mask & ~req.occlusion_mask  # the target where the frame itself shows it
+        doubtful, share = self._doubtful(req, take)
+        if doubtful.any():  # the fill sees the target's pixels, the window's trusted ones among them
+            box = self._around(doubtful)
+            smooth = smooth_fill(out[box], (shown | take)[box] & ~doubtful[box])[doubtful[box]]
+            out[doubtful] = np.clip(np.rint((1 - share) * out[doubtful] + share * smooth), 0, 255).astype(np.uint8)
         if req.memory_valid is not None:
             remembered = req.occlusion_mask & ~take & req.memory_valid
             out[remembered] = req.memory_rgb[remembered]
@@ -112,6 +128,16 @@ class TemporalCompleter:
             filled = spatial_fill(out[box], ~known[box])  # returns a new image; `out` is not touched
             out[rest] = filled[rest[box]]
         return out
+
+    def _doubtful(self, req: CompletionRequest, take: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The window's fused pixels (`take`) whose best neighbour lines up badly around them, and the smooth fill's
+        share of each ([N, 1] float32, 0 to 1/2)."""
+        if req.fused_residual is None:
+            return np.zeros_like(take), np.zeros((0, 1), np.float32)
+        res = np.where(np.isfinite(req.fused_residual), req.fused_residual, 0.0)  # no context nearby: no evidence
+        doubtful = take & (res > self.RESIDUAL_LOW)
+        ramp = (res[doubtful] - self.RESIDUAL_LOW) / (self.RESIDUAL_HIGH - self.RESIDUAL_LOW)
+        return doubtful, (0.5 * np.clip(ramp, 0, 1)).astype(np.float32)[:, None]
 
     def _around(self, hole: np.ndarray):
         """The box around `hole` with a margin, where a fill runs: every other unknown pixel (most of the ROI is

@@ -12,8 +12,10 @@ Three forms, chosen by name:
   composed flow drifts.
 - "mean": no attention, a plain average of the valid neighbours (the ablation).
 
-Each returns (fused [h, w, C] float32, valid [h, w] bool): valid where the fused value rests on at least one
-neighbour that saw the point.
+Each returns (fused [h, w, C] float32, valid [h, w] bool, residual [h, w] float32 or None): valid where the fused
+value rests on at least one neighbour that saw the point; residual (per_position only) is, at each point, the best
+local matching residual among the neighbours that saw it, inf where none has visible context nearby: how well even
+the best-aligned neighbour lines up with frame t around the point, which the completion reads as its confidence.
 """
 from __future__ import annotations
 
@@ -31,11 +33,11 @@ def fuse(mode: str, z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarr
     if mode not in MODES:
         raise ValueError(f"attention must be one of {MODES}, not {mode!r}")
     if len(support.taus) == 0:
-        return np.zeros_like(z_t, dtype=np.float32), np.zeros(z_t.shape[:2], bool)
+        return np.zeros_like(z_t, dtype=np.float32), np.zeros(z_t.shape[:2], bool), None
     if mode == "paper":
-        return paper_attention(z_t, support, visible_t)
+        return (*paper_attention(z_t, support, visible_t), None)
     if mode == "mean":
-        return _weighted(support, support.visible)
+        return (*_weighted(support, support.visible), None)
     return per_position_attention(z_t, support, visible_t, t, window, distance_penalty)
 
 
@@ -82,11 +84,13 @@ def paper_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarr
 
 
 def per_position_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: np.ndarray, t: int,
-                           window: int = LOCAL_WINDOW, distance_penalty: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+                           window: int = LOCAL_WINDOW, distance_penalty: float = 0.05
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     vis_t = visible_t.astype(np.float32)
     K = len(support.taus)
     residual = squared_distance(support.features, z_t)  # [K, h, w]
     logits = np.empty_like(residual)
+    best = np.full(residual.shape[1:], np.inf, np.float32)  # the best local residual of a neighbour that saw the point
     global_err = np.empty(K, np.float32)
     for i in range(K):
         m = vis_t * support.visible[i]
@@ -98,12 +102,14 @@ def per_position_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: n
         num = cv2.boxFilter(residual[i] * m, -1, (window, window), normalize=True)
         den = cv2.boxFilter(m, -1, (window, window), normalize=True)
         g = global_err[i] if np.isfinite(global_err[i]) else 10 * scale
-        local = np.where(den > 0.05, num / np.maximum(den, 1e-6), g)
+        context = den > 0.05
+        local = np.where(context, num / np.maximum(den, 1e-6), g)
         logits[i] = -local / scale - distance_penalty * abs(tau - t)
+        np.minimum(best, np.where(context & (support.visible[i] > 0.5), local, np.inf), out=best)
     logits[support.visible <= 0.5] = -np.inf
     top = logits.max(0)
     valid = np.isfinite(top)
     logits -= np.where(valid, top, 0)[None]
     w = np.exp(logits, out=logits)  # 0 wherever the neighbour did not see the point, so 0 where nothing is valid
     fused, _ = _weighted(support, w)
-    return fused, valid
+    return fused, valid, best

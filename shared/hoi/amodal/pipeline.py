@@ -392,10 +392,14 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
     t0 = time.perf_counter()
     z_t = win.feature(t)[sl]
     # fused over the support's box; elsewhere the target is visible (or absent), and its own features are the fused
-    fused, fused_valid = z_t.astype(np.float32), np.zeros(union.shape, bool)
+    fused, fused_valid, residual = z_t.astype(np.float32), np.zeros(union.shape, bool), None
     if box is not None:
         b = np.s_[box[0] - y0:box[1] - y0, box[2] - x0:box[3] - x0]
-        fused[b], fused_valid[b] = fuse(config.attention, z_t[b], support, visible[box[0]:box[1], box[2]:box[3]], t)
+        fused[b], fused_valid[b], res_b = fuse(config.attention, z_t[b], support,
+                                               visible[box[0]:box[1], box[2]:box[3]], t)
+        if res_b is not None:
+            residual = np.full(union.shape, np.inf, np.float32)
+            residual[b] = res_b
     t0 = timer.add("fusion_attention", t0)
     memory_rgb = memory_valid = None
     if win.memory is not None:
@@ -403,7 +407,8 @@ def _complete_frame(win: _Window, completer, masks: FrameMasks, support: WarpedS
     req = CompletionRequest(
         frame=frame[sl], occludee=frame[sl] * union[..., None], occlusion_mask=occl,
         occluder_mask=dilate(win.occluder[t][sl], config.occluder_dilation), union_mask=union,
-        fused=fused * union[..., None], fused_valid=fused_valid, prompt=seq.prompt, seed=frame_seed(seq.name, t),
+        fused=fused * union[..., None], fused_valid=fused_valid, fused_residual=residual, prompt=seq.prompt,
+        seed=frame_seed(seq.name, t),
         memory_rgb=memory_rgb, memory_valid=memory_valid,
     )
     rgb = completer(req)
