@@ -83,7 +83,7 @@ class TemporalCompleter:
     the fused colour is blended with a smooth fill from the target's other pixels, up to half and half at
     RESIDUAL_HIGH: on a thin or fast target (a bicycle, or footage at a third of the frame rate) the neighbours'
     colours come from beside the point, and that error is mostly independent of a fill from frame t itself. Telea in
-    place of the smooth fill did as well but made the completion step 2-4x slower (BENCHMARKS.md, session 24)."""
+    place of the smooth fill did as well but made the completion step up to 4x slower (BENCHMARKS.md, session 24)."""
 
     name = "temporal"
     margin = 16  # pixels around an unfilled region that its fill sees (3x Telea's radius)
