@@ -105,7 +105,7 @@ def per_position_attention(z_t: np.ndarray, support: WarpedSupport, visible_t: n
         context = den > 0.05
         local = np.where(context, num / np.maximum(den, 1e-6), g)
         logits[i] = -local / scale - distance_penalty * abs(tau - t)
-        np.minimum(best, np.where(context & (support.visible[i] > 0.5), local, np.inf), out=best)
+        np.minimum(best, local, out=best, where=context & (support.visible[i] > 0.5))
     logits[support.visible <= 0.5] = -np.inf
     top = logits.max(0)
     valid = np.isfinite(top)
