@@ -2,8 +2,8 @@
 
 Each pair is computed by exactly one chunk; the chunk hands on its pairs' packed motions (a parametric
 target-layer motion is two 3x3 matrices) in one object per target, which the masking and inpainting workers compose
-over their windows. The targets of a job share the flow: each pair's flow is computed once and every target's motion
-fitted to it (hoi.amodal.targets.shared_pair_motions).
+over their windows. Each target's motions come from a flow on the box around it, shared by targets with the same box
+(hoi.amodal.targets.shared_pair_motions), so each target's are those of a job of it alone.
 """
 from hoi.amodal.btf_warping import pack_motions
 from hoi.amodal.targets import shared_pair_motions

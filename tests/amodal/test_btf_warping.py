@@ -232,3 +232,14 @@ def test_points_are_sampled_as_one_row_would_and_beyond_remaps_column_limit():
     assert len(points[0]) > 32767
     H = np.array([[1.0, 0.02, 3.2], [-0.01, 1.0, -1.7], [0.0, 0.0, 1.0]])
     assert 0 < _colour_error(H, points, frame, np.zeros((420, 700), bool)) < 50
+
+
+def test_the_flow_box_holds_the_target_in_both_frames_with_a_margin_clipped_to_the_frame():
+    from hoi.amodal.btf_warping import flow_box
+
+    a, b = np.zeros((100, 200), bool), np.zeros((100, 200), bool)
+    a[10:30, 150:170] = True  # the target moves left and down between the two frames
+    b[40:60, 120:140] = True
+    assert flow_box([a, b], margin=16) == (0, 76, 104, 186)
+    assert flow_box([a, np.zeros_like(b)], margin=4) == (6, 34, 146, 174)
+    assert flow_box([np.zeros_like(a), np.zeros_like(b)]) is None  # nothing trusted: the whole frame

@@ -1,4 +1,5 @@
-"""Step 1, the flow: a frame flowed to and from both neighbours is shrunk once, only where it cannot change."""
+"""Step 1, the flow: a frame flowed to and from both neighbours is shrunk once, only where it cannot change; a box
+of the frame is flowed at the whole frame's scale."""
 import cv2
 import numpy as np
 from hoi.amodal.flow import DISFlow
@@ -41,6 +42,25 @@ def test_the_flow_is_dis_on_the_shrunk_grey_frames_scaled_back_up():
     expected[..., 0] *= 160 / 64  # in size and in magnitude, each axis by its own factor
     expected[..., 1] *= 96 / 38
     np.testing.assert_array_equal(DISFlow(max_side=64)(a, b), expected)
+
+
+def test_a_box_is_flowed_at_the_whole_frames_scale_and_is_zero_outside_it():
+    """The target layer reads the flow on the target only (pipeline.pair_flows): the box's part of the shrunk frames
+    is flowed, not the box shrunk on its own (at a finer scale it would cost more than the whole frame)."""
+    a, b = _pair()
+    grey = [cv2.resize(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY), (64, 38), interpolation=cv2.INTER_AREA) for x in (a, b)]
+    part = np.s_[1:37, 8:56]  # the box (5, 91, 20, 140) of the 96x160 frame at the 64x38 frame's scale
+    small = np.zeros((38, 64, 2), np.float32)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    small[part] = dis.calc(np.ascontiguousarray(grey[0][part]), np.ascontiguousarray(grey[1][part]), None)
+    expected = cv2.resize(small, (160, 96), interpolation=cv2.INTER_LINEAR)
+    expected[..., 0] *= 160 / 64
+    expected[..., 1] *= 96 / 38
+    got = DISFlow(max_side=64)(a, b, (5, 91, 20, 140))
+    np.testing.assert_array_equal(got, expected)
+    assert not got[0].any() and not got[:, 145:].any()
+    inside = got[30:70, 50:110]
+    assert abs(np.median(inside[..., 0]) - 3) < 0.5 and abs(np.median(inside[..., 1]) - 2) < 0.5  # the shift
 
 
 _WIDE = """

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from hoi.amodal.pipeline import PipelineConfig
 from hoi.amodal.targets import run_input
 from hoi.contract import InputError
 
@@ -53,20 +54,33 @@ def test_each_target_is_written_under_its_name_as_a_one_target_run_writes_it(inp
     assert json.loads((out / "manifest.json").read_text())["targets"][1]["self_consistency"] is not None
 
 
-def test_the_targets_share_the_flow(inputs, tmp_path, monkeypatch):
-    """One forward and one backward flow per frame pair for the whole job, not per target."""
+def test_each_target_flows_on_the_box_around_it(inputs, tmp_path, monkeypatch):
+    """Per frame pair, one flow each way on the box around each target in both frames (what a one-target run of it
+    computes, so its output does not depend on the others); with raw flow as the motion, one on the whole frame that
+    the targets share."""
+    from hoi.amodal.btf_warping import flow_box
+    from hoi.contract import load_sequence
     from hoi.models import backends
 
     calls = []
     make = backends.make_flow
 
-    def counting(name):
+    def recording(name):
         flow = make(name)
-        return lambda a, b: calls.append(1) or flow(a, b)
+        return lambda a, b, box=None: calls.append(box) or flow(a, b, box)
 
-    monkeypatch.setattr(backends, "make_flow", counting)
+    monkeypatch.setattr(backends, "make_flow", recording)
     run_input(inputs[0], tmp_path / "out")
-    assert len(calls) == 2 * 15
+    seqs = [load_sequence(inputs[0], target=name) for name in ("box", "figure")]
+    expected = []
+    for k in range(15):
+        boxes = [flow_box([s.target_mask(k), s.target_mask(k + 1)]) for s in seqs]
+        assert None not in boxes
+        expected += [box for j, box in enumerate(boxes) if box not in boxes[:j] for _ in range(2)]
+    assert calls == expected and len(set(calls)) > 1 and len(calls) > 2 * 15  # the targets' boxes differ at times
+    calls.clear()
+    run_input(inputs[0], tmp_path / "raw", config=PipelineConfig(motion="flow"))
+    assert calls == [None] * (2 * 15 * 2)  # an in-process run with raw flow flows each target on its own
 
 
 def test_a_bad_target_fails_the_run_leaving_only_the_manifest(inputs, tmp_path):

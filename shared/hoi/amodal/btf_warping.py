@@ -145,6 +145,21 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     return PairMotion.parametric(H, flow.shape[:2])
 
 
+def flow_box(visible: list[np.ndarray], margin: int = 64) -> tuple[int, int, int, int] | None:
+    """(y0, y1, x0, x1): the box around the targets' visible pixels in both frames of a pair, grown by margin pixels,
+    where the flow that fit_target_motion reads is computed (None, the whole frame, when no target is in view: no
+    pixel is trusted then, and the fit starts from the identity). Both frames' pixels are in it, so the motion
+    between them is too. The margin is the background the flow sees around the target: DIS's coarse levels and its
+    variational refinement read it, and at 32 px the flow on the target was worse (synth-1 lost 1.6 dB on its
+    hidden pixels, bmx-trees-bars 1.35 IoU points; BENCHMARKS.md, session 25)."""
+    boxes = [b for b in map(bbox, visible) if b is not None]
+    if not boxes:
+        return None
+    h, w = visible[0].shape
+    return (max(0, min(b[0] for b in boxes) - margin), min(h, max(b[1] for b in boxes) + margin),
+            max(0, min(b[2] for b in boxes) - margin), min(w, max(b[3] for b in boxes) + margin))
+
+
 def choose_motion(candidates: list[np.ndarray], frames: tuple[np.ndarray, np.ndarray], trusted: np.ndarray,
                   src_masks: tuple[np.ndarray, np.ndarray], dst_masks: tuple[np.ndarray, np.ndarray],
                   mask_tolerance: float = 0.01) -> np.ndarray:

@@ -17,7 +17,8 @@ import numpy as np
 class FlowBackend(Protocol):
     name: str
 
-    def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray: ...
+    def __call__(self, src: np.ndarray, dst: np.ndarray, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """The flow over the whole frame, or only inside box = (y0, y1, x0, x1) (zero outside it)."""
 
 
 class DISFlow:
@@ -39,9 +40,11 @@ class DISFlow:
         self._dis = cv2.DISOpticalFlow_create(self.PRESETS[preset])
         self._inputs: dict[int, tuple[weakref.ref, np.ndarray]] = {}
 
-    def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    def __call__(self, src: np.ndarray, dst: np.ndarray, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
         h, w = src.shape[:2]
-        a, b = self._input(src), self._input(dst)
+        return on_box(self._calc, self._input(src), self._input(dst), h, w, box)
+
+    def _calc(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         sh, sw = a.shape[:2]
         # DIS takes its pyramid's depth from the longer side, and where the shorter one is small its coarsest level
         # has too few rows: OpenCV 5.1 then fails an assertion or crashes the process (seen at 240x12 .. 240x31,
@@ -51,8 +54,8 @@ class DISFlow:
         py, px = max(0, 32 - sh, -(-sw // 4) - sh), max(0, 32 - sw, -(-sh // 4) - sw)
         if py or px:
             a, b = (cv2.copyMakeBorder(x, 0, py, 0, px, cv2.BORDER_REPLICATE) for x in (a, b))
-            return grow(np.ascontiguousarray(self._dis.calc(a, b, None)[:sh, :sw]), h, w)
-        return grow(self._dis.calc(a, b, None), h, w)
+            return np.ascontiguousarray(self._dis.calc(a, b, None)[:sh, :sw])
+        return self._dis.calc(a, b, None)
 
     def _input(self, img: np.ndarray) -> np.ndarray:
         """img in grey at the flow's size. The pipeline flows each frame four times (to and from both neighbours),
@@ -87,11 +90,26 @@ def grow(flow: np.ndarray, h: int, w: int) -> np.ndarray:
     return cv2.multiply(cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR), (w / sw, h / sh, 0, 0))
 
 
-def at_most(max_side: int | None, calc, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """calc(a, b) on the pair shrunk so that its longer side is at most max_side, the flow scaled back up in size
-    and magnitude to a's resolution."""
+def at_most(max_side: int | None, calc, a: np.ndarray, b: np.ndarray,
+            box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """calc(a, b) on the pair shrunk so that its longer side is at most max_side (inside box only, when given), the
+    flow scaled back up in size and magnitude to a's resolution."""
     h, w = a.shape[:2]
-    return grow(calc(shrink(max_side, a), shrink(max_side, b)), h, w)
+    return on_box(calc, shrink(max_side, a), shrink(max_side, b), h, w, box)
+
+
+def on_box(calc, a: np.ndarray, b: np.ndarray, h: int, w: int, box: tuple[int, int, int, int] | None) -> np.ndarray:
+    """calc(a, b) on two frames already shrunk from (h, w), over the whole of them or only over the part of them
+    that box = (y0, y1, x0, x1) of the full-size frame covers (zero elsewhere), grown back to (h, w). The part keeps
+    the whole frame's scale: a box flowed at a finer one would cost more than the whole frame."""
+    if box is None:
+        return grow(calc(a, b), h, w)
+    sh, sw = a.shape[:2]
+    y0, y1, x0, x1 = box
+    part = np.s_[y0 * sh // h:min(sh, -(-y1 * sh // h)), x0 * sw // w:min(sw, -(-x1 * sw // w))]
+    flow = np.zeros((sh, sw, 2), np.float32)
+    flow[part] = calc(np.ascontiguousarray(a[part]), np.ascontiguousarray(b[part]))
+    return grow(flow, h, w)
 
 
 def _gray(img: np.ndarray) -> np.ndarray:

@@ -28,6 +28,7 @@ from .btf_warping import (
     bbox,
     dilate,
     fit_target_motion,
+    flow_box,
     support_set,
     warp_support,
 )
@@ -142,8 +143,22 @@ class FrameMasks:
 def pair_motion(flow, config: PipelineConfig, a: tuple, b: tuple, body=None) -> tuple[PairMotion, PairMotion]:
     """Motions k -> k+1 and k+1 -> k from a = (frame, visible, occluder) of k and b the same of k+1; body() gives a
     person's meshes of k and k+1 (deformable.body_pair), which move the layer (no flow is computed then)."""
-    return (mesh_pair_motion(config, body, a[1].shape)
-            or fit_pair_motion(config, (flow(a[0], b[0]), flow(b[0], a[0])), a, b))
+    return mesh_pair_motion(config, body, a[1].shape) or fit_pair_motion(config, pair_flows(flow, config, a, b), a, b)
+
+
+def pair_flows(flow, config: PipelineConfig, a: tuple, b: tuple, shared: dict | None = None) -> tuple:
+    """The flows k -> k+1 and k+1 -> k for one target, a and b as in pair_motion. The target layer reads them only on
+    the target's visible pixels (fit_target_motion), so they are computed on the box around the target in both
+    frames (flow_box): most of an 854x480 frame is background. Raw flow as the motion needs the whole frame.
+    `shared` holds the flows of a pair by box for the targets of one clip: targets with the same box share them.
+    Each target flows on its own box, not on one around all of them, so that its output is that of a run of it alone."""
+    box = None if config.motion == "flow" else flow_box([a[1], b[1]])
+    if shared is not None and box in shared:
+        return shared[box]
+    flows = flow(a[0], b[0], box), flow(b[0], a[0], box)
+    if shared is not None:
+        shared[box] = flows
+    return flows
 
 
 def mesh_pair_motion(config: PipelineConfig, body, size: tuple[int, int]) -> tuple[PairMotion, PairMotion] | None:

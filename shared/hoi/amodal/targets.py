@@ -2,8 +2,8 @@
 that loops over an input's targets in-process.
 
 Each target is a Sequence of its own (contract.load_sequence(root, target=NAME)), so every step of the method runs
-on it unchanged. What the targets share is the flow: it depends on the frames only, so each frame pair's flow is
-computed once and each target's motion fitted to it (the target layer is fitted to that target's own masks).
+on it unchanged. Each target's flow is computed on the box around that target (pipeline.pair_flows), so that its
+output is a one-target run's; targets with the same box share it, and each target's motion is fitted to its own masks.
 A service job does the same across its stages (services/flow/tasks.py and the stage tasks loop over the targets).
 """
 from __future__ import annotations
@@ -37,6 +37,7 @@ from .pipeline import (
     complete_frames,
     fit_pair_motion,
     mesh_pair_motion,
+    pair_flows,
     run_sequence,
     versions,
 )
@@ -54,8 +55,9 @@ def is_multi_target(root: str | Path) -> bool:
 def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Iterable[int],
                         on_pair: Callable[[int, list[tuple[PairMotion, PairMotion]]], None],
                         should_stop: Callable[[], bool] | None = None) -> dict:
-    """The flow stage for the targets of one clip: each pair's two flows once, then each target's motions k -> k+1
-    and back from them, handed to on_pair(k, [(forward, backward) of each target]). Per-stage seconds."""
+    """The flow stage for the targets of one clip: each pair's two flows on each target's box (once per box), and
+    each target's motions k -> k+1 and back from its own, handed to on_pair(k, [(forward, backward) of each
+    target]). Per-stage seconds."""
     for seq in seqs:
         _check(seq, config)
     from ..models.backends import make_flow
@@ -78,13 +80,13 @@ def shared_pair_motions(seqs: list[Sequence], config: PipelineConfig, pairs: Ite
         read(k), read(k + 1)
         t0 = time.perf_counter()
         ends = [((frames[k], *masks[k][j]), (frames[k + 1], *masks[k + 1][j])) for j in range(len(seqs))]
-        # a person with body/ moves with its mesh; the flow is computed once, when some target needs it
+        # a person with body/ moves with its mesh; a flow is computed only when some target needs it
         found = [mesh_pair_motion(config, partial(body_pair, s, k, partial(_camera, cameras, s, j, masks)),
                                   (s.height, s.width)) for j, s in enumerate(seqs)]
         if None in found:
             flow = flow or make_flow(config.flow)
-            flows = flow(frames[k], frames[k + 1]), flow(frames[k + 1], frames[k])
-            found = [f or fit_pair_motion(config, flows, *e) for f, e in zip(found, ends)]
+            flows = {}
+            found = [f or fit_pair_motion(config, pair_flows(flow, config, *e, flows), *e) for f, e in zip(found, ends)]
         timer.add("flow", t0)
         t0 = time.perf_counter()
         on_pair(k, found)

@@ -54,8 +54,8 @@ class RAFTFlow:
         self.max_side, self.iters = max_side, iters
         self.name = f"raft-{size}:{path.name}"
 
-    def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-        return at_most(self.max_side, self._raft, _rgb(src), _rgb(dst))
+    def __call__(self, src: np.ndarray, dst: np.ndarray, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        return at_most(self.max_side, self._raft, _rgb(src), _rgb(dst), box)
 
     def _raft(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         import torch
