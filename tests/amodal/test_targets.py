@@ -1,5 +1,5 @@
-"""Several targets in one run (hoi.amodal.targets): outputs per target, one manifest, the flow computed once per
-frame pair for all targets, and each target's output the same bytes as a one-target run of that target."""
+"""Several targets in one run (hoi.amodal.targets): outputs per target, one manifest, each pair's flow computed on
+each target's box, and each target's output the same bytes as a one-target run of that target."""
 import hashlib
 import json
 import shutil
@@ -56,8 +56,8 @@ def test_each_target_is_written_under_its_name_as_a_one_target_run_writes_it(inp
 
 def test_each_target_flows_on_the_box_around_it(inputs, tmp_path, monkeypatch):
     """Per frame pair, one flow each way on the box around each target in both frames (what a one-target run of it
-    computes, so its output does not depend on the others); with raw flow as the motion, one on the whole frame that
-    the targets share."""
+    computes, so its output does not depend on the others; targets with the same box share it); with raw flow as the
+    motion, the whole frame."""
     from hoi.amodal.btf_warping import flow_box
     from hoi.contract import load_sequence
     from hoi.models import backends
