@@ -152,12 +152,7 @@ def flow_box(visible: list[np.ndarray], margin: int = 64) -> tuple[int, int, int
     between them is too. The margin is the background the flow sees around the target: DIS's coarse levels and its
     variational refinement read it, and at 32 px the flow on the target was worse (synth-1 lost 1.6 dB on its
     hidden pixels, bmx-trees-bars 1.35 IoU points; BENCHMARKS.md, session 25)."""
-    boxes = [b for b in map(bbox, visible) if b is not None]
-    if not boxes:
-        return None
-    h, w = visible[0].shape
-    return (max(0, min(b[0] for b in boxes) - margin), min(h, max(b[1] for b in boxes) + margin),
-            max(0, min(b[2] for b in boxes) - margin), min(w, max(b[3] for b in boxes) + margin))
+    return grown_union(map(bbox, visible), *visible[0].shape, margin)
 
 
 def choose_motion(candidates: list[np.ndarray], frames: tuple[np.ndarray, np.ndarray], trusted: np.ndarray,
@@ -313,6 +308,16 @@ def bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
         return None
     xs = np.flatnonzero(mask.any(0))
     return int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+
+
+def grown_union(boxes, h: int, w: int, margin: int) -> tuple[int, int, int, int] | None:
+    """The box around `boxes` (each (y0, y1, x0, x1) or None), grown by margin and clipped to (h, w); None when
+    every one is None."""
+    bs = [b for b in boxes if b is not None]
+    if not bs:
+        return None
+    return (max(0, min(b[0] for b in bs) - margin), min(h, max(b[1] for b in bs) + margin),
+            max(0, min(b[2] for b in bs) - margin), min(w, max(b[3] for b in bs) + margin))
 
 
 def pack_motions(motions: dict[int, tuple[PairMotion, PairMotion]]) -> dict[str, np.ndarray]:

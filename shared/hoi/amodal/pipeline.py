@@ -29,6 +29,7 @@ from .btf_warping import (
     dilate,
     fit_target_motion,
     flow_box,
+    grown_union,
     support_set,
     warp_support,
 )
@@ -292,15 +293,6 @@ class _Window:
                 del store[old]
 
 
-def _roi(boxes: Iterable, extra: Iterable, h: int, w: int, margin: int) -> tuple[int, int, int, int] | None:
-    bs = [b for b in list(boxes) + list(extra) if b is not None]
-    if not bs:
-        return None
-    y0, y1 = min(b[0] for b in bs), max(b[1] for b in bs)
-    x0, x1 = min(b[2] for b in bs), max(b[3] for b in bs)
-    return max(0, y0 - margin), min(h, y1 + margin), max(0, x0 - margin), min(w, x1 + margin)
-
-
 def _support_box(occluder: np.ndarray, roi: tuple[int, int, int, int], config: PipelineConfig):
     """Where frame t needs its warped window, inside roi: around the grown occluder (occluder: frame t's, [H, W]),
     with room for the attention's local window, so every hidden point's neighbourhood is as it would be over the
@@ -346,8 +338,9 @@ def _frame_masks(win: _Window, t: int, features: bool) -> tuple[FrameMasks, Warp
         # its colour still fills what no neighbour saw
         remembered, observed = win.memory.project(t, (0, H, 0, W))[:2]
     timer.add("occlusion", t0)
-    roi = _roi((win.boxes[k] for k in range(lo, hi + 1)),
-               [bbox(m) for m in (projected_full, gt_amodal, remembered) if m is not None], H, W, config.roi_margin)
+    roi = grown_union([win.boxes[k] for k in range(lo, hi + 1)]
+                      + [bbox(m) for m in (projected_full, gt_amodal, remembered) if m is not None], H, W,
+                      config.roi_margin)
     if roi is not None and config.encoder.startswith("vae:"):  # on the VAE latent's 8-px cells (models/diffusion.py)
         roi = (roi[0] // 8 * 8, min(H, -(-roi[1] // 8) * 8), roi[2] // 8 * 8, min(W, -(-roi[3] // 8) * 8))
     amodal, occlusion = np.zeros((H, W), bool), np.zeros((H, W), bool)
