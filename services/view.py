@@ -18,13 +18,14 @@ from urllib.parse import quote
 
 from hoi.contract import InputError, run_manifest
 
-from .jobs import STAGES  # the page draws a row for each of the service's stages
 
 JOB_ID = "local"
 
 
 def _job(out: Path) -> dict:
     """The output's manifest, as GET /v1/jobs/{id} would describe the job."""
+    from .jobs import STAGES  # the page draws a row for each of the service's stages (imported here: the command
+    # line imports this module, and jobs imports Redis)
     path = out / "manifest.json"
     if out.is_file():
         raise InputError(f"{out}: a file; `hoi view` takes the output directory of `hoi run`")

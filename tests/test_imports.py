@@ -75,3 +75,16 @@ def test_the_graph_is_read():  # the walk itself must see the imports it checks
     graph = _graph()
     assert ("hoi.amodal.btf_warping", True) in graph["hoi.amodal.fusion_attention"]
     assert ("hoi.models.backends", False) in graph["hoi.amodal.pipeline"]
+
+
+def test_the_command_line_is_built_without_the_services_libraries():
+    """Every `hoi` command builds the whole parser, the service commands' included; importing FastAPI and Redis
+    for it cost 0.8 s at each one (`hoi --help` took 1.3 s). A fresh interpreter, so that no other test's imports
+    count."""
+    import subprocess
+    import sys
+
+    code = ("import sys, hoi.cli; hoi.cli.build_parser(); "
+            "print(' '.join(m for m in ('fastapi', 'redis', 'celery', 'boto3', 'torch') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == ""

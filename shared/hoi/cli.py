@@ -532,7 +532,7 @@ def cmd_segment(args) -> int:
 # Commands whose code lives in services/ (the core never imports it at module level): each module named here has
 # add_commands(sub, bench), which adds its subcommands to `hoi` (sub) and to `hoi bench` (bench), and keeps its own
 # imports light until one of them runs.
-SERVICE_COMMANDS: tuple[str, ...] = ("services.client", "services.auth", "services.view", "services.faults")
+SERVICE_COMMANDS: tuple[str, ...] = ("services.client", "services.keys", "services.view", "services.faults")
 
 
 def build_parser() -> argparse.ArgumentParser:
