@@ -1265,13 +1265,21 @@ def add_note(error: BaseException, note: str) -> None:
 def preview_frame(rgba: np.ndarray) -> np.ndarray:
     """RGBA over a grey checkerboard, as BGR for the video writer; padded to even sides (the mp4v writer drops an odd
     size's last row or column)."""
-    rgba = np.pad(rgba, ((0, rgba.shape[0] % 2), (0, rgba.shape[1] % 2), (0, 0)), mode="edge")
-    h, w = rgba.shape[:2]
-    yy, xx = np.mgrid[:h, :w]
-    board = np.where(((yy // 16 + xx // 16) % 2)[..., None] == 0, 96, 160).astype(np.float32)
+    if rgba.shape[0] % 2 or rgba.shape[1] % 2:
+        rgba = np.pad(rgba, ((0, rgba.shape[0] % 2), (0, rgba.shape[1] % 2), (0, 0)), mode="edge")
     a = rgba[..., 3:4].astype(np.float32) / 255.0
-    rgb = rgba[..., :3].astype(np.float32) * a + board * (1 - a)
+    rgb = rgba[..., :3].astype(np.float32) * a + _checkerboard(*rgba.shape[:2]) * (1 - a)
     return cv2.cvtColor(rgb.astype(np.uint8), cv2.COLOR_RGB2BGR)
+
+
+@functools.lru_cache(maxsize=4)
+def _checkerboard(h: int, w: int) -> np.ndarray:
+    """preview_frame's grey board of 16-px squares, float32 [h, w, 1]: made once per size, not per frame (it was
+    half of the preview's time)."""
+    board = np.where((np.arange(h)[:, None] // 16 + np.arange(w)[None, :] // 16) % 2 == 0, 96, 160)
+    board = board.astype(np.float32)[..., None]
+    board.flags.writeable = False  # shared by every frame of that size
+    return board
 
 
 def read_completed(completed: Path, t: int) -> np.ndarray:
