@@ -1,6 +1,6 @@
 """`hoi keys`: the admin commands for the job service's tenants and their API keys (services/auth.py keeps them).
 
-Apart from auth so that building hoi's command line imports neither FastAPI nor Redis (0.8 s at every `hoi`
+Apart from auth so that building hoi's command line imports neither FastAPI nor Redis (half a second at every `hoi`
 command): auth, which the gateway's routes depend on, is imported when a keys command runs.
 """
 from __future__ import annotations
