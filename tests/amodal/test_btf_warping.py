@@ -3,6 +3,7 @@ from hoi.amodal.btf_warping import (
     PairMotion,
     compose_positions,
     fit_target_motion,
+    recentre,
     register_masks,
     support_set,
     warp_support,
@@ -154,6 +155,33 @@ def test_mask_registration_recovers_the_motion_that_flow_missed():
     np.testing.assert_allclose(moved(layer.H), moved(true), atol=0.75)
     # a motion that is already right stays right
     np.testing.assert_allclose(moved(register_masks(true, src_vis, src_occ, dst_vis, dst_occ)), moved(true), atol=0.75)
+
+
+def test_a_fast_target_that_the_flow_missed_is_found_from_its_masks_centroids():
+    """A car 50 px further right in the next frame, more than its own width, and a flow that says it stood still
+    (DIS on a small fast target at a low frame rate): registering the masks from the flow's motion finds no overlap to
+    climb, so the pair motion is registered again from the shift between the visible masks' centroids, each frame with
+    an occluder over part of the car (so the centroids alone are a few px off)."""
+    import cv2
+
+    h, w = 100, 200
+    true = np.array([[1, 0, 50.0], [0, 1, 4.0], [0, 0, 1]])
+    car = np.zeros((h, w), np.uint8)
+    cv2.ellipse(car, (50, 50), (22, 14), 0, 0, 360, 1, -1)
+    cv2.rectangle(car, (38, 30), (62, 42), 1, -1)  # the cabin: the car is not symmetric about its centre
+    src_occ, dst_occ = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    src_occ[:, 58:66], dst_occ[:, 92:100] = True, True
+    src_vis = (car > 0) & ~src_occ
+    dst_vis = _moved(car, true).astype(bool) & ~dst_occ
+    still = np.zeros((h, w, 2), np.float32)
+    pts = np.array([[30.0, 50.0], [70.0, 50.0], [50.0, 32.0]])
+    moved = lambda H: (pts @ H[:2, :2].T) + H[:2, 2]
+    registered = register_masks(np.eye(3), src_vis, src_occ, dst_vis, dst_occ)
+    assert np.abs(moved(registered) - moved(true)).max() > 10  # what the flow's start gives
+    layer = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ)
+    np.testing.assert_allclose(moved(layer.H), moved(true), atol=1.0)
+    # a motion that lines the masks up already is left as it is
+    assert recentre(true, src_vis, src_occ, dst_vis, dst_occ) is true
 
 
 def _textured(h, w, rng):

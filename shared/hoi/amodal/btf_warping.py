@@ -7,8 +7,9 @@ consecutive-frame flows (2 flows per frame instead of 2n), which is also what le
 Raw flow inside the occluded region follows the occluder, not the target. `fit_target_motion` therefore builds a
 target-layer motion per frame pair: a robust parametric fit (similarity, RANSAC) of the flow on the target's visible
 pixels away from the occluder, so that a hidden target point is carried along with the target; then the fit is
-refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not. Given the
-two frames, an affine fit of the same flow replaces it where it matches the frames' colours better and the masks
+refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not, and
+registered again from the masks' centroids where the flow's start lines them up poorly (`recentre`: a fast target
+that the flow missed). Given the two frames, an affine fit of the same flow replaces it where it matches the frames' colours better and the masks
 about as well (`choose_motion`): a car that turns or recedes changes its shape in the image, which a similarity
 cannot follow. A person with body/ is carried by its mesh instead, which deforms with it (deformable.py).
 """
@@ -138,7 +139,8 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     H = fit_parametric(src, moved)
     if dst_visible is None:
         return PairMotion.parametric(H, flow.shape[:2])
-    H = register_masks(H, target_visible, occluder, dst_visible, dst_occluder)
+    H = recentre(register_masks(H, target_visible, occluder, dst_visible, dst_occluder),
+                 target_visible, occluder, dst_visible, dst_occluder)
     if frames is not None and len(xs):
         H = choose_motion([H, fit_parametric(src, moved, "affine")], frames, trusted,
                           (target_visible, occluder), (dst_visible, dst_occluder))
@@ -299,6 +301,28 @@ def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndar
         return H
     refined = np.linalg.inv(S) @ np.vstack([W, [0, 0, 1]]) @ S
     return refined if np.isfinite(refined).all() else H
+
+
+def recentre(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, dst_visible: np.ndarray,
+             dst_occluder: np.ndarray, poor: float = 0.8, better: float = 0.02) -> np.ndarray:
+    """The registered motion H, or, where it lines the visible masks up poorly (IoU under `poor`), the masks
+    registered again from the shift that brings their centroids together, when that lines them up better by
+    `better` (a start that does not depend on the flow).
+
+    DIS misses large motions of a small target, and ECC started from a wrong motion stops at a wrong optimum. At a
+    third of its frame rate the drifting car moves 40-55 px a frame, and DIS's flow on its trusted pixels has a median
+    of under 1 px at one pair (on the whole frame as on the target's box): that pair's motion lined the true amodal
+    masks up at 0.09 IoU, and 0.58 recentred. At full frame rate a motion lines the masks up poorly mostly on thin
+    parts (bmx-trees' rims and tubes), where the centroid start seldom wins (BENCHMARKS.md, session 27). The two
+    thresholds were set once, not tuned."""
+    grown = dilate(src_occluder, 3), dilate(dst_occluder, 3)  # as choose_motion compares motions
+    overlap = _mask_overlap(H, src_visible, dst_visible, *grown)
+    if overlap >= poor or not src_visible.any() or not dst_visible.any():
+        return H
+    (ys, xs), (yd, xd) = (np.argwhere(m).mean(0) for m in (src_visible, dst_visible))
+    shift = np.array([[1, 0, xd - xs], [0, 1, yd - ys], [0, 0, 1.0]])
+    C = register_masks(shift, src_visible, src_occluder, dst_visible, dst_occluder)
+    return C if _mask_overlap(C, src_visible, dst_visible, *grown) > overlap + better else H
 
 
 def bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
