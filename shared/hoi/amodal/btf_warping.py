@@ -9,9 +9,10 @@ target-layer motion per frame pair: a robust parametric fit (similarity, RANSAC)
 pixels away from the occluder, so that a hidden target point is carried along with the target; then the fit is
 refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not, and
 registered again from the masks' centroids where the flow's start lines them up poorly (`recentre`: a fast target
-that the flow missed). Given the two frames, an affine fit of the same flow replaces it where it matches the frames' colours better and the masks
-about as well (`choose_motion`): a car that turns or recedes changes its shape in the image, which a similarity
-cannot follow. A person with body/ is carried by its mesh instead, which deforms with it (deformable.py).
+that the flow missed). Given the two frames, an affine fit of the same flow replaces it where it matches the frames'
+colours better and the masks about as well (`choose_motion`): a car that turns or recedes changes its shape in the
+image, which a similarity cannot follow. A person with body/ is carried by its mesh instead, which deforms with it
+(deformable.py).
 """
 from __future__ import annotations
 
@@ -310,11 +311,14 @@ def recentre(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, d
     `better` (a start that does not depend on the flow).
 
     DIS misses large motions of a small target, and ECC started from a wrong motion stops at a wrong optimum. At a
-    third of its frame rate the drifting car moves 40-55 px a frame, and DIS's flow on its trusted pixels has a median
-    of under 1 px at one pair (on the whole frame as on the target's box): that pair's motion lined the true amodal
-    masks up at 0.09 IoU, and 0.58 recentred. At full frame rate a motion lines the masks up poorly mostly on thin
-    parts (bmx-trees' rims and tubes), where the centroid start seldom wins (BENCHMARKS.md, session 27). The two
-    thresholds were set once, not tuned."""
+    third of its frame rate the drifting car moves 40-55 px a frame, and at one pair, where it moved 55 px, DIS's flow
+    on its trusted pixels has a median under 2 px (on the whole frame as on the target's box): that pair's motion
+    lined the true amodal masks up at 0.09 IoU, and 0.58 recentred. At full frame rate a motion lines the masks up
+    poorly mostly on thin parts: on bmx-trees-hand the centroid start is tried at 156 of its 158 pair directions and
+    wins at 5, on drift-chicane-bars it is tried at 10 and wins at none, and on car-roundabout-hand and
+    blackswan-hand it is never tried (BENCHMARKS.md, session 27). The two thresholds were set once, not tuned.
+    choose_motion's colour test on top took back a third to three quarters of bmx-trees-hand's gain (thin parts'
+    colours decide little) and changed none of the other runs measured, so it is not asked for."""
     grown = dilate(src_occluder, 3), dilate(dst_occluder, 3)  # as choose_motion compares motions
     overlap = _mask_overlap(H, src_visible, dst_visible, *grown)
     if overlap >= poor or not src_visible.any() or not dst_visible.any():
