@@ -182,6 +182,14 @@ def test_a_fast_target_that_the_flow_missed_is_found_from_its_masks_centroids():
     np.testing.assert_allclose(moved(layer.H), moved(true), atol=1.0)
     # a motion that lines the masks up already is left as it is
     assert recentre(true, src_vis, src_occ, dst_vis, dst_occ) is true
+    # given frames whose colours say the car did not move, the centroids' motion is refused; given frames that moved
+    # as the masks did, it is taken
+    frame = _textured(h, w, np.random.default_rng(5))
+    trusted = src_vis & ~src_occ
+    kept = recentre(np.eye(3), src_vis, src_occ, dst_vis, dst_occ, colours=((frame, frame), trusted))
+    assert np.abs(moved(kept) - pts).max() < 1e-6
+    taken = recentre(np.eye(3), src_vis, src_occ, dst_vis, dst_occ, colours=((frame, _moved(frame, true)), trusted))
+    np.testing.assert_allclose(moved(taken), moved(true), atol=1.0)
 
 
 def _textured(h, w, rng):

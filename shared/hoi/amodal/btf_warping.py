@@ -141,7 +141,8 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     if dst_visible is None:
         return PairMotion.parametric(H, flow.shape[:2])
     H = recentre(register_masks(H, target_visible, occluder, dst_visible, dst_occluder),
-                 target_visible, occluder, dst_visible, dst_occluder)
+                 target_visible, occluder, dst_visible, dst_occluder,
+                 None if frames is None else (frames, trusted))
     if frames is not None and len(xs):
         H = choose_motion([H, fit_parametric(src, moved, "affine")], frames, trusted,
                           (target_visible, occluder), (dst_visible, dst_occluder))
@@ -305,20 +306,25 @@ def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndar
 
 
 def recentre(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, dst_visible: np.ndarray,
-             dst_occluder: np.ndarray, poor: float = 0.8, better: float = 0.02) -> np.ndarray:
+             dst_occluder: np.ndarray, colours: tuple | None = None, poor: float = 0.8, better: float = 0.02,
+             colour_tolerance: float = 3.0) -> np.ndarray:
     """The registered motion H, or, where it lines the visible masks up poorly (IoU under `poor`), the masks
     registered again from the shift that brings their centroids together, when that lines them up better by
-    `better` (a start that does not depend on the flow).
+    `better` (a start that does not depend on the flow), and, given the two frames and the source's trusted pixels
+    (`colours`), does not bring the destination's grey levels further from them by more than `colour_tolerance`.
 
     DIS misses large motions of a small target, and ECC started from a wrong motion stops at a wrong optimum. At a
     third of its frame rate the drifting car moves 40-55 px a frame, and at one pair, where it moved 55 px, DIS's flow
     on its trusted pixels has a median under 2 px (on the whole frame as on the target's box): that pair's motion
-    lined the true amodal masks up at 0.09 IoU, and 0.58 recentred. At full frame rate a motion lines the masks up
+    lined the true amodal masks up at 0.09 IoU, and 0.71 recentred. At full frame rate a motion lines the masks up
     poorly mostly on thin parts: on bmx-trees-hand the centroid start is tried at 156 of its 158 pair directions and
-    wins at 5, on drift-chicane-bars it is tried at 10 and wins at none, and on car-roundabout-hand and
-    blackswan-hand it is never tried (BENCHMARKS.md, session 27). The two thresholds were set once, not tuned.
-    choose_motion's colour test on top took back a third to three quarters of bmx-trees-hand's gain (thin parts'
-    colours decide little) and changed none of the other runs measured, so it is not asked for."""
+    wins at 5 (each lining the true masks up better), on drift-chicane-bars it is tried at 10 and wins at none, and on
+    car-roundabout-hand and blackswan-hand it is never tried. The colours are the veto for a target mostly hidden:
+    on the synthetic boxes, two thirds under the arms, the centroid start lined the visible masks up better and the
+    true ones worse (0.78 -> 0.25 IoU at one pair) at 3 pairs, each making the colours worse by 5-17 grey levels,
+    where every recentred motion that lined the true masks up better moved them by -12 to +3 (a thin part's colours
+    decide little, so no stricter test). The thresholds were set once on those measurements (BENCHMARKS.md, session
+    27)."""
     grown = dilate(src_occluder, 3), dilate(dst_occluder, 3)  # as choose_motion compares motions
     overlap = _mask_overlap(H, src_visible, dst_visible, *grown)
     if overlap >= poor or not src_visible.any() or not dst_visible.any():
@@ -326,7 +332,15 @@ def recentre(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, d
     (ys, xs), (yd, xd) = (np.argwhere(m).mean(0) for m in (src_visible, dst_visible))
     shift = np.array([[1, 0, xd - xs], [0, 1, yd - ys], [0, 0, 1.0]])
     C = register_masks(shift, src_visible, src_occluder, dst_visible, dst_occluder)
-    return C if _mask_overlap(C, src_visible, dst_visible, *grown) > overlap + better else H
+    if not _mask_overlap(C, src_visible, dst_visible, *grown) > overlap + better:
+        return H
+    if colours is not None:  # ((source frame, destination frame), the source's trusted pixels)
+        (src_frame, dst_frame), trusted = colours
+        points = _trusted_grey(src_frame, trusted)
+        if (_colour_error(C, points, dst_frame, dst_occluder)
+                > _colour_error(H, points, dst_frame, dst_occluder) + colour_tolerance):
+            return H
+    return C
 
 
 def bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
