@@ -180,8 +180,10 @@ def test_a_fast_target_that_the_flow_missed_is_found_from_its_masks_centroids():
     assert np.abs(moved(registered) - moved(true)).max() > 10  # what the flow's start gives
     layer = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ)
     np.testing.assert_allclose(moved(layer.H), moved(true), atol=1.0)
-    # a motion that lines the masks up already is left as it is
-    assert recentre(true, src_vis, src_occ, dst_vis, dst_occ) is true
+    # a motion that lines the masks up well enough (IoU over 0.8) is left as it is, though the centroids' is better
+    off = true.copy()
+    off[0, 2] += 2
+    assert recentre(off, src_vis, src_occ, dst_vis, dst_occ) is off
     # given frames whose colours say the car did not move, the centroids' motion is refused; given frames that moved
     # as the masks did, it is taken
     frame = _textured(h, w, np.random.default_rng(5))
@@ -190,6 +192,11 @@ def test_a_fast_target_that_the_flow_missed_is_found_from_its_masks_centroids():
     assert np.abs(moved(kept) - pts).max() < 1e-6
     taken = recentre(np.eye(3), src_vis, src_occ, dst_vis, dst_occ, colours=((frame, _moved(frame, true)), trusted))
     np.testing.assert_allclose(moved(taken), moved(true), atol=1.0)
+    # and fit_target_motion hands recentre its frames
+    refused = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ, frames=(frame, frame))
+    assert np.abs(moved(refused.H) - moved(true)).max() > 10
+    followed = fit_target_motion(still, src_vis, src_occ, dst_vis, dst_occ, frames=(frame, _moved(frame, true)))
+    np.testing.assert_allclose(moved(followed.H), moved(true), atol=1.0)
 
 
 def _textured(h, w, rng):

@@ -8,11 +8,11 @@ Raw flow inside the occluded region follows the occluder, not the target. `fit_t
 target-layer motion per frame pair: a robust parametric fit (similarity, RANSAC) of the flow on the target's visible
 pixels away from the occluder, so that a hidden target point is carried along with the target; then the fit is
 refined by registering the two frames' visible masks (`register_masks`), which are exact where flow is not, and
-registered again from the masks' centroids where the flow's start lines them up poorly (`recentre`: a fast target
-that the flow missed). Given the two frames, an affine fit of the same flow replaces it where it matches the frames'
-colours better and the masks about as well (`choose_motion`): a car that turns or recedes changes its shape in the
-image, which a similarity cannot follow. A person with body/ is carried by its mesh instead, which deforms with it
-(deformable.py).
+registered again from the masks' centroids where the registered motion still lines them up poorly, unless the
+frames' colours object (`recentre`: a fast target that the flow missed). Given the two frames, an affine fit of the
+same flow replaces it where it matches the frames' colours better and the masks about as well (`choose_motion`): a
+car that turns or recedes changes its shape in the image, which a similarity cannot follow. A person with body/ is
+carried by its mesh instead, which deforms with it (deformable.py).
 """
 from __future__ import annotations
 
@@ -322,9 +322,10 @@ def recentre(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, d
     car-roundabout-hand and blackswan-hand it is never tried. The colours are the veto for a target mostly hidden:
     on the synthetic boxes, two thirds under the arms, the centroid start lined the visible masks up better and the
     true ones worse (0.78 -> 0.25 IoU at one pair) at 3 pairs, each making the colours worse by 5-17 grey levels,
-    where every recentred motion that lined the true masks up better moved them by -12 to +3 (a thin part's colours
-    decide little, so no stricter test). The thresholds were set once on those measurements (BENCHMARKS.md, session
-    27)."""
+    where every recentred motion that lined the true masks up better moved them by -12.2 to +2.85 (a thin part's
+    colours decide little, so no stricter test). A motion that takes every trusted point under the destination's
+    occluder or out of the frame has no colour error (inf) and is refused, as choose_motion refuses it. The thresholds
+    were set once on those measurements (BENCHMARKS.md, session 27)."""
     grown = dilate(src_occluder, 3), dilate(dst_occluder, 3)  # as choose_motion compares motions
     overlap = _mask_overlap(H, src_visible, dst_visible, *grown)
     if overlap >= poor or not src_visible.any() or not dst_visible.any():
