@@ -789,3 +789,31 @@ def test_a_mask_that_is_not_0_or_255_says_what_it_looks_like(seq_copy):
     cv2.imwrite(str(seq_copy / f"{name}.jpg"), mask)
     with pytest.raises(InputError, match="00003.jpg: mask is not binary .*JPEG's compression .* save masks as PNG"):
         load_sequence(seq_copy)
+
+
+def test_an_interrupt_inside_staging_dir_leaves_no_stage(tmp_path, monkeypatch):
+    """SIGTERM as hoi run's stage appears (the CLI's handler raises KeyboardInterrupt, and remove_staged cleans up):
+    landing as mkdtemp returns, before the stage's path is known, or just after, the stage still goes."""
+    import tempfile
+
+    from hoi import contract
+
+    real = tempfile.mkdtemp
+
+    def interrupted_as_it_returns(*args, **kwargs):
+        real(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    def interrupted_after(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    for patch in (("tempfile.mkdtemp", interrupted_as_it_returns), ("os.chmod", interrupted_after)):
+        out = tmp_path / patch[0] / "out"
+        with monkeypatch.context() as m:
+            m.setattr(*patch)
+            with pytest.raises(KeyboardInterrupt):
+                contract.staging_dir(out)
+        assert list(out.parent.glob(".out.partial-*")), patch[0]  # what the interrupt left
+        contract.remove_staged()
+        assert not list(out.parent.glob(".out.partial-*")), patch[0]
+        assert not out.exists()

@@ -1109,11 +1109,16 @@ def _being_written(out: Path, stage: Path, pid: str) -> str:
 def staging_dir(out: Path) -> Path:
     """A new staging directory for `out`, beside it (the same file system: put_in_place renames it), with the mode
     `out` has (or a new folder's), not mkdtemp's owner-only one: a group's shared results folder stays shared."""
+    # `out` is known before its stage exists, and the stage by name as soon as it does: remove_staged finds one that
+    # an interrupt leaves in between
+    _staging_onto.add(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         stage = Path(tempfile.mkdtemp(prefix=f"{_stage_prefix(out)}{_owner()}-", dir=out.parent))
     except OSError as e:  # not permitted, a read-only file system, a folder (/proc) that holds no new ones
+        _staging_onto.discard(out)
         raise InputError(_cannot_stage(out, out.parent, e.strerror or type(e).__name__)) from None
+    _staged.add(stage)
     # the orphans go; another live run onto `out` is looked for once this one's stage exists, so of two that start
     # together neither goes on: each would write all its frames, and the last to finish would replace the other's
     try:
@@ -1123,10 +1128,13 @@ def staging_dir(out: Path) -> Path:
         raise
     if others:
         os.rmdir(stage)
+        _staged.discard(stage)
+        _staging_onto.discard(out)
         raise InputError(_being_written(out, *others[0]))
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(stage, (out.stat().st_mode & 0o7777 if out.is_dir() else 0o777 & ~umask) | 0o700)
+    _staging_onto.discard(out)
     return stage
 
 
@@ -1161,14 +1169,26 @@ def put_in_place(stage: Path, out: Path) -> None:
 
 
 _staged: set[Path] = set()  # this process's staging directories not yet in place or removed
+_staging_onto: set[Path] = set()  # the outputs this process has made a staging directory for
 
 
 def remove_staged() -> None:
     """Remove what this process staged and did not put in place: an interrupt (Ctrl-C, SIGTERM) that lands between
-    a writer's creation and its `with` block leaves no context to clean up after it."""
+    a writer's creation and its `with` block leaves no context to clean up after it, and one that lands inside
+    staging_dir as mkdtemp returns leaves no name for its directory: that one is found by this process's prefix
+    beside the output it was for (a SIGTERM as the stage appeared left one, once in a CI run). A stage's "-replaced"
+    aside, which may hold an earlier output, is left to the next run's sweep, which puts it back."""
     for stage in list(_staged):
         shutil.rmtree(stage, ignore_errors=True)
         _staged.discard(stage)
+    for out in list(_staging_onto):
+        mine = f"{_stage_prefix(out)}{_owner()}-"
+        try:
+            found = [d for d in out.parent.iterdir() if d.name.startswith(mine) and not d.name.endswith("-replaced")]
+        except OSError:
+            continue
+        for d in found:
+            shutil.rmtree(d, ignore_errors=True)
 
 
 class OutputWriter:
