@@ -1165,6 +1165,7 @@ def put_in_place(stage: Path, out: Path) -> None:
         if aside.is_dir() and not out.exists():
             os.replace(aside, out)
         raise
+    _staged.discard(stage)  # in place: no longer this process's to remove
     shutil.rmtree(aside, ignore_errors=True)
 
 
@@ -1213,8 +1214,7 @@ class OutputWriter:
                                **({"input": str(Path(source).resolve())} if source is not None else {})}
         self.stage = None
         try:
-            self.stage = staging_dir(self.out)
-            _staged.add(self.stage)
+            self.stage = staging_dir(self.out)  # known to remove_staged from its first moment
             for target in self.targets:
                 for d in output_dirs(target):
                     (self.stage / d).mkdir(parents=True)
@@ -1255,7 +1255,6 @@ class OutputWriter:
         if then is not None:
             then(self.stage)
         put_in_place(self.stage, self.out)
-        _staged.discard(self.stage)
         return self.out
 
     def discard(self) -> None:

@@ -199,8 +199,7 @@ def staged_sequence(out: Path, sources: tuple[Path, ...] = ()):
     if others:
         raise InputError(f"{out}: an earlier sequence that also holds {', '.join(others)}, which hoi synth does "
                          "not write; replacing the folder would delete them, so move them or name a new folder")
-    stage = staging_dir(out)
-    _staged.add(stage)
+    stage = staging_dir(out)  # known to remove_staged from its first moment
     try:
         yield stage
         put_in_place(stage, out)
