@@ -89,7 +89,7 @@ def test_warp_support_brings_neighbours_into_frame_t():
 
 
 def test_a_neighbour_that_saw_the_target_observed_it_on_its_grown_occluders_edge():
-    """The pipeline hands warp_support each neighbour's occluder grown by a pixel, which covers the edge of its visible
+    """The pipeline hands warp_support each neighbour's occluder grown, which covers the edge of its visible
     target beside the occluder. A point landing there is target to the vote, so it must count among the observers:
     otherwise the share of target among them exceeds 1 and the window claims the occluder's edge."""
     h, w = 20, 30

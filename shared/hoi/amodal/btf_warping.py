@@ -504,8 +504,9 @@ def warp_support(t: int, taus: list[int], roi: tuple[int, int, int, int], size: 
         np.logical_and(sample > 0.5, ok, out=vis[i], casting="unsafe")
         sample_at(np.asarray(occluder[tau], np.float32), x, y, out=sample)
         np.logical_and(sample < 0.5, ok, out=obs[i], casting="unsafe")
-        # the occluder is grown by a pixel, so a point on the edge of tau's visible target beside it falls on both:
-        # tau saw the target there, so it observed the point (else the vote's share of target among the observers
-        # could exceed 1, and a neighbour's agreement with t have an intersection but no union)
+        # the occluder comes grown (the pipeline's by occluder_dilation), so a point on the edge of tau's visible
+        # target beside it falls on both: tau saw the target there, so it observed the point (else the vote's share
+        # of target among the observers could exceed 1, and a neighbour's agreement with t have an intersection but
+        # no union)
         np.maximum(obs[i], vis[i], out=obs[i])
     return WarpedSupport(list(taus), feats, vis, obs)

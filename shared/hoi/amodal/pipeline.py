@@ -187,10 +187,14 @@ class _Window:
                  memory: ShapeMemory | None = None):
         self.seq, self.cfg, self.timer, self.motions, self.memory = seq, config, timer, motions, memory
         self.frames, self.visible, self.occluder, self.features, self.boxes = {}, {}, {}, {}, {}
-        # what a neighbour contributes to warping: its visible mask as float32 and its occluder grown by a pixel (so
-        # samples on the occluder's edge count as unseen), made once per frame, not once per frame that uses it. The
-        # visible mask is not shrunk: thin parts (a bicycle's rims, a few pixels wide) would vanish, and on the DAVIS
-        # sequence shrinking it by a pixel cost 3 points of IoU and 1.7 dB
+        # what a neighbour contributes to warping: its visible mask as float32 and its occluder grown by
+        # occluder_dilation, as frame t's own and the memory's are, made once per frame, not once per frame that uses
+        # it. Grown, because a segmenter's target mask stops a few pixels short of the occluder: the neighbour did not
+        # see that gap, and when the occluder slides across the target the gap lands on pixels hidden in t, where
+        # "seen background" outvoted the neighbours that saw target (grown by 1 px, a band inside the occluder was
+        # lost: a segmenter's masks' coverage 83.4 -> 87.9% over the real suite, exact masks' 91.2 -> 92.4%,
+        # BENCHMARKS.md session 28). The visible mask is not shrunk: thin parts (a bicycle's rims, a few pixels wide)
+        # would vanish, and on the DAVIS sequence shrinking it by a pixel cost 3 points of IoU and 1.7 dB
         self.visible_f, self.occluder_wide = {}, {}
         self.cameras: dict[int, np.ndarray] = {}  # a person's fitted camera of each frame (deformable.fit_camera)
         self.forward: dict[int, PairMotion] = {}
@@ -219,7 +223,7 @@ class _Window:
             self.occluder[k] = seq.occluder_mask(k)
             self.boxes[k] = bbox(self.visible[k])
             self.visible_f[k] = self.visible[k].astype(np.float32)
-            self.occluder_wide[k] = dilate(self.occluder[k], 1).astype(np.float32)
+            self.occluder_wide[k] = dilate(self.occluder[k], self.cfg.occluder_dilation).astype(np.float32)
         if image and k not in self.frames:
             self.frames[k] = seq.frame(k)
         self.timer.add("read", t0)
