@@ -47,3 +47,39 @@ def video_clip(seq: Path, out: Path, frames: int) -> Path:
     vw.release()
     (out / "meta.json").write_text('{"prompt": "a box"}')
     return out
+
+
+def box_sequence(root: Path, occluder, visible=None, frames: int = 30, size: tuple[int, int] = (72, 112), top: int = 16,
+                 seed: int = 0) -> Path:
+    """A textured 40x48 box drifting right by a pixel a frame over a fixed background, at `root`: occluder(t, x0, y0)
+    gives frame t's occluder mask (the box's corner at x0, y0), visible(amodal, occluder) its target mask (default:
+    the box less the occluder, exact). With gt/amodal and gt/target_rgb, no points/: the shape must come from the
+    masks."""
+    import json
+
+    import numpy as np
+    from hoi.contract import encode_png, frame_name
+
+    H, W = size
+    rng = np.random.default_rng(seed)
+    texture = (rng.uniform(0, 1, (40, 48, 3)) * 255).astype(np.uint8)
+    background = (np.indices((H, W)).sum(0)[..., None] * np.array([1, 2, 3]) % 97 + 60).astype(np.uint8)
+    for t in range(frames):
+        x0, y0 = 20 + t, top
+        frame = background.copy()
+        frame[y0:y0 + 40, x0:x0 + 48] = texture
+        amodal = np.zeros((H, W), bool)
+        amodal[y0:y0 + 40, x0:x0 + 48] = True
+        occ = occluder(t, x0, y0)
+        composite = frame.copy()
+        composite[occ] = (200, 170, 140)
+        for path, img in ((root / "frames" / frame_name(t), composite),
+                          (root / "masks" / "target" / frame_name(t),
+                           amodal & ~occ if visible is None else visible(amodal, occ)),
+                          (root / "masks" / "occluder" / frame_name(t), occ),
+                          (root / "gt" / "amodal" / frame_name(t), amodal),
+                          (root / "gt" / "target_rgb" / frame_name(t), frame)):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(encode_png(img))
+    (root / "meta.json").write_text(json.dumps({"prompt": "a box", "fps": 10}))
+    return root

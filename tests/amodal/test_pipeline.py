@@ -154,32 +154,17 @@ def test_a_segmenters_gap_beside_a_neighbours_occluder_is_not_seen_background(tm
     pixels: they lie at its occluder's edge. When the occluder slides across the target, the same pixels are hidden in
     frame t, and a neighbour that counted its gap as background there outvotes the ones that saw target: here a
     band inside t's occluder was left out, 57% coverage (85 -> 92% on drift-chicane-hand with a segmenter's masks)."""
-    from hoi.contract import encode_png
+    from conftest import box_sequence
     from hoi.amodal.btf_warping import dilate
 
     T, H, W = 24, 64, 112
-    rng = np.random.default_rng(3)
-    texture = (rng.uniform(0, 1, (40, 48, 3)) * 255).astype(np.uint8)
-    background = (np.indices((H, W)).sum(0)[..., None] * np.array([1, 2, 3]) % 97 + 60).astype(np.uint8)
-    root = tmp_path / "seq"
-    for t in range(T):
-        x0, y0 = 20 + t, 12
-        frame = background.copy()
-        frame[y0:y0 + 40, x0:x0 + 48] = texture
-        amodal = np.zeros((H, W), bool)
-        amodal[y0:y0 + 40, x0:x0 + 48] = True
+
+    def occluder(t, x0, y0):  # slides left across the box, half a pixel a frame
         occ = np.zeros((H, W), bool)
-        occ[y0 - 4:y0 + 44, x0 + 50 - t // 2:x0 + 52] = True  # slides left across the box, half a px a frame
-        composite = frame.copy()
-        composite[occ] = (200, 170, 140)
-        for path, img in ((root / "frames" / frame_name(t), composite),
-                          (root / "masks" / "target" / frame_name(t), amodal & ~dilate(occ, 2)),  # 2 px short
-                          (root / "masks" / "occluder" / frame_name(t), occ),
-                          (root / "gt" / "amodal" / frame_name(t), amodal),
-                          (root / "gt" / "target_rgb" / frame_name(t), frame)):
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(encode_png(img))
-    (root / "meta.json").write_text(json.dumps({"prompt": "a box", "fps": 10}))
+        occ[y0 - 4:y0 + 44, x0 + 50 - t // 2:x0 + 52] = True
+        return occ
+    root = box_sequence(tmp_path / "seq", occluder, lambda amodal, occ: amodal & ~dilate(occ, 2),  # 2 px short
+                        frames=T, size=(H, W), top=12, seed=3)
     seq = load_sequence(root)
     sc = SequenceScorer(seq)
     complete_frames(seq, PipelineConfig(), on_frame=lambda r: 7 <= r.t < T - 7 and sc.add(r.t, r.completed))

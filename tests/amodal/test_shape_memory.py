@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import box_sequence
 from hoi.amodal.pipeline import PipelineConfig, clip_memory, complete_frames, identify_frames, pair_motions
 from hoi.contract import encode_png, frame_name, load_sequence
 from hoi.eval.metrics import SequenceScorer
@@ -20,29 +21,12 @@ def _write(path, img):
 def held_seq(tmp_path_factory):
     """A textured box drifting right; from frame 6 on, a hand-like occluder moving with it hides its right half, so
     after frame 13 no frame of the ±7 window shows that half. No points/: the shape must come from the masks."""
-    rng = np.random.default_rng(0)
-    root = tmp_path_factory.mktemp("held") / "seq"
-    texture = (rng.uniform(0, 1, (40, 48, 3)) * 255).astype(np.uint8)
-    background = (np.indices((H, W)).sum(0)[..., None] * np.array([1, 2, 3]) % 97 + 60).astype(np.uint8)
-    for t in range(T):
-        x0, y0 = 20 + t, 16
-        frame = background.copy()
-        frame[y0:y0 + 40, x0:x0 + 48] = texture
-        amodal = np.zeros((H, W), bool)
-        amodal[y0:y0 + 40, x0:x0 + 48] = True
+    def occluder(t, x0, y0):
         occ = np.zeros((H, W), bool)
         if t >= 6:
             occ[y0 - 4:y0 + 44, x0 + 24:x0 + 52] = True
-        composite = frame.copy()
-        composite[occ] = (200, 170, 140)
-        name = frame_name(t)
-        _write(root / "frames" / name, composite)
-        _write(root / "masks" / "target" / name, amodal & ~occ)
-        _write(root / "masks" / "occluder" / name, occ)
-        _write(root / "gt" / "amodal" / name, amodal)
-        _write(root / "gt" / "target_rgb" / name, frame)
-    (root / "meta.json").write_text(json.dumps({"prompt": "a box", "fps": 10}))
-    return root
+        return occ
+    return box_sequence(tmp_path_factory.mktemp("held") / "seq", occluder, frames=T, size=(H, W))
 
 
 def _score(seq, frames, **cfg):
