@@ -94,6 +94,12 @@ def erode(mask: np.ndarray, r: int) -> np.ndarray:
     return cv2.erode(mask.astype(np.uint8), _disk(r)) > 0 if r > 0 else mask.copy()
 
 
+def grow_occluders(src_occluder: np.ndarray, dst_occluder: np.ndarray, margin: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """A pair's two occluders grown by a few pixels, as the steps that compare its visible masks (register_masks,
+    recentre, choose_motion) leave them out: a mask's edge beside the occluder is where the occluder cut it."""
+    return dilate(src_occluder, margin), dilate(dst_occluder, margin)
+
+
 def fit_parametric(src: np.ndarray, flow: np.ndarray, model: str = "similarity") -> np.ndarray:
     """3x3 motion of points src [N, 2] displaced by flow [N, 2], fitted with RANSAC.
 
@@ -140,12 +146,13 @@ def fit_target_motion(flow: np.ndarray, target_visible: np.ndarray, occluder: np
     H = fit_parametric(src, moved)
     if dst_visible is None:
         return PairMotion.parametric(H, flow.shape[:2])
-    H = recentre(register_masks(H, target_visible, occluder, dst_visible, dst_occluder),
+    grown = grow_occluders(occluder, dst_occluder)  # once for the three steps that compare the visible masks
+    H = recentre(register_masks(H, target_visible, occluder, dst_visible, dst_occluder, grown=grown),
                  target_visible, occluder, dst_visible, dst_occluder,
-                 None if frames is None else (frames, trusted))
+                 None if frames is None else (frames, trusted), grown=grown)
     if frames is not None and len(xs):
         H = choose_motion([H, fit_parametric(src, moved, "affine")], frames, trusted,
-                          (target_visible, occluder), (dst_visible, dst_occluder))
+                          (target_visible, occluder), (dst_visible, dst_occluder), grown=grown)
     return PairMotion.parametric(H, flow.shape[:2])
 
 
@@ -161,7 +168,7 @@ def flow_box(visible: list[np.ndarray], margin: int = 64) -> tuple[int, int, int
 
 def choose_motion(candidates: list[np.ndarray], frames: tuple[np.ndarray, np.ndarray], trusted: np.ndarray,
                   src_masks: tuple[np.ndarray, np.ndarray], dst_masks: tuple[np.ndarray, np.ndarray],
-                  mask_tolerance: float = 0.01) -> np.ndarray:
+                  mask_tolerance: float = 0.01, grown: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """The first candidate (the registered similarity), unless a later one brings the destination frame's colours
     closer to the source's on the trusted pixels and lines the visible masks up within mask_tolerance of its IoU.
 
@@ -169,10 +176,11 @@ def choose_motion(candidates: list[np.ndarray], frames: tuple[np.ndarray, np.nda
     changes its shape in the image: an affine fit there gained 2.1 dB over the hidden pixels of car-roundabout-bars.
     The masks see thin parts over a moving background (a bicycle), where DIS smooths the background's motion
     across them and the colours of a few pixels decide little: there the affine fit lost 2.8 IoU points on
-    bmx-trees-hand when the colours alone chose."""
+    bmx-trees-hand when the colours alone chose. `grown`: grow_occluders' of the two occluders, where the caller has
+    them."""
     points = _trusted_grey(frames[0], trusted)  # the source's side, the same for every candidate
     colours = [_colour_error(H, points, frames[1], dst_masks[1]) for H in candidates]
-    grown = [dilate(m[1], 3) for m in (src_masks, dst_masks)]  # each occluder grown once for every candidate
+    grown = grown or grow_occluders(src_masks[1], dst_masks[1])  # once for every candidate
     overlap = [_mask_overlap(H, src_masks[0], dst_masks[0], *grown) for H in candidates]
     best = 0
     for i in range(1, len(candidates)):
@@ -256,7 +264,8 @@ def _mask_overlap(H: np.ndarray, src_visible: np.ndarray, dst_visible: np.ndarra
 
 
 def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, dst_visible: np.ndarray,
-                   dst_occluder: np.ndarray, max_side: int = 160, occluder_margin: int = 3) -> np.ndarray:
+                   dst_occluder: np.ndarray, max_side: int = 160,
+                   grown: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Refine a rigid motion src -> dst (3x3, starting from H) so that src's visible target mask lands on dst's.
 
     Flow is least reliable exactly where a target is hard: thin parts (a bicycle's wheels and frame) over a moving
@@ -265,7 +274,8 @@ def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndar
     Euclidean motion between the blurred masks, counting only pixels that neither frame's occluder covers (each
     occluder grown by a few pixels, since a mask's edge beside the occluder is where the occluder cut it). It runs
     on the target's box shrunk to at most max_side pixels (a few ms). The refined motion is kept only where it
-    correlates better than H; ECC is deterministic.
+    correlates better than H; ECC is deterministic. `grown`: grow_occluders' of the two occluders, where the caller
+    has them.
 
     Where it is kept, the refined motion has no scale: started from H, OpenCV's Euclidean update rebuilds the matrix
     from its angle alone, so H's scale (the flow fit's) goes, and a target that comes closer by 10% is refined only
@@ -290,7 +300,7 @@ def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndar
         return cv2.resize(mask[y0:y1, x0:x1].astype(np.float32), size, interpolation=cv2.INTER_AREA)
 
     src, dst = (cv2.GaussianBlur(small(m), (0, 0), 1.5) for m in (src_visible, dst_visible))
-    src_ok, dst_ok = ((small(dilate(o, occluder_margin)) == 0).astype(np.uint8) for o in (src_occluder, dst_occluder))
+    src_ok, dst_ok = ((small(o) == 0).astype(np.uint8) for o in grown or grow_occluders(src_occluder, dst_occluder))
     W0 = (S @ H @ np.linalg.inv(S))[:2].astype(np.float32)
     back = lambda img, interp: cv2.warpAffine(img, W0, size, flags=interp | cv2.WARP_INVERSE_MAP)  # dst onto src
     try:  # H's score over the pixels ECC counts: neither occluder, dst's brought over by H
@@ -307,7 +317,7 @@ def register_masks(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndar
 
 def recentre(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, dst_visible: np.ndarray,
              dst_occluder: np.ndarray, colours: tuple | None = None, poor: float = 0.8, better: float = 0.02,
-             colour_tolerance: float = 3.0) -> np.ndarray:
+             colour_tolerance: float = 3.0, grown: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """The registered motion H, or, where it lines the visible masks up poorly (IoU under `poor`), the masks
     registered again from the shift that brings their centroids together, when that lines them up better by
     `better` (a start that does not depend on the flow), and, given the two frames and the source's trusted pixels
@@ -326,13 +336,13 @@ def recentre(H: np.ndarray, src_visible: np.ndarray, src_occluder: np.ndarray, d
     colours decide little, so no stricter test). A motion that takes every trusted point under the destination's
     occluder or out of the frame has no colour error (inf) and is refused, as choose_motion refuses it. The thresholds
     were set once on those measurements (BENCHMARKS.md, session 27)."""
-    grown = dilate(src_occluder, 3), dilate(dst_occluder, 3)  # as choose_motion compares motions
+    grown = grown or grow_occluders(src_occluder, dst_occluder)  # as choose_motion compares motions
     overlap = _mask_overlap(H, src_visible, dst_visible, *grown)
     if overlap >= poor or not src_visible.any() or not dst_visible.any():
         return H
     (ys, xs), (yd, xd) = (np.argwhere(m).mean(0) for m in (src_visible, dst_visible))
     shift = np.array([[1, 0, xd - xs], [0, 1, yd - ys], [0, 0, 1.0]])
-    C = register_masks(shift, src_visible, src_occluder, dst_visible, dst_occluder)
+    C = register_masks(shift, src_visible, src_occluder, dst_visible, dst_occluder, grown=grown)
     if not _mask_overlap(C, src_visible, dst_visible, *grown) > overlap + better:
         return H
     if colours is not None:  # ((source frame, destination frame), the source's trusted pixels)
