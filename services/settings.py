@@ -71,9 +71,10 @@ class Settings(BaseSettings):
     max_frames: int = Field(10_000, ge=1, description="frames in one job")
     max_prompt_chars: int = Field(1000, ge=1, description="characters of the prompt")
     max_json_depth: int = Field(32, ge=2, description="nesting of any JSON the gateway reads")
-    max_window: int = Field(30, ge=1, description="upper bound of the config field 'window'")
+    # at most the pipeline's own bounds (PipelineConfig.validate), which every run checks
+    max_window: int = Field(30, ge=1, le=64, description="upper bound of the config field 'window'")
     max_chunk_size: int = Field(1024, ge=1, description="upper bound of 'chunk_size'")
-    max_dilation: int = Field(64, ge=0, description="upper bound of the config field 'occluder_dilation'")
+    max_dilation: int = Field(64, ge=0, le=64, description="upper bound of the config field 'occluder_dilation'")
     max_recon_iterations: int = Field(30_000, ge=1, description="upper bound of reconstruction 'iterations'")
     max_recon_crop: int = Field(512, ge=16, description="upper bound of reconstruction 'crop'")
 

@@ -201,6 +201,11 @@ def _shrink(d, side):
             cv2.imwrite(str(p), cv2.resize(img, (side, side), interpolation=cv2.INTER_NEAREST))
 
 
+def _alpha_mask(path):
+    mask = cv2.imread(str(path), 0)
+    cv2.imwrite(str(path), np.dstack([np.full_like(mask, 255)] * 3 + [mask]))
+
+
 def _patch_ihdr(path, width, height):
     """The PNG's header says width x height (the pixel data stays small: only the header may be read)."""
     import struct
@@ -211,7 +216,12 @@ def _patch_ihdr(path, width, height):
 
 
 @pytest.mark.parametrize("breakage, expected", [
-    (lambda d: _meta(d, '{"prompt": "a box", "fps": 0}'), "meta.json: field 'fps' = 0; expected a finite number > 0"),
+    (lambda d: _meta(d, '{"prompt": "a box", "fps": 0}'), "meta.json: field 'fps' = 0; expected a number > 0 and at most 1000"),
+    # OpenCV's mp4 writer does not open past 65535 frames/s: the run "succeeded" without its preview
+    (lambda d: _meta(d, '{"prompt": "a box", "fps": 100000}'), "field 'fps' = 100000"),
+    (lambda d: (d / "frames/00016.png").mkdir(), "frames/00016.png: a folder, not an image"),
+    # an image editor's export: white pixels, the mask in the alpha channel, read as all target before
+    (lambda d: _alpha_mask(d / "masks/target/00002.png"), "00002.png: mask's alpha channel says otherwise than its grey"),
     (lambda d: _meta(d, '{"prompt": "a box", "fps": NaN}'), "field 'fps' = nan"),
     (lambda d: _meta(d, '{"prompt": "a box", "fps": -Infinity}'), "field 'fps' = -inf"),
     (lambda d: _meta(d, '{"prompt": "a box", "fps": "abc"}'), "field 'fps' = 'abc'"),
@@ -779,6 +789,56 @@ def test_a_target_mask_drawn_over_the_occluder_is_read_as_the_visible_part_and_s
         "empty in every frame; there is no visible target to complete"]
 
 
+def test_an_rgba_mask_whose_alpha_agrees_with_its_grey_level_is_read_as_it(seq_copy):
+    path = seq_copy / "masks/target/00002.png"
+    mask = cv2.imread(str(path), 0)
+    cv2.imwrite(str(path), np.dstack([mask] * 4))  # black and transparent off the mask
+    occluder = cv2.imread(str(seq_copy / "masks/occluder/00002.png"), 0) > 0
+    assert (load_sequence(seq_copy).target_mask(2) == ((mask > 0) & ~occluder)).all()
+
+
+def test_a_name_that_is_not_utf8_is_refused_by_name_not_a_crash(seq_copy):
+    """OpenCV takes UTF-8 names: it died with a segmentation fault on an old zip's Latin-1 name, before any message."""
+    from hoi.contract import input_notes
+
+    latin1 = os.fsdecode(b"0000\xe93.png")
+    for d in ("frames", "masks/target", "masks/occluder"):
+        (seq_copy / d / "00003.png").rename(seq_copy / d / latin1)
+    for read in (load_sequence, input_notes):
+        with pytest.raises(InputError, match="the name is not valid UTF-8"):
+            read(seq_copy)
+    folder = seq_copy.parent / os.fsdecode(b"caf\xe9")
+    for d in ("frames", "masks/target", "masks/occluder"):
+        (seq_copy / d / latin1).rename(seq_copy / d / "00003.png")
+    seq_copy.rename(folder)
+    for read in (load_sequence, input_notes):
+        with pytest.raises(InputError, match="caf.*the name is not valid UTF-8"):
+            read(folder)
+
+
+def test_a_phones_jpeg_frames_are_read_upright_as_their_exif_orientation_says(seq_copy):
+    """A phone stores an upright photo on its side with EXIF orientation 6; OpenCV turns it as it decodes, so the
+    size its header gives must be turned too (every frame after the first was refused as the wrong size)."""
+    import struct
+
+    ifd = struct.pack("<HHHIHH", 1, 0x0112, 3, 1, 6, 0) + struct.pack("<I", 0)
+    exif = b"Exif\0\0" + b"II*\0" + struct.pack("<I", 8) + ifd
+    app1 = b"\xff\xe1" + struct.pack(">H", len(exif) + 2) + exif
+    for p in sorted((seq_copy / "frames").iterdir()):
+        stored = cv2.rotate(cv2.imread(str(p)), cv2.ROTATE_90_COUNTERCLOCKWISE)  # what the phone stores
+        jpeg = cv2.imencode(".jpg", stored, [cv2.IMWRITE_JPEG_QUALITY, 98])[1].tobytes()
+        p.unlink()
+        p.with_suffix(".jpg").write_bytes(jpeg[:2] + app1 + jpeg[2:])
+    seq = load_sequence(seq_copy)  # the masks are drawn on the frames as shown
+    assert (seq.height, seq.width) == (96, 128) and seq.frame(5).shape == (96, 128, 3)
+
+
+def test_point_clouds_named_in_capitals_are_read(seq_copy):
+    for p in (seq_copy / "points").iterdir():
+        p.rename(p.with_suffix(".PLY"))
+    assert load_sequence(seq_copy).points(3).shape[1] == 3
+
+
 def test_a_mask_that_is_not_0_or_255_says_what_it_looks_like(seq_copy):
     name = "masks/target/00003"
     mask = cv2.imread(str(seq_copy / f"{name}.png"), 0)
@@ -789,6 +849,11 @@ def test_a_mask_that_is_not_0_or_255_says_what_it_looks_like(seq_copy):
     cv2.imwrite(str(seq_copy / f"{name}.jpg"), mask)
     with pytest.raises(InputError, match="00003.jpg: mask is not binary .*JPEG's compression .* save masks as PNG"):
         load_sequence(seq_copy)
+    from hoi.contract import input_notes
+
+    for p in (seq_copy / "masks/target").iterdir():  # every mask 0/1: not "empty in every frame" before the error
+        cv2.imwrite(str(p), (cv2.imread(str(p), 0) > 0).astype(np.uint8))
+    assert not any("empty in every frame" in note for note in input_notes(seq_copy))
 
 
 def test_an_interrupt_inside_staging_dir_leaves_no_stage(tmp_path, monkeypatch):

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .frame_order import in_order
+from .frame_order import list_plys
 
 MAX_VERTICES = 200_000  # per frame; SMPL has 6,890, SMPL-X 10,475
 MAX_FACES = 400_000
@@ -63,7 +63,7 @@ def load_body(path: str | Path, n_frames: int | None = None, check_all: bool = T
     meshes must match. check_all: read every PLY now (else only the first; the rest are checked as they are read)."""
     path = Path(path)
     if path.is_dir():
-        files = in_order(path.glob("*.ply"))
+        files = list_plys(path)
         if not files:
             raise InputError(f"{path}: no meshes (expected 00000.ply ...)")
         if n_frames is not None and len(files) != n_frames:

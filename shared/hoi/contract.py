@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError  # defined apart, so that body.py raises it too
-from .frame_order import in_order  # the same
+from .frame_order import in_order, list_plys  # the same
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 # OpenCV's DIS flow refuses smaller images ("width or height >= 12"); below this a run failed in its first flow call
@@ -128,9 +128,10 @@ _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0
 
 
 def image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG's or JPEG's header, without decoding it. None for a file that starts like one
-    but whose header is cut short: the decoder can only fail on it, and names it then. Any other format is refused,
-    so that no other decoder OpenCV has is reached with an image whose size nobody checked."""
+    """(width, height) from a PNG's or JPEG's header, without decoding it, as the image is shown: OpenCV applies a
+    JPEG's EXIF orientation as it decodes, so a phone's upright photo, stored on its side, is read upright. None for a
+    file that starts like one but whose header is cut short: the decoder can only fail on it, and names it then. Any
+    other format is refused, so that no other decoder OpenCV has is reached with an image whose size nobody checked."""
     with path.open("rb") as f:
         head = f.read(24)
         if head[:8] == _PNG:
@@ -142,6 +143,7 @@ def image_size(path: Path) -> tuple[int, int] | None:
         if head[:2] != b"\xff\xd8":
             raise InputError(f"{path}: not a PNG or JPEG image")
         f.seek(2)
+        turned = False  # EXIF orientation 5-8: shown turned by 90 degrees
         while True:  # JPEG: walk the marker segments up to the frame header (SOFn)
             b = f.read(1)
             if b != b"\xff":
@@ -164,8 +166,28 @@ def image_size(path: Path) -> tuple[int, int] | None:
                 if len(sof) < 5:
                     return None
                 h, w = struct.unpack(">HH", sof[1:5])
-                return w, h
+                return (h, w) if turned else (w, h)
+            if m == 0xE1 and length >= 2:
+                turned |= _exif_orientation(f.read(length - 2)) in (5, 6, 7, 8)
+                continue
             f.seek(length - 2, 1)
+
+
+def _exif_orientation(app1: bytes) -> int:
+    """The Orientation tag (0x0112) of IFD0 in an APP1 segment's EXIF (TIFF) data; 1 (as stored) when there is none."""
+    if not app1.startswith(b"Exif\0\0") or len(app1) < 14 or app1[6:8] not in (b"II", b"MM"):
+        return 1
+    tiff, order = app1[6:], "<" if app1[6:8] == b"II" else ">"
+    ifd = struct.unpack(order + "I", tiff[4:8])[0]
+    if ifd + 2 > len(tiff):
+        return 1
+    for i in range(struct.unpack(order + "H", tiff[ifd:ifd + 2])[0]):
+        entry = tiff[ifd + 2 + 12 * i:ifd + 14 + 12 * i]
+        if len(entry) < 12:
+            return 1
+        if struct.unpack(order + "H", entry[:2])[0] == 0x0112:
+            return struct.unpack(order + "H", entry[8:10])[0]
+    return 1
 
 
 def check_image_header(path: Path, limits: Limits, height: int | None = None, width: int | None = None,
@@ -188,8 +210,13 @@ def frame_name(t: int) -> str:
 
 
 def _list_images(d: Path) -> list[Path]:
-    """The images of d in frame order."""
-    return in_order(p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXTS)
+    """The images of d in frame order; each one's name must be UTF-8 (check_path_encodes: OpenCV reads it)."""
+    images = in_order(p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXTS)
+    for p in images:
+        check_path_encodes(p)
+        if p.is_dir():
+            raise InputError(f"{p}: a folder, not an image")
+    return images
 
 
 @dataclass
@@ -319,9 +346,16 @@ def read_mask(path: Path, height: int | None = None, width: int | None = None) -
     if m is None:
         raise InputError(f"{path}: cannot decode mask")
     if m.ndim == 3:
-        if not (m[..., :3] == m[..., :1]).all():
+        alpha = m[..., -1] if m.shape[2] in (2, 4) else None
+        grey = m if alpha is None else m[..., :-1]
+        if not (grey == grey[..., :1]).all():
             raise InputError(f"{path}: mask has colour; expected a single-channel 0/255 image")
-        m = m[..., 0]
+        m = grey[..., 0]
+        # an image editor exports a mask as white pixels, transparent off the mask: read by its grey level alone it
+        # would be all target (a run that succeeds with nothing in it)
+        if alpha is not None and not ((alpha == 255) | ((alpha > 0) == (m > 0))).all():
+            raise InputError(f"{path}: mask's alpha channel says otherwise than its grey level, which is what is "
+                             "read; expected a single-channel 0/255 image (save the alpha as one, if it is the mask)")
     if height is not None and m.shape != (height, width):
         raise InputError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, expected {width}x{height} like the frames")
     on = m == 255
@@ -451,6 +485,7 @@ def video_rotation(path: Path) -> int:
 def input_notes(root: str | os.PathLike) -> list[str]:
     """What to tell a user, before it runs, about how an input directory will be read (hoi run, hoi submit)."""
     root = Path(root)
+    check_path_encodes(root)
     video = root / "video.mp4"
     if (root / "frames").is_dir() and video.is_file():
         return [f"{root} has both frames/ and video.mp4; reading frames/, not the video"]
@@ -483,7 +518,7 @@ def _mask_notes(root: Path) -> list[str]:
             tm, om = (cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in (a, b))
             if tm is None or om is None or tm.shape != om.shape:
                 return notes
-            tm, om = tm > 127, om > 127
+            tm, om = tm > 0, om > 0  # a 0/1 mask is not empty: load_sequence says what it is
             seen |= bool(tm.any())
             if (both := int((tm & om).sum())):
                 overlapping += 1
@@ -544,9 +579,13 @@ def _probe_video(path: Path, stamp: tuple[int, int] | None, limits: Limits) -> V
     return VideoProbe(n, shape[0], shape[1], float(fps), listed, rotation)
 
 
+MAX_FPS = 1000.0  # a high-speed camera's; OpenCV's mp4 writer does not open past 65535
+
+
 def _check_fps(fps, where: Path) -> float:
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
-        raise InputError(f"{where}: field 'fps' = {fps!r}; expected a finite number > 0")
+    if (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0
+            or fps > MAX_FPS):
+        raise InputError(f"{where}: field 'fps' = {fps!r}; expected a number > 0 and at most {MAX_FPS:g}")
     return float(fps)
 
 
@@ -684,6 +723,7 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
     size is read from its header, before anything is decoded. `target`: which of the targets meta.json lists
     (list_targets) to open; None in the single-target layout."""
     root = Path(root)
+    check_path_encodes(root)  # every file is opened under it, and OpenCV takes UTF-8 names only
     if root.is_file():
         raise InputError(f"{root}: a file, not an input directory"
                          + (" (hoi submit takes a .zip; hoi run an unpacked directory)" if root.suffix == ".zip" else ""))
@@ -771,7 +811,7 @@ def load_sequence(root: str | os.PathLike, check_masks: bool = True, masks: bool
     points_files = None
     pdir = root / "points" if not multi else root / "points" / chosen.name
     if pdir.is_dir():
-        points_files = in_order(pdir.glob("*.ply"))
+        points_files = list_plys(pdir)
         if len(points_files) != n:
             raise InputError(f"{pdir}: {len(points_files)} point clouds for {n} frames")
         if camera is None:
@@ -932,8 +972,8 @@ def _not_written_by_a_run(out: Path) -> list[str]:
 
 
 def check_path_encodes(path: Path) -> None:
-    """OpenCV takes file names as UTF-8: a name that is not (bytes a shell passed through) crashed its video writer
-    with a segmentation fault."""
+    """OpenCV takes file names as UTF-8: a name that is not (bytes a shell passed through, or an old zip's Latin-1)
+    crashed its video writer, and its image reader, with a segmentation fault."""
     try:
         os.fspath(path).encode("utf-8")
     except UnicodeEncodeError:
@@ -1321,6 +1361,8 @@ def write_preview(completed: Path, n_frames: int, path: Path, fps: float) -> Non
             if writer is None:
                 h, w = frame.shape[:2]
                 writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                if not writer.isOpened():  # it would take every frame and write nothing
+                    raise OSError(f"{path}: OpenCV's mp4v writer did not open ({w}x{h} at {fps:g} frames/s)")
             writer.write(frame)
     finally:
         if writer is not None:

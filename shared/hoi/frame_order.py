@@ -12,3 +12,8 @@ def in_order(paths) -> list[Path]:
     (macOS's ._00000.png beside 00000.png) are not frames and are left out."""
     return sorted((p for p in paths if not p.name.startswith(".")),
                   key=lambda p: ([int(s) if s.isdecimal() else s for s in re.split(r"(\d+)", p.name)], p.name))
+
+
+def list_plys(d: Path) -> list[Path]:
+    """The PLY files of d (points/, body/) in frame order, .ply in any case, as frames' extensions are."""
+    return in_order(p for p in d.iterdir() if p.suffix.lower() == ".ply")

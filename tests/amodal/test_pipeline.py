@@ -65,6 +65,11 @@ def test_config_errors_name_the_field():
         PipelineConfig.from_dict({"windw": 3})
     with pytest.raises(ValueError, match="'window'"):
         PipelineConfig(window=0).validate()
+    # past a bound a run only grows slow: a window of 10^9 hung listing its neighbours
+    with pytest.raises(ValueError, match="'window' = 1000000000; expected an integer from 1 to 64"):
+        PipelineConfig(window=10**9).validate()
+    with pytest.raises(ValueError, match="'occluder_dilation' = 5000; expected an integer from 0 to 64"):
+        PipelineConfig(occluder_dilation=5000).validate()
 
 
 def test_staged_run_with_stored_motions_and_masks_equals_in_process(tiny_seq, digest):

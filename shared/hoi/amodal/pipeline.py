@@ -77,10 +77,12 @@ class PipelineConfig:
         def bad(field_name, allowed):
             raise ValueError(f"config field {field_name!r} = {getattr(self, field_name)!r}; expected one of {allowed}")
 
-        for name, least in (("window", 1), ("occluder_dilation", 0), ("roi_margin", 0)):
+        # the largest: past them a run only grows slow (a window of 10^9 hung listing its neighbours, a dilation of
+        # 5000 px ran for minutes over 12 frames) without another result
+        for name, least, most in (("window", 1, 64), ("occluder_dilation", 0, 64), ("roi_margin", 0, 1024)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:  # a bool is an int
-                raise ValueError(f"config field {name!r} = {value!r}; expected an integer >= {least}")
+            if isinstance(value, bool) or not isinstance(value, int) or not least <= value <= most:  # a bool is an int
+                raise ValueError(f"config field {name!r} = {value!r}; expected an integer from {least} to {most}")
         if self.motion not in ("target", "rigid", "flow"):
             bad("motion", ("target", "rigid", "flow"))
         if self.attention not in ATTENTION_MODES:
