@@ -904,6 +904,14 @@ def read_camera(path: Path, n: int | None, limits: Limits = DEFAULT_LIMITS) -> C
         raise InputError(f"{path}: field 'poses' holds NaN or infinity (pose {bad})")
     if np.linalg.cond(K) > 1e12:
         raise InputError(f"{path}: field 'K' is not invertible")
+    # a pose maps object to camera: [R | t] over [0 0 0 1], R invertible (an all-zero pose put every point at the
+    # camera's centre, and no error said so)
+    affine = np.abs(poses[:, 3] - [0, 0, 0, 1]).max(1) < 1e-6
+    invertible = np.linalg.cond(poses[:, :3, :3]) < 1e12
+    if not (affine & invertible).all():
+        bad = int(np.nonzero(~(affine & invertible))[0][0])
+        raise InputError(f"{path}: field 'poses': pose {bad} is not a camera-from-object transform "
+                         f"({'its last row is not 0 0 0 1' if not affine[bad] else 'its 3x3 part is not invertible'})")
     frame = cam.get("points_frame", "object")
     if frame not in ("object", "camera"):
         raise InputError(f"{path}: field 'points_frame' must be 'object' or 'camera', not {frame!r}")
