@@ -95,7 +95,7 @@ class ReconFields(BaseModel):
     densify_every: int = Field(d("densify_every"), ge=1, le=10 ** 6)
     densify_until: float = Field(d("densify_until"), ge=0, le=1)
     grad_threshold: float = Field(d("grad_threshold"), gt=0, le=1)
-    hull_points: int = Field(d("hull_points"), ge=1, le=100_000)
+    hull_points: int = Field(d("hull_points"), ge=10, le=100_000)  # visual_hull needs 10
     max_gaussians: int = Field(d("max_gaussians"), ge=1, le=100_000)
     rasterizer: Literal["auto", "torch", "gsplat"] = d("rasterizer")
     lr: LearningRates = Field(default_factory=LearningRates)

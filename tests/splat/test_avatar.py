@@ -234,3 +234,19 @@ def test_a_person_without_a_body_gets_no_rigid_splat(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "without body/: no 3D reconstruction" in r.stdout
     assert not (tmp_path / "out" / "object.ply").exists() and (tmp_path / "out" / "completed").is_dir()
+
+
+def test_an_avatar_on_meshes_behind_the_camera_is_refused_before_training(human_seq):
+    """body.npz with z negated (OpenGL's camera looks down -z): no Gaussian lands in a view, and torch refused the
+    loss ("element 0 of tensors does not require grad") with a message that names no input."""
+    seq = load_sequence(human_seq)
+    gt = lambda t: np.dstack([seq.gt_target_rgb(t) * seq.gt_amodal(t)[..., None],
+                              seq.gt_amodal(t) * 255]).astype(np.uint8)
+    views, verts = avatar_views(gt, [0, 3, 6, 9], seq.camera.K, seq.body, 32)
+    with pytest.raises(ValueError) as e:
+        train_avatar(views, [v * [1, 1, -1] for v in verts], seq.body.faces, _cfg(5), "t", camera_file="h/camera.json",
+                     body_file="h/body.npz")
+    msg = str(e.value)
+    assert msg.startswith("t: none of the 300 Gaussians that training starts from (on the meshes of h/body.npz) "
+                          "lands in any of its 4 training views")
+    assert "h/camera.json's camera" in msg and "z negated" in msg

@@ -134,7 +134,7 @@ def test_masked_scores_use_the_tight_box_scaled_1_2_not_a_square():
 @pytest.mark.parametrize("fields, said", [
     ({"iterations": "abc"}, "'iterations' = 'abc'; expected a whole number"),
     ({"iterations": 10.5}, "'iterations' = 10.5; expected a whole number"),
-    ({"sample_fps": True}, "'sample_fps' = True; expected a number"),
+    ({"sample_fps": True}, "'sample_fps' = True; expected a finite number"),
     ({"rasterizer": 3}, "'rasterizer' = 3; expected a string"),
     ({"lr": []}, "'lr' = []; expected a JSON object"),
 ])
@@ -145,3 +145,88 @@ def test_a_reconstruction_field_of_the_wrong_type_is_named(fields, said):
     with pytest.raises(ValueError, match=re.escape(said)):
         recon_config(fields)
     assert recon_config({"sample_fps": 2, "iterations": 200}).sample_fps == 2
+
+
+def _gt_frames(seq):
+    return lambda t: np.dstack([seq.gt_target_rgb(t) * seq.gt_amodal(t)[..., None],
+                                seq.gt_amodal(t) * 255]).astype(np.uint8)
+
+
+_OPENGL = np.diag([1.0, -1, -1, 1])  # OpenCV's camera axes <-> OpenGL's
+
+
+@pytest.mark.parametrize("poses, shift, said", [
+    (lambda p: _OPENGL @ p, 0.0, "any of its"),  # every view misses: the object is behind each camera
+    (lambda p: p, 1e6, "frame(s) ["),  # wrong units: the far points project about the principal point
+])
+def test_a_splat_that_lands_in_no_view_is_refused_before_training(tiny_seq, poses, shift, said):
+    """points/ or camera.json's poses in another frame, units or convention: no Gaussian lands in a view, and torch
+    refused the loss ("element 0 of tensors does not require grad") with a message that names no input."""
+    seq = load_sequence(tiny_seq)
+    cfg = ReconConfig(sample_fps=seq.fps / 2, iterations=5, crop=32, hull_points=400, sh_degree=0,
+                      rasterizer="torch")
+    with pytest.raises(ValueError) as e:
+        reconstruct(_gt_frames(seq), seq.n_frames, seq.camera.K, np.stack([poses(p) for p in seq.camera.poses]),
+                    seq.fps, "s", cfg, seq.object_points(0) + [0, 0, shift], camera_file="seq/camera.json",
+                    points_file="seq/points/00000.ply")
+    msg = str(e.value)
+    assert msg.startswith("s: none of the 400 Gaussians that training starts from (seq/points/00000.ply) lands in")
+    assert said in msg and "seq/camera.json's poses" in msg and "OpenGL" in msg and "other units" in msg
+
+
+@pytest.mark.parametrize("n, scales", [
+    (1, [1e-4]),  # a lone point: no neighbour, the floor
+    (2, [1, 1]),
+    (3, [1.5, 1, 1.5]),  # the mean distance to the two neighbours there are
+])
+def test_gaussians_from_fewer_than_4_points_have_finite_scales(n, scales):
+    """Sized by the neighbours a point has: querying 3 of them in a smaller cloud gave infinite scales."""
+    from hoi.splat.gaussians import Gaussians
+
+    points = np.arange(3 * n, dtype=np.float64).reshape(n, 3) / np.sqrt(27)  # one unit apart, along a line
+    g = Gaussians.from_points(points, None, 1)
+    np.testing.assert_allclose(torch.exp(g.log_scales).numpy(), np.repeat(np.array(scales)[:, None], 3, 1),
+                               rtol=1e-5)
+
+
+def test_a_point_cloud_of_fewer_than_4_points_is_refused_by_name(tiny_seq):
+    """One point per frame in points/: it gives the splat no shape nor size (and crashed in the rasteriser)."""
+    seq = load_sequence(tiny_seq)
+    cfg = ReconConfig(sample_fps=seq.fps / 2, iterations=5, crop=32, hull_points=400, rasterizer="torch")
+    with pytest.raises(ValueError, match=re.escape("seq/points/00000.ply: 1 point(s); the splat starts from this "
+                                                   "point cloud and needs at least 4")):
+        reconstruct(_gt_frames(seq), seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, "s", cfg,
+                    np.zeros((1, 3)), points_file="seq/points/00000.ply")
+
+
+@pytest.mark.parametrize("fields, said", [
+    ({"lr": {"means": "0.0001"}}, "reconstruction field 'lr.means' = '0.0001'; expected a finite number above 0"),
+    ({"lr": {"quats": 0}}, "'lr.quats' = 0; expected a finite number above 0"),
+    ({"lr": {"quats": float("inf")}}, "'lr.quats' = inf; expected a finite number above 0"),
+    ({"lr": {"mean": 1e-4}}, "unknown learning rate(s) in reconstruction field 'lr': ['mean']"),
+    ({"hull_points": 0}, "reconstruction field 'hull_points' = 0; expected at least 10"),
+    ({"crop": 8}, "reconstruction field 'crop' = 8; expected at least 16"),
+    ({"sh_degree": 4}, "reconstruction field 'sh_degree' = 4; expected 0, 1, 2 or 3"),
+    ({"densify_every": 0}, "reconstruction field 'densify_every' = 0; expected at least 1"),
+    ({"sample_fps": float("nan")}, "reconstruction field 'sample_fps' = nan; expected a finite number"),
+])
+def test_a_reconstruction_field_out_of_range_is_named_with_its_value(fields, said):
+    """Values of the right type that training could not take (a TypeError, a reduction over zero points, a modulo by
+    zero) are refused by recon_config, naming the field and its value."""
+    from hoi.splat.reconstruction import recon_config
+
+    with pytest.raises(ValueError, match=re.escape(said)):
+        recon_config(fields)
+
+
+def test_a_partial_lr_keeps_the_other_default_rates(tiny_seq):
+    """{"lr": {"means": 0.0001}} changes one rate; it replaced the whole table, and training died on a KeyError."""
+    from hoi.splat.reconstruction import recon_config
+
+    cfg = recon_config({"lr": {"means": 1e-4}, "iterations": 2, "crop": 32, "hull_points": 100,
+                        "rasterizer": "torch"})
+    assert cfg.lr == {**ReconConfig().lr, "means": 1e-4}
+    seq = load_sequence(tiny_seq)
+    _, st = reconstruct(_gt_frames(seq), seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, "s", cfg,
+                        seq.object_points(0))
+    assert st["iterations"] == 2 and st["config"]["lr"]["log_scales"] == ReconConfig().lr["log_scales"]

@@ -46,6 +46,7 @@ from .reconstruction import (
     _carry_optimizer,
     optimization,
     _seed,
+    check_in_view,
     check_views,
     full_frame_camera,
     make_view,
@@ -214,16 +215,22 @@ def init_avatar(faces: np.ndarray, rest_vertices: np.ndarray, n: int, generator:
 
 def train_avatar(views, vertices: list[np.ndarray], faces: np.ndarray, config: ReconConfig, name: str,
                  progress: Callable[[int, float], None] | None = None,
-                 should_stop: Callable[[], bool] | None = None) -> tuple[Avatar, dict]:
+                 should_stop: Callable[[], bool] | None = None, camera_file: str = "camera.json",
+                 body_file: str = "body/") -> tuple[Avatar, dict]:
     """Optimise an avatar on the views (View of reconstruction.py, camera frame: identity pose), views[i] showing
     the body mesh vertices[i]. The rest pose is views[0]'s. reconstruction.train's loop, with the Gaussians posed
-    on the view's mesh before each render; `config.hull_points` is the initial count."""
+    on the view's mesh before each render; `config.hull_points` is the initial count. camera_file and body_file
+    name where K and the meshes came from, for the errors."""
     rast_name, rasterize = make_rasterizer(config.rasterizer)
     gen = torch.Generator().manual_seed(_seed(f"avatar:{name}"))
     rng = np.random.default_rng(_seed(f"avatar:{name}"))
     avatar = init_avatar(faces, vertices[0], config.hull_points, gen, views[0])
     frames = [mesh_frame(v, avatar.faces) for v in vertices]
     rest = RestTriangles.of(frames[0])
+    check_in_view([(_pose_local(avatar.local, avatar.face_id, rest, f), v) for f, v in zip(frames, views)], name,
+                  f"on the meshes of {body_file}",
+                  f"are those meshes in other units or another frame than {camera_file}'s camera (OpenCV's: x right, "
+                  "y down, z forward, the mesh in front of the camera at z > 0), e.g. with z negated, as in OpenGL's?")
     params, opt, density = optimization(avatar.local.tensors(), frames[0].vertices.numpy(), config)
     face_id = avatar.face_id
     until = int(config.densify_until * config.iterations)
@@ -393,7 +400,8 @@ def reconstruct_avatar(frames: Callable[[int], np.ndarray], body, K: np.ndarray,
                        cfg: ReconConfig, size: tuple[int, int],
                        reference: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
                        train_t: list[int] | None = None, held: list[int] | None = None, progress: bool = False,
-                       should_stop: Callable[[], bool] | None = None) -> tuple[Avatar, dict]:
+                       should_stop: Callable[[], bool] | None = None, camera_file: str = "camera.json",
+                       body_file: str = "body/") -> tuple[Avatar, dict]:
     """Train the avatar on the completed RGBA frames `frames(t)` (training frames as reconstruction.split_frames
     samples them, unless given) and score it on the held-out frames against reference(t) (ground truth where there
     is some, else the completed frames). body: the person's meshes, as fitted_body gives them for these frames."""
@@ -407,7 +415,7 @@ def reconstruct_avatar(frames: Callable[[int], np.ndarray], body, K: np.ndarray,
 
         bar = progress_bar(total=cfg.iterations, unit="it", desc="avatar")
     avatar, stats = train_avatar(views, verts, body.faces, cfg, name, (lambda it, loss: bar.update(1)) if bar else None,
-                                 should_stop)
+                                 should_stop, camera_file, body_file)
     if bar is not None:
         bar.close()
     ref = reference or (lambda t: (frames(t)[..., :3], frames(t)[..., 3] > 0))
@@ -432,7 +440,7 @@ def reconstruct_avatar_output(input_dir: str | Path, out: str | Path, cfg: Recon
     `out`, each written whole then renamed; the manifest gains a reconstruction section. K comes from camera.json."""
     from functools import partial
 
-    from ..contract import load_sequence, read_completed
+    from ..contract import camera_file, load_sequence, read_completed
 
     seq = load_sequence(input_dir, check_masks=False)
     out = Path(out)
@@ -446,7 +454,8 @@ def reconstruct_avatar_output(input_dir: str | Path, out: str | Path, cfg: Recon
     size = (seq.height, seq.width)
     body = fitted_body(seq.body, seq.camera.K, completed)
     avatar, stats = reconstruct_avatar(completed, body, seq.camera.K, seq.fps, seq.name, cfg, size, reference,
-                                       progress=progress)
+                                       progress=progress, camera_file=str(seq.root / camera_file(seq.target)),
+                                       body_file=str(seq.body.source))
     stats["outputs"] = write_avatar_outputs(avatar, stats, body, seq.camera.K, size, seq.fps, out, cfg.rasterizer)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["reconstruction"] = {k: stats[k] for k in ("kind", "gaussians", "iterations", "train_seconds",

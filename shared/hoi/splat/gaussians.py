@@ -61,13 +61,18 @@ class Gaussians:
     @classmethod
     def from_points(cls, points: np.ndarray, colors: np.ndarray | None, degree: int,
                     opacity: float = 0.1) -> "Gaussians":
-        """One Gaussian per point: isotropic, as large as the mean distance to its 3 nearest neighbours."""
+        """One Gaussian per point: isotropic, as large as the mean distance to its 3 nearest neighbours (to those it
+        has, in a cloud of fewer than 4 points)."""
         from scipy.spatial import cKDTree
 
         pts = torch.as_tensor(points, dtype=torch.float32)
-        d, _ = cKDTree(points).query(points, k=4)
-        scale = np.maximum(d[:, 1:].mean(1), 1e-4)
         n = len(pts)
+        # k beyond the cloud's size gives infinite distances, hence infinite scales; the first neighbour is the
+        # point itself
+        d, _ = cKDTree(points).query(points, k=min(4, n))
+        d = np.reshape(d, (n, -1))  # k = 1 gives a flat array
+        # a lone point has no neighbour to be sized by: it gets the floor
+        scale = np.maximum(d[:, 1:].mean(1) if n > 1 else np.zeros(n), 1e-4)
         rgb = torch.as_tensor(colors, dtype=torch.float32) if colors is not None else torch.full((n, 3), 0.5)
         return cls(means=pts, log_scales=torch.log(torch.as_tensor(scale, dtype=torch.float32))[:, None].repeat(1, 3),
                    quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),

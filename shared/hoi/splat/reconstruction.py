@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from .gaussians import DensityControl, Gaussians
-from .rasterizer import Camera, make_rasterizer
+from .rasterizer import Camera, make_rasterizer, project
 
 
 @dataclass
@@ -129,8 +129,32 @@ def visual_hull(views: list[View], n: int, generator: torch.Generator) -> np.nda
             break
     pts = torch.cat(found)[:n].numpy()
     if len(pts) < 10:
-        raise ValueError("the amodal masks and camera poses share no volume: cannot initialise the splat")
+        raise ValueError("the amodal masks and camera poses share no volume: cannot initialise the splat (are "
+                         "camera.json's poses in another convention, such as OpenGL's (y up, z backward) instead of "
+                         "OpenCV's camera-from-object (y down, z forward)?)")
     return pts
+
+
+def gaussians_in_view(g: Gaussians, cam: Camera) -> int:
+    """How many of g's Gaussians the rasteriser draws into cam's image: in front of the camera, with their 3-sigma
+    square meeting the image."""
+    with torch.no_grad():
+        p = project(g.means, torch.exp(g.log_scales), g.quats, torch.sigmoid(g.logit_opacity), g.sh_dc, cam)
+    x, y, r = p.mean2d[:, 0], p.mean2d[:, 1], p.radius
+    return int(((x + r >= 0) & (x - r <= cam.width - 1) & (y + r >= 0) & (y - r <= cam.height - 1)).sum())
+
+
+def check_in_view(posed: list[tuple[Gaussians, View]], name: str, start: str, causes: str) -> None:
+    """Every training view shows some of the Gaussians that training starts from (each posed for its view): a view
+    that shows none renders an image that depends on no parameter, and torch's backward refuses its loss with a
+    message that names no input. `start` says where the Gaussians came from, `causes` what to check."""
+    missed = [v.t for g, v in posed if gaussians_in_view(g, v.cam) == 0]
+    if not missed:
+        return
+    where = (f"any of its {len(posed)} training views" if len(missed) == len(posed)
+             else f"the training view(s) of frame(s) {missed} (of {len(posed)} views)")
+    raise ValueError(f"{name}: none of the {len(posed[0][0])} Gaussians that training starts from ({start}) lands "
+                     f"in {where}; {causes}")
 
 
 def _seed(name: str) -> int:
@@ -139,17 +163,33 @@ def _seed(name: str) -> int:
 
 def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray | None = None,
           progress: Callable[[int, float], None] | None = None,
-          should_stop: Callable[[], bool] | None = None) -> tuple[Gaussians, dict]:
+          should_stop: Callable[[], bool] | None = None, camera_file: str = "camera.json",
+          points_file: str = "points/") -> tuple[Gaussians, dict]:
     """Optimise a splat on the views; returns it and the training statistics. `should_stop` is asked before every
-    iteration (a cancelled job): when it says so, Stopped is raised."""
+    iteration (a cancelled job): when it says so, Stopped is raised. camera_file and points_file name where the
+    views' poses and `points` came from, for the errors."""
     rast_name, rasterize = make_rasterizer(config.rasterizer)
     gen = torch.Generator().manual_seed(_seed(name))
     rng = np.random.default_rng(_seed(name))
     if points is None or len(points) == 0:
         points = visual_hull(views, config.hull_points, gen)
-    elif len(points) > config.hull_points:
-        points = points[rng.choice(len(points), config.hull_points, replace=False)]
+        start = "the amodal masks' visual hull"
+    else:
+        # a cloud of 1 to 3 points spans no volume: it gives the splat neither a shape nor a size, and the density
+        # control's thresholds scale with its extent (zero for one point: every Gaussian would be pruned at the
+        # first step). Starting from the visual hull instead would quietly ignore an input that was given, so it
+        # is refused; without points/ the hull is used
+        if len(points) < 4:
+            raise ValueError(f"{points_file}: {len(points)} point(s); the splat starts from this point cloud and "
+                             "needs at least 4 (or leave points/ out to start inside the amodal masks' visual hull)")
+        if len(points) > config.hull_points:
+            points = points[rng.choice(len(points), config.hull_points, replace=False)]
+        start = points_file
     g = Gaussians.from_points(points, None, config.sh_degree)
+    check_in_view([(g, v) for v in views], name, start,
+                  f"are {camera_file}'s poses in another convention, such as OpenGL's (y up, z backward) instead of "
+                  f"OpenCV's camera-from-object (y down, z forward)? or {points_file} in other units or another "
+                  "frame than those poses?")
     params, opt, density = optimization(g.tensors(), points, config)
     until = int(config.densify_until * config.iterations)
     started, losses = time.perf_counter(), []
@@ -292,18 +332,38 @@ def recon_config(d: dict | None) -> ReconConfig:
         kind = type(getattr(defaults, name))
         if kind is int:
             ok = isinstance(value, int) and not isinstance(value, bool)
-        elif kind is float:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif kind is float:  # Python's JSON reader takes NaN and Infinity
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and bool(np.isfinite(value))
         else:
             ok = isinstance(value, kind)
         if not ok:
-            expected = {int: "a whole number", float: "a number", str: "a string", dict: "a JSON object"}[kind]
+            expected = {int: "a whole number", float: "a finite number", str: "a string", dict: "a JSON object"}[kind]
             raise ValueError(f"reconstruction field {name!r} = {value!r}; expected {expected}")
+    if "lr" in d:
+        d["lr"] = _learning_rates(d["lr"], defaults.lr)
     cfg = ReconConfig(**d)
-    if cfg.iterations < 1 or cfg.crop < 16 or not 0 <= cfg.sh_degree <= 3 or cfg.max_views < 1:
-        raise ValueError("reconstruction: need iterations >= 1, crop >= 16, sh_degree in 0..3, max_views >= 1")
+    for name, ok, expected in (
+            ("iterations", cfg.iterations >= 1, "at least 1"), ("crop", cfg.crop >= 16, "at least 16"),
+            ("sh_degree", 0 <= cfg.sh_degree <= 3, "0, 1, 2 or 3"), ("max_views", cfg.max_views >= 1, "at least 1"),
+            ("densify_every", cfg.densify_every >= 1, "at least 1"),
+            # visual_hull refuses fewer than 10 points inside the silhouettes
+            ("hull_points", cfg.hull_points >= 10, "at least 10")):
+        if not ok:
+            raise ValueError(f"reconstruction field {name!r} = {getattr(cfg, name)!r}; expected {expected}")
     make_rasterizer(cfg.rasterizer)
     return cfg
+
+
+def _learning_rates(lr: dict, defaults: dict) -> dict:
+    """The 'lr' field: the defaults, with the rates it names (a file that changes one rate keeps the others)."""
+    unknown = sorted(set(lr) - set(defaults))
+    if unknown:
+        raise ValueError(f"unknown learning rate(s) in reconstruction field 'lr': {unknown}; expected some of "
+                         f"{sorted(defaults)}")
+    for k, v in lr.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < float("inf"):
+            raise ValueError(f"reconstruction field 'lr.{k}' = {v!r}; expected a finite number above 0")
+    return {**defaults, **lr}
 
 
 def split_frames(n_frames: int, fps: float, cfg: ReconConfig) -> tuple[list[int], list[int]]:
@@ -327,9 +387,11 @@ class Stopped(Exception):
 def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarray, poses: np.ndarray, fps: float,
                 name: str, cfg: ReconConfig, points: np.ndarray | None = None,
                 reference: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
-                progress: bool = False, should_stop: Callable[[], bool] | None = None) -> tuple[Gaussians, dict]:
+                progress: bool = False, should_stop: Callable[[], bool] | None = None,
+                camera_file: str = "camera.json", points_file: str = "points/") -> tuple[Gaussians, dict]:
     """Train a splat on the completed RGBA frames `frames(t)`; score it on held-out frames against
-    `reference(t) -> (rgb, mask)` (ground truth where there is some, else the completed frames themselves)."""
+    `reference(t) -> (rgb, mask)` (ground truth where there is some, else the completed frames themselves).
+    camera_file and points_file name where the poses and `points` came from, for the errors."""
     train_t, held = split_frames(n_frames, fps, cfg)
     views = [v for v in (make_view(t, frames(t), K, poses[t], cfg.crop) for t in train_t) if v is not None]
     check_views(views, name)
@@ -338,7 +400,8 @@ def reconstruct(frames: Callable[[int], np.ndarray], n_frames: int, K: np.ndarra
         from ..progress import bar as progress_bar
 
         bar = progress_bar(total=cfg.iterations, unit="it", desc="splatting")
-    g, stats = train(views, cfg, name, points, (lambda it, loss: bar.update(1)) if bar else None, should_stop)
+    g, stats = train(views, cfg, name, points, (lambda it, loss: bar.update(1)) if bar else None, should_stop,
+                     camera_file, points_file)
     if bar is not None:
         bar.close()
     stats["held_out"] = evaluate(g, held, K, poses, reference or (lambda t: _completed_reference(frames(t))),
@@ -411,12 +474,13 @@ def reconstruct_output(input_dir: str | Path, out: str | Path, cfg: ReconConfig,
 
     from functools import partial
 
-    from ..contract import load_sequence, read_completed
+    from ..contract import camera_file, load_sequence, read_completed
 
     seq = load_sequence(input_dir, check_masks=False)
     out = Path(out)
     if seq.camera is None:
         raise ValueError(f"{seq.root}: 3D reconstruction needs camera.json (intrinsics and per-frame poses)")
+    points_file = str(seq.points_files[0]) if seq.points_files else "points/"  # object_points(0) is frame 0's
 
     completed = partial(read_completed, out / "completed")
 
@@ -424,7 +488,8 @@ def reconstruct_output(input_dir: str | Path, out: str | Path, cfg: ReconConfig,
     if seq.has_ground_truth():
         reference = lambda t: (seq.gt_target_rgb(t), seq.gt_amodal(t))
     g, stats = reconstruct(completed, seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, seq.name, cfg,
-                           seq.object_points(0), reference, progress)
+                           seq.object_points(0), reference, progress,
+                           camera_file=str(seq.root / camera_file(seq.target)), points_file=points_file)
     write_outputs(g, stats, out, seq.camera.K, seq.camera.poses, (seq.height, seq.width), seq.fps, cfg.rasterizer)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["reconstruction"] = {k: stats[k] for k in ("gaussians", "iterations", "train_seconds", "rasterizer",
