@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
 import signal
 import socket
@@ -231,6 +232,15 @@ class FaultStack:
         self.stack.kill(entry["name"], signal.SIGKILL)
         return entry
 
+    def kill_pool_child(self, stage: str) -> list[int]:
+        """kill -9 of the process that runs the stage's tasks (the worker's prefork pool child: what the kernel's
+        out-of-memory killer picks), its main process left running; the pids killed."""
+        entry = next(p for p in self.stack.processes if p["name"] == f"{stage}1")
+        children = Path(f"/proc/{entry['pid']}/task/{entry['pid']}/children").read_text().split()
+        for pid in map(int, children):
+            os.kill(pid, signal.SIGKILL)
+        return list(map(int, children))
+
 
 def sequence(root: Path, frames: int = 16) -> tuple[Path, Path, bytes]:
     """The scenarios' input (a tiny synthetic sequence), its `hoi run` output, and its upload."""
@@ -281,6 +291,25 @@ def kill_worker(fs: FaultStack, archive: bytes, local: Path, frames: int, stage:
     fs.stack.restart(entry)
     row = _row(f"kill -9 {stage} worker", fs, job_id, cleared, local, frames, chunk=chunk)
     return row
+
+
+def kill_pool_child_each_attempt(fs: FaultStack, archive: bytes, local: Path, frames: int, stage: str) -> dict:
+    """kill -9 of the stage's pool child each time one of its chunks runs: the broker hands the chunk out again at
+    once, so its lease never runs out; the job must still fail once the attempts are used up, naming the chunk."""
+    fs.proxy.delay = 0.05
+    try:
+        job_id = fs.submit(archive, STAGE_CHUNK).json()["id"]
+        kills, deadline = 0, time.time() + BOUND
+        while fs.job(job_id).get("state") not in TERMINAL and time.time() < deadline:
+            try:
+                fs.wait_running(job_id, stage, timeout=5)
+            except TimeoutError:
+                continue
+            kills += bool(fs.kill_pool_child(stage))
+            time.sleep(0.5)  # the pool's next child, and the redelivered chunk's next start
+    finally:
+        fs.proxy.delay = 0.0
+    return _row(f"kill -9 {stage} pool child each attempt", fs, job_id, time.time(), local, frames, kills=kills)
 
 
 def restart_redis(fs: FaultStack, archive: bytes, local: Path, frames: int, down: float = 2.0) -> dict:

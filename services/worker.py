@@ -339,6 +339,17 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
         return
     jobs.hold_lease(job_id, stage, index, s.lease_seconds)
     attempt = jobs.started_attempt(job_id, stage, index)
+    if attempt > s.task_max_retries + 1:
+        # the attempts are used up, and the last one never reported: its process died (the pool child killed, out
+        # of memory), and the broker handed the chunk out again at once (task_reject_on_worker_lost), before its
+        # lease could run out for the reaper to count. Without this the chunk ran again forever
+        message = (f"its worker stopped (killed, out of memory, or past the time limit of {s.task_time_limit} s) "
+                   f"during attempt {attempt - 1}, the last of {s.task_max_retries + 1}")
+        metrics.FAILURES.labels(stage).inc()
+        jobs.chunk_update(job_id, stage, index, state="failed", error=message)
+        fail_job(job_id, stage, index, message)
+        jobs.drop_lease(job_id, stage, index)
+        return
     jobs.set_state(job_id, "running", stage=stage)
     jobs.chunk_update(job_id, stage, index, state="running", worker=task.request.hostname or socket.gethostname(),
                       attempt=attempt, started=round(time.time(), 3))

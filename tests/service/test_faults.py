@@ -52,6 +52,23 @@ def test_kill_9_of_a_workers_main_process_mid_chunk(fs, seq, stage):
     assert row["attempts"][stage] >= 2, row
 
 
+def test_a_pool_child_killed_at_every_attempt_fails_the_job_naming_the_chunk(tmp_path, seq):
+    """The process that runs a chunk killed (as the out-of-memory killer would) at each attempt. The broker hands
+    the chunk out again at once, so with a lease long enough that it never runs out (the default's 60 s, not the
+    module stack's 3) the reaper never counts the attempts, and the chunk ran again without end."""
+    long = faults.FaultStack(tmp_path / "stack", lease=60.0).start()
+    try:
+        row = faults.kill_pool_child_each_attempt(long, seq[1], seq[0], FRAMES, "masking")
+        error = long.job(row["job"])["error"]
+    finally:
+        long.stop()
+    assert row["outcome"] == "failed", row
+    assert error["stage"] == "masking" and "during attempt 3, the last of 3" in error["message"], error
+    # a 4th start ends the job unrun (and records no attempt); the killed attempt's record still says running, so
+    # an idle new pool child is killed too: more kills than attempts
+    assert row["attempts"]["masking"] == 3 and row["kills"] >= 3, row
+
+
 def test_redis_killed_and_restarted(fs, seq):
     _succeeded_identical(faults.restart_redis(fs, seq[1], seq[0], FRAMES))
 
