@@ -501,7 +501,8 @@ def cases(ctx: Ctx) -> list[Case]:
     add("config null", 422, "field 'config': expected a JSON object", lambda x: x.upload(x.valid(), config="null"))
     add("config nested deep", 422, "HOI_MAX_JSON_DEPTH", lambda x: x.upload(x.valid(), config=_deep(1000)))
     for label, v, msg in (("10^23", str(10 ** 23), "HOI_MAX_CHUNK_SIZE"), ("0", "0", "chunk_size"),
-                          ("'abc'", "abc", "chunk_size"), ("-3", "-3", "chunk_size")):
+                          ("'abc'", "abc", "chunk_size"), ("-3", "-3", "chunk_size"),
+                          ("'²' (a digit to str.isdigit, not to int)", "²", "chunk_size")):
         add(f"chunk_size {label}", 422, msg, lambda x, v=v: x.upload(x.valid(), chunk_size=v))
     for label, rec, msg in (
             ("iterations 10^9", {"iterations": 10 ** 9}, "HOI_MAX_RECON_ITERATIONS"),

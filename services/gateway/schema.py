@@ -143,7 +143,8 @@ class _Chunk(BaseModel):
 def chunk_size(v: Any) -> int:
     """chunk_size from JSON (an integer) or a form field (its decimal text)."""
     if isinstance(v, str):
-        if not v.strip().isdigit() or len(v.strip()) > 100:
+        # ASCII digits only: str.isdigit() takes "²", which int() then refuses (a 500)
+        if not (v.strip().isascii() and v.strip().isdigit()) or len(v.strip()) > 100:
             raise InputError(f"field 'chunk_size' = {v[:40]!r}; expected an integer >= 1")
         v = int(v)
     try:

@@ -657,11 +657,11 @@ def build_parser() -> argparse.ArgumentParser:
     bv = b.add_parser("service", help="throughput, latency and S3 bytes through a local stack, W=1 and W=2",
                       description="Starts a local stack per worker count (workers that each consume every stage "
                       "queue, one thread each), submits J synthetic jobs over HTTP, and compares with `hoi run`.")
-    bv.add_argument("--jobs", type=int, default=4, help="jobs submitted at once per worker count (default 4)")
-    bv.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="worker counts to compare (default 1 2)")
+    bv.add_argument("--jobs", type=_count, default=4, help="jobs submitted at once per worker count (default 4)")
+    bv.add_argument("--workers", type=_count, nargs="+", default=[1, 2], help="worker counts to compare (default 1 2)")
     bv.add_argument("--frames", type=_count, default=300, help="frames per job (default 300)")
     bv.add_argument("--size", type=_size, default=(240, 320), help="WxH (default 320x240)")
-    bv.add_argument("--chunk-size", type=int, default=32)
+    bv.add_argument("--chunk-size", type=_count, default=32)
     bv.add_argument("--json", help="write the results here")
     bv.set_defaults(func=cmd_bench_service)
 
@@ -674,9 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
     br.add_argument("--target", choices=("object", "human"), default="object",
                     help="object: the rigid splat of the box (default); human: the avatar of the figure")
     br.add_argument("--frames", type=_count, help="frames of the sequence (default 90; human 64)")
-    br.add_argument("--views", type=int, help="training views per sequence (default 30; human 16)")
-    br.add_argument("--iterations", type=int, help="training iterations (default 1000; human 600)")
-    br.add_argument("--crop", type=int, default=128, help="human: side of the training crops (default 128)")
+    br.add_argument("--views", type=_count, help="training views per sequence (default 30; human 16)")
+    br.add_argument("--iterations", type=_count, help="training iterations (default 1000; human 600)")
+    br.add_argument("--crop", type=_count, default=128, help="human: side of the training crops (default 128)")
     br.add_argument("--points", choices=("estimated", "exact"), default="estimated",
                     help="human: train on a body estimator's meshes, with their errors (default), or the exact ones")
     br.add_argument("--seeds", type=_seed, nargs="+", default=[0], help="sequence seeds (human: the first)")

@@ -87,3 +87,15 @@ def test_speed_reports_the_median_of_its_runs(tiny_seq, tmp_path, capsys):
     assert len(r["fps_runs"]) == 3 and all(f > 0 for f in r["fps_runs"])
     assert r["fps"] == sorted(r["fps_runs"])[1]
     assert "frames/s on one core (median of 3: " in capsys.readouterr().out
+
+
+def test_a_benchmark_count_of_zero_is_refused_before_it_starts(capsys):
+    """`hoi bench service --jobs 0` died on an IndexError, `--workers 0` waited forever on a stack with no worker, and
+    `hoi bench recon --views 0` / `--iterations -1` trained for nothing."""
+    import pytest
+
+    for args in (["service", "--jobs", "0"], ["service", "--workers", "1", "0"], ["recon", "--views", "0"],
+                 ["recon", "--iterations", "-1"]):
+        with pytest.raises(SystemExit):
+            main(["bench", *args])
+        assert "a count is a whole number >= 1" in capsys.readouterr().err, args
