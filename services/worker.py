@@ -343,12 +343,8 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
         # the attempts are used up, and the last one never reported: its process died (the pool child killed, out
         # of memory), and the broker handed the chunk out again at once (task_reject_on_worker_lost), before its
         # lease could run out for the reaper to count. Without this the chunk ran again forever
-        message = (f"its worker stopped (killed, out of memory, or past the time limit of {s.task_time_limit} s) "
-                   f"during attempt {attempt - 1}, the last of {s.task_max_retries + 1}")
-        metrics.FAILURES.labels(stage).inc()
-        jobs.chunk_update(job_id, stage, index, state="failed", error=message)
-        fail_job(job_id, stage, index, message)
-        jobs.drop_lease(job_id, stage, index)
+        give_up(job_id, stage, index, f"its worker stopped (killed, out of memory, or past the time limit of "
+                f"{s.task_time_limit} s) during attempt {attempt - 1}, the last of {s.task_max_retries + 1}")
         return
     jobs.set_state(job_id, "running", stage=stage)
     jobs.chunk_update(job_id, stage, index, state="running", worker=task.request.hostname or socket.gethostname(),
@@ -421,10 +417,7 @@ def chunk_failed(task, stage: str, job_id: str, index: int, attempt: int, e: Exc
             countdown = s.retry_backoff * 2 ** (attempt - 1)
             jobs.hold_lease(job_id, stage, index, countdown + s.lease_seconds)
             raise task.retry(exc=e, countdown=countdown, max_retries=None)
-        metrics.FAILURES.labels(stage).inc()
-        jobs.chunk_update(job_id, stage, index, state="failed", error=message)
-        fail_job(job_id, stage, index, message)
-        jobs.drop_lease(job_id, stage, index)
+        give_up(job_id, stage, index, message)
     except Retry:
         raise
     except Exception as e2:  # Redis (or the broker) unreachable here too: the lease runs out, the reaper re-queues
@@ -463,6 +456,14 @@ def write_manifest(job_id: str, **extra) -> dict:
     manifest.update(extra)
     store().put(job_prefix(job_id) + "manifest.json", json.dumps(manifest, indent=2).encode(), "application/json")
     return manifest
+
+
+def give_up(job_id: str, stage: str, index: int, message: str) -> None:
+    """The chunk is not tried again: it and its job fail with `message`."""
+    metrics.FAILURES.labels(stage).inc()
+    jobs.chunk_update(job_id, stage, index, state="failed", error=message)
+    fail_job(job_id, stage, index, message)
+    jobs.drop_lease(job_id, stage, index)
 
 
 def fail_job(job_id: str, stage: str, index: int, message: str) -> None:
