@@ -363,7 +363,7 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
     chunk.checked = 0.0  # asked afresh, not throttled: a job cancelled since the last frame's check counts
     if chunk.should_stop():  # cancelled (or failed elsewhere) mid-chunk: remove what it may have written after cleanup
         settle(job_id, discard=True, manifest=False)
-        jobs.drop_lease(job_id, stage, index)
+        stopped(job_id, stage, index)
         return
     metrics.CHUNK_SECONDS.labels(stage).observe(seconds)
     metrics.FRAMES.labels(stage).inc(frames)
@@ -384,6 +384,12 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
     jobs.drop_lease(job_id, stage, index)
 
 
+def stopped(job_id: str, stage: str, index: int) -> None:
+    """A chunk that let go of its job, cancelled or failed elsewhere: its record says so, not "running"."""
+    jobs.chunk_update(job_id, stage, index, state="stopped", finished=round(time.time(), 3))
+    jobs.drop_lease(job_id, stage, index)
+
+
 def chunk_failed(task, stage: str, job_id: str, index: int, attempt: int, e: Exception) -> None:
     """A chunk raised: retry it (S3 or Redis unreachable: without using up an attempt, for up to
     HOI_OUTAGE_SECONDS), or fail the job once its attempts are used up, or at once when a retry would meet the same
@@ -394,7 +400,7 @@ def chunk_failed(task, stage: str, job_id: str, index: int, attempt: int, e: Exc
     message = public_message(e)
     try:
         if jobs.state(job_id) in jobs.TERMINAL:  # cancelled or failed elsewhere: nothing to retry
-            jobs.drop_lease(job_id, stage, index)
+            stopped(job_id, stage, index)
             return
         if unavailable(e) or isinstance(e, jobs.UNAVAILABLE):
             since = (json.loads(jobs.db().hget(f"hoi:job:{job_id}:chunks", f"{stage}:{index}") or "{}")

@@ -112,8 +112,9 @@ def test_gateway_killed_mid_ingest(fs, seq):
     assert row["resubmitted"] == "succeeded" and row["identical"] is True, row
 
 
-def test_s3_cut_for_60_seconds_ends_the_job_cleanly(fs, seq):
-    row = faults.cut_s3(fs, seq[1], seq[0], FRAMES, 60)
+def test_s3_cut_past_the_outage_window_ends_the_job_cleanly(fs, seq):
+    # 30 s: past the fault stack's HOI_OUTAGE_SECONDS of 20 (hoi bench faults cuts for 60 s, the default window)
+    row = faults.cut_s3(fs, seq[1], seq[0], FRAMES, 30)
     assert row["outcome"] in ("succeeded", "failed"), row
     if row["outcome"] == "succeeded":
         assert row["identical"] is True
@@ -189,4 +190,4 @@ def test_cancel_frees_the_reconstruction_worker_between_iterations(fs, seq):
     row = faults.cancel_reconstruction(fs, seq[1])
     assert row["outcome"] == "cancelled", row
     # the chunk stopped in the middle of its 30,000 iterations (minutes), not after them
-    assert row["chunk_state"] == "running" and row["recover_s"] < 30, row
+    assert row["chunk_state"] == "stopped" and row["recover_s"] < 30, row  # its record says so, not "running"
