@@ -6,6 +6,7 @@ import contextlib
 import importlib
 import json
 import math
+import os
 import signal
 import sys
 from pathlib import Path
@@ -656,7 +657,8 @@ def build_parser() -> argparse.ArgumentParser:
     bs.set_defaults(func=cmd_bench_speed)
     bv = b.add_parser("service", help="throughput, latency and S3 bytes through a local stack, W=1 and W=2",
                       description="Starts a local stack per worker count (workers that each consume every stage "
-                      "queue, one thread each), submits J synthetic jobs over HTTP, and compares with `hoi run`.")
+                      "queue, one thread each), submits J synthetic jobs over HTTP, and compares with `hoi run`. Its stacks use "
+                      "database 14 of the Redis on 127.0.0.1:6379 (when one answers) and empty it first.")
     bv.add_argument("--jobs", type=_count, default=4, help="jobs submitted at once per worker count (default 4)")
     bv.add_argument("--workers", type=_count, nargs="+", default=[1, 2], help="worker counts to compare (default 1 2)")
     bv.add_argument("--frames", type=_count, default=300, help="frames per job (default 300)")
@@ -740,8 +742,9 @@ def _json_out(given: str) -> None:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if argv is None and args.command in ("run", "synth"):  # on the command line (a caller keeps its signals); both
-        # put a staged folder in place of OUT
+    if argv is None and args.command in ("run", "synth", "bench"):  # on the command line (a caller keeps its
+        # signals): run and synth put a staged folder in place of OUT; the service benchmarks stop the stacks they
+        # started in their `finally`
         from .contract import interrupted
 
         # SIGTERM unwinds like Ctrl-C, so a run removes what it had staged; and either one is remembered, so a run
@@ -752,18 +755,45 @@ def main(argv=None) -> int:
         if isinstance(getattr(args, "json", None), str):  # a file (not keys list's flag), checked before the work
             # (a scoring, a benchmark) whose results it holds
             _json_out(args.json)
-        return args.func(args)
+        rc = args.func(args)
+        sys.stdout.flush()  # a reader that went away (hoi jobs list | head) is met here, not at the exit
+        return rc
+    except BrokenPipeError as e:
+        if not _stdout_gone():
+            return _report(args, e)
+        return 128 + signal.SIGPIPE  # quietly, as a Unix tool that SIGPIPE ended
     except (InputError, ValueError, OSError, RuntimeError) as e:  # OSError: a full disk, a read-only folder
-        print(f"hoi {args.command}: error: {e}", file=sys.stderr)
-        for note in getattr(e, "__notes__", []):
-            print(f"hoi {args.command}: {note}", file=sys.stderr)
-        return 2
+        return _report(args, e)
     except KeyboardInterrupt:
         from .contract import remove_staged
 
         remove_staged()
         print(f"hoi {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _report(args, e: BaseException) -> int:
+    print(f"hoi {args.command}: error: {e}", file=sys.stderr)
+    for note in getattr(e, "__notes__", []):
+        print(f"hoi {args.command}: {note}", file=sys.stderr)
+    return 2
+
+
+def _stdout_gone() -> bool:
+    """True when stdout's reader has closed its end (its pipe polls as an error), not some other pipe. Its writes
+    fail for good then, so stdout is pointed at /dev/null: Python's flush at the exit would print the error again."""
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+        poll = select.poll()
+        poll.register(fd, select.POLLOUT)
+        if not any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poll.poll(0)):
+            return False
+    except (AttributeError, OSError, ValueError):  # no file behind stdout, or no poll on this system
+        return False
+    os.dup2(os.open(os.devnull, os.O_WRONLY), fd)
+    return True
 
 
 if __name__ == "__main__":

@@ -114,6 +114,15 @@ def test_submit_wait_gives_hoi_runs_output(finished, local):
     assert "upload" in r.stderr and "inpainting" in r.stderr  # the progress bars
 
 
+def test_jobs_list_into_a_closed_pipe_stops_quietly(stack, finished):
+    # `hoi jobs list | head -1`: the reader goes before the list is written; no "Broken pipe" error, no traceback
+    p = subprocess.Popen([sys.executable, "-m", "hoi.cli", "jobs", "list", "--url", stack.gateway_url], env=_env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(60) == 128 + signal.SIGPIPE and err == "", err
+
+
 def test_jobs_list_show_fetch(stack, finished, local, tmp_path):
     job_id, _, _ = finished
     gw = ("--url", stack.gateway_url)
