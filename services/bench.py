@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -97,10 +98,17 @@ def _run_jobs(st, archives: list[bytes], chunk_size: int, poll: float = 0.5) -> 
 
 def bench_service(jobs: int = 4, workers: list[int] = (1, 2), frames: int = 300, size=(240, 320),
                   chunk_size: int = 32) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="hoi-bench-service-"))
+    try:
+        return _bench_service(tmp, jobs, workers, frames, size, chunk_size)
+    finally:  # its sequences and stacks' folders (the stacks are down by then, SIGTERM included: hoi.cli.main)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _bench_service(tmp: Path, jobs: int, workers, frames: int, size, chunk_size: int) -> dict:
     import redis
     from hoi.synth.scene import synth_sequence
 
-    tmp = Path(tempfile.mkdtemp(prefix="hoi-bench-service-"))
     seqs = [synth_sequence(tmp / f"seq{j}", frames=frames, seed=j, size=size) for j in range(jobs)]
     archives = [_archive(s) for s in seqs]
 
