@@ -56,12 +56,13 @@ def test_training_fits_held_out_views_and_is_repeatable(tiny_seq):
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(3)
-        a, _ = _fit(seq, 40, crop=64)  # densification included (from iteration 20)
-        b, _ = _fit(seq, 40, crop=64)
+        a, sa = _fit(seq, 70)  # densification included: at iteration 40, before densify_until (0.6 of them)
+        b, _ = _fit(seq, 70)
         torch.set_num_threads(1)
-        c, _ = _fit(seq, 40, crop=64)
+        c, _ = _fit(seq, 70)
     finally:
         torch.set_num_threads(threads)
+    assert sa["gaussians"] != 400
     for k, v in a.tensors().items():
         assert torch.equal(v, getattr(b, k)) and torch.equal(v, getattr(c, k)), k
 
