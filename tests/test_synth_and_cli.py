@@ -275,12 +275,17 @@ def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq,
     np.savez(scalar, vertices=np.float32(1), faces=np.zeros((1, 3), np.int64))
     bad_config = tmp_path / "config.json"
     bad_config.write_text('{"occluder_dilation": "3"}')
+    bad_recon = tmp_path / "recon.json"
+    bad_recon.write_text('{"iterations": 0}')
     cam = tiny_seq / "camera.json"
     cases = [
         (["render", no_count, "--poses", cam, "--out", tmp_path / "a.mp4"], "no_count.ply: no 'element vertex'"),
         (["render", cut, "--poses", cam, "--out", tmp_path / "a.mp4"], "cut.ply: 4 bytes of data for 10 splats"),
         (["render", scalar, "--object", cut, "--out", tmp_path / "a.mp4"], "--object needs --poses"),
-        (["run", tiny_seq, "--out", tmp_path / "out", "--config", bad_config], "'occluder_dilation' = '3'"),
+        (["run", tiny_seq, "--out", tmp_path / "out", "--config", bad_config],
+         "config.json: config field 'occluder_dilation' = '3'"),
+        (["run", tiny_seq, "--out", tmp_path / "out", "--reconstruct", "--recon-config", bad_recon],
+         "recon.json: reconstruction field 'iterations' = 0"),
         (["run", tiny_seq, "--out", tmp_path / "out", "--config", tmp_path], "not a readable JSON file"),
     ]
     for argv, message in cases:

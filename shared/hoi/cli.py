@@ -90,11 +90,21 @@ def _config(args):
     from .amodal.pipeline import PipelineConfig
 
     fields = fields_file(args.config, "pipeline config", '{"window": 7}')
-    for name in ("window", "flow", "attention", "motion", "completer"):
-        value = getattr(args, name, None)
-        if value is not None:
-            fields[name] = value
-    return PipelineConfig.from_dict(fields)
+    flags = {name: getattr(args, name) for name in ("window", "flow", "attention", "motion", "completer")
+             if getattr(args, name, None) is not None}
+    # the file's own errors name it; a field a flag overrides is not the file's error
+    _from_file(args.config, PipelineConfig.from_dict, {k: v for k, v in fields.items() if k not in flags})
+    return PipelineConfig.from_dict({**fields, **flags})
+
+
+def _from_file(path, parse, fields: dict):
+    """parse(fields), where an error names the file the fields came from (--config, --recon-config)."""
+    try:
+        return parse(fields)
+    except (TypeError, ValueError) as e:
+        if not path:
+            raise
+        raise InputError(f"{path}: {e}") from None
 
 
 def _reconstruct_one(input_dir, out, recon, progress: bool = False) -> dict | None:
@@ -155,7 +165,8 @@ def cmd_run(args) -> int:
     if args.reconstruct:
         from .splat.reconstruction import recon_config
 
-        recon = recon_config(fields_file(args.recon_config, "reconstruction", '{"iterations": 2000}'))
+        recon = _from_file(args.recon_config, recon_config,
+                           fields_file(args.recon_config, "reconstruction", '{"iterations": 2000}'))
         _check_camera(args.input)
     for note in input_notes(args.input):
         print(f"hoi run: note: {note}", file=sys.stderr)
