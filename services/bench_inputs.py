@@ -116,6 +116,18 @@ def zip_members(members: dict[str, bytes], level: int = 6) -> bytes:
     return buf.getvalue()
 
 
+def zip_twice(name: str, data: bytes) -> bytes:
+    """A zip holding two members of one name (zipfile warns, and writes them)."""
+    import warnings
+
+    buf = io.BytesIO()
+    with warnings.catch_warnings(), zipfile.ZipFile(buf, "w") as z:
+        warnings.simplefilter("ignore")
+        z.writestr(name, data)
+        z.writestr(name, data)
+    return buf.getvalue()
+
+
 def png_bomb(width: int = 20000, height: int = 20000) -> bytes:
     """A valid greyscale PNG of width x height zeros: ~0.4 MB on disk, 400 MB decoded."""
     def chunk(kind: bytes, data: bytes) -> bytes:
@@ -356,6 +368,9 @@ def cases(ctx: Ctx) -> list[Case]:
         i = tarfile.TarInfo(name)
         i.type, i.size, i.linkname = kind, size, link
         return i
+    add("a member twice (zip)", 422, "appears twice", lambda x: x.upload(zip_twice("seq/meta.json", b"{}"), "t.zip"))
+    add("a member twice (tar: seq/ and ./seq/)", 422, "appears twice", lambda x: x.upload(tar_members(
+        [(tinfo("seq/meta.json", size=2), b"{}"), (tinfo("./seq/meta.json", size=2), b"{}")])))
     add("tar slip (../)", 422, "member refused",
         lambda x: x.upload(tar_members([(tinfo("../evil.txt", size=1), b"x")])))
     add("tar symlink", 422, "is a link",
@@ -393,7 +408,7 @@ def cases(ctx: Ctx) -> list[Case]:
     add("wrong content type", 415, "content-type",
         lambda x: x.post(content=b"hello", headers={"content-type": "text/plain"}))
     add("multipart without archive", 422, "field 'archive': missing",
-        lambda x: x.post(files={"other": ("o.bin", b"x")}))
+        lambda x: x.post(files={"masks": ("m.zip", b"x")}))
     add("video without masks", 422, "field 'masks'", lambda x: _video_upload(x, _video(x), None, "a box"))
     add("video that is not a video", 422, "video", lambda x: _video_upload(x, os.urandom(5000), _masks_zip(x), "a box"))
     add("video without prompt", 422, "field 'prompt'", lambda x: _video_upload(x, _video(x), _masks_zip(x), None))
@@ -504,6 +519,17 @@ def cases(ctx: Ctx) -> list[Case]:
                           ("'abc'", "abc", "chunk_size"), ("-3", "-3", "chunk_size"),
                           ("'²' (a digit to str.isdigit, not to int)", "²", "chunk_size")):
         add(f"chunk_size {label}", 422, msg, lambda x, v=v: x.upload(x.valid(), chunk_size=v))
+    # the form itself: nothing in it is dropped unseen
+    archive = lambda x: {"archive": ("seq.tar.gz", x.valid())}  # noqa: E731
+    add("form: a field twice", 422, "'chunk_size': given 2 times",
+        lambda x: x.post(files=archive(x), data={"chunk_size": ["8", "4"], "reconstruction": "false"}))
+    add("form: an unknown field (a typo)", 422, "field 'chunksize': unknown", lambda x: x.upload(x.valid(), chunksize=8))
+    add("form: config as a file", 422, "'config': expected text",
+        lambda x: x.post(files={**archive(x), "config": ("config.json", b'{"window": 3}')}))
+    add("form: archive as text", 422, "'archive': expected a file upload",
+        lambda x: x.post(files={"masks": ("m.zip", b"x")}, data={"archive": "seq.tar.gz"}))  # multipart
+    add("form: archive and video", 422, "'video': not with 'archive'",
+        lambda x: x.post(files={**archive(x), "video": ("v.mp4", b"\0" * 64)}))
     for label, rec, msg in (
             ("iterations 10^9", {"iterations": 10 ** 9}, "HOI_MAX_RECON_ITERATIONS"),
             ("crop 10^5", {"crop": 10 ** 5}, "HOI_MAX_RECON_CROP"), ("iterations 0", {"iterations": 0}, "'iterations'"),

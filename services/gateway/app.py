@@ -301,6 +301,7 @@ async def create_job(request: Request, tenant: auth.Tenant = Depends(auth.authen
             raise HTTPException(415, f"content-type {ctype[:100] or '(none)'!r}: send multipart/form-data or "
                                      "application/json")
         form = await limits.form(request)
+        check_form(form.multi_items())
         files = {k: v for k, v in form.multi_items() if hasattr(v, "filename")}
         fields = {k: v for k, v in form.multi_items() if not hasattr(v, "filename")}
 
@@ -336,6 +337,29 @@ async def create_job(request: Request, tenant: auth.Tenant = Depends(auth.authen
         if form is not None:
             await form.close()
         await run_in_threadpool(shutil.rmtree, tmp, True)
+
+
+FILE_FIELDS, TEXT_FIELDS = ("archive", "video", "masks"), ("prompt", "config", "chunk_size", "reconstruction")
+
+
+def check_form(items: list[tuple[str, Any]]) -> None:
+    """A submission's form holds each known field at most once, files as files and values as text, and one input:
+    a field that would be ignored (a typo, a second copy, a file where text belongs) is refused, not dropped."""
+    names = [k for k, _ in items]
+    for k, v in items:
+        if k not in FILE_FIELDS + TEXT_FIELDS:
+            raise InputError(f"field {k[:100]!r}: unknown; a submission's fields are "
+                             f"{', '.join(FILE_FIELDS + TEXT_FIELDS)}")
+        if names.count(k) > 1:
+            raise InputError(f"field {k!r}: given {names.count(k)} times; send it once")
+        if (k in FILE_FIELDS) != hasattr(v, "filename"):
+            raise InputError(f"field {k!r}: expected " + ("a file upload, got text" if k in FILE_FIELDS else
+                                                            "text, got a file upload"))
+    if "archive" in names:
+        for k in ("video", "masks", "prompt"):
+            if k in names:
+                raise InputError(f"field {k!r}: not with 'archive' (the archive holds the sequence, its masks "
+                                 "and its meta.json's prompt); send an archive, or a video with masks and prompt")
 
 
 @app.get("/v1/jobs/{job_id}", response_model=JobStatus, responses={404: {"description": "unknown job"}})

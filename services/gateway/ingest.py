@@ -41,7 +41,13 @@ def unpack(archive: Path, dest: Path, label: str) -> None:
     too_big = InputError(f"{label}: unpacks to more than {max_mb:g} MB, over the limit of {max_mb:g} MB "
                          f"(HOI_MAX_UNPACKED_MB = {max_mb:g})")
     dest.mkdir(parents=True, exist_ok=True)
-    total = 0
+    total, seen = 0, set()
+
+    def once(name: str) -> None:  # a second member of one name would replace the first, unseen
+        key = PurePosixPath(name).parts
+        if key in seen:
+            raise InputError(f"{label}: member {name!r} appears twice; which one is meant?")
+        seen.add(key)
     try:
         if zipfile.is_zipfile(archive):
             with zipfile.ZipFile(archive) as z:
@@ -56,6 +62,7 @@ def unpack(archive: Path, dest: Path, label: str) -> None:
                     if info.is_dir():
                         target.mkdir(parents=True, exist_ok=True)
                         continue
+                    once(info.filename)
                     target.parent.mkdir(parents=True, exist_ok=True)
                     with z.open(info) as src, target.open("wb") as out:
                         while block := src.read(1 << 20):
@@ -74,6 +81,7 @@ def unpack(archive: Path, dest: Path, label: str) -> None:
                     if m.issym() or m.islnk():
                         raise InputError(f"{label}: member {m.name!r} is a link; the archive must hold files")
                     if m.isfile():
+                        once(m.name)
                         total += m.size
                         if total > max_bytes:
                             raise too_big
