@@ -231,3 +231,16 @@ def test_a_partial_lr_keeps_the_other_default_rates(tiny_seq):
     _, st = reconstruct(_gt_frames(seq), seq.n_frames, seq.camera.K, seq.camera.poses, seq.fps, "s", cfg,
                         seq.object_points(0))
     assert st["iterations"] == 2 and st["config"]["lr"]["log_scales"] == ReconConfig().lr["log_scales"]
+
+
+def test_pruning_every_gaussian_is_an_error_that_says_why():
+    """Every Gaussian nearly transparent at a density step (a target missing from the views): named, not torch's
+    "element 0 of tensors does not require grad" at the next backward."""
+    from hoi.splat.gaussians import DensityControl, Gaussians
+
+    g = Gaussians.from_points(np.random.default_rng(0).normal(size=(20, 3)), None, 0)
+    g = g.replace(logit_opacity=torch.full_like(g.logit_opacity, -20.0))
+    d = DensityControl(extent=1.0)
+    d.grad_sum, d.count, d.max_radius = torch.zeros(20), torch.zeros(20), torch.zeros(20)
+    with pytest.raises(ValueError, match="s: every Gaussian was pruned .* missing from the training views"):
+        d.step(g, torch.Generator().manual_seed(0), "s")

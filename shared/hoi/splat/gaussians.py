@@ -126,7 +126,8 @@ class DensityControl:
         self.count.index_add_(0, idx, torch.ones_like(g))
         self.max_radius[idx] = torch.maximum(self.max_radius[idx], proj.radius[seen] / image_size)
 
-    def step(self, g: Gaussians, generator: torch.Generator) -> tuple[Gaussians, torch.Tensor, int]:
+    def step(self, g: Gaussians, generator: torch.Generator,
+             name: str = "training") -> tuple[Gaussians, torch.Tensor, int]:
         """Densify and prune. Returns the new Gaussians, for each of them the index of the Gaussian it came from
         (to carry optimiser state), and how many were added."""
         n = len(g)
@@ -166,6 +167,10 @@ class DensityControl:
         radius = torch.cat([self.max_radius[keep], self.max_radius[clone], self.max_radius[si].repeat(2)])
         alive = (opac >= self.min_opacity) & (radius <= self.max_screen)
         alive &= torch.exp(out.log_scales).max(dim=1).values <= 0.5 * self.extent
+        if not bool(alive.any()):  # torch would meet an empty splat in the next backward, with its own message
+            raise ValueError(f"{name}: every Gaussian was pruned (all nearly transparent or too large): the target "
+                             "is missing from the training views (empty completed frames, or poses that do not "
+                             "see it)")
         out = out.replace(**{f: v[alive] for f, v in out.tensors().items()})
         self.grad_sum = None
         return out, origin[alive], int(clone.sum() + 2 * len(si)) - len(si)

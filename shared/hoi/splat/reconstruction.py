@@ -211,7 +211,7 @@ def train(views: list[View], config: ReconConfig, name: str, points: np.ndarray 
         if config.densify_from <= it < until and (it + 1) % config.densify_every == 0:
             with torch.no_grad():
                 new, origin, _ = density.step(Gaussians(**{k: v.detach() for k, v in params.items()},
-                                                        degree=config.sh_degree), gen)
+                                                        degree=config.sh_degree), gen, name)
             params = _carry_optimizer(opt, new, origin)
         if progress is not None:
             progress(it, float(loss.detach()))  # float() of a tensor that needs grad warns on every run
