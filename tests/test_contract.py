@@ -886,3 +886,25 @@ def test_an_interrupt_inside_staging_dir_leaves_no_stage(tmp_path, monkeypatch):
         contract.remove_staged()
         assert not list(out.parent.glob(".out.partial-*")), patch[0]
         assert not out.exists()
+
+
+def test_a_file_is_written_whole_or_not_at_all(tmp_path):
+    """helper-39's sweep: on a full disk hoi render left a truncated .ply and an mp4 no player opens (exit 0), and the
+    error ("[Errno 28] No space left on device") named no file."""
+    import errno
+
+    import numpy as np
+    from hoi.contract import check_video, written
+    from hoi.splat.reconstruction import write_video
+
+    with pytest.raises(OSError, match=r"a\.ply: No space left on device$"):
+        with written(tmp_path / "a.ply") as part:
+            part.write_bytes(b"ply\n")
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert list(tmp_path.iterdir()) == []
+    frames = [np.full((32, 48, 4), 200, np.uint8)] * 5
+    write_video(frames, tmp_path / "v.mp4", 10)  # checked as it is written: every frame reads back
+    raw = (tmp_path / "v.mp4").read_bytes()
+    (tmp_path / "v.mp4").write_bytes(raw[:len(raw) // 2])  # what a full disk leaves
+    with pytest.raises(OSError, match="v.mp4: the video was not written whole"):
+        check_video(tmp_path / "v.mp4", 5)

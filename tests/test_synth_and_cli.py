@@ -47,6 +47,17 @@ def test_cli_run_and_eval(tiny_seq, tmp_path):
     (tmp_path / "out" / "manifest.json").unlink()  # another tool's frames in this layout: scored, with a note
     r = _hoi("eval", tiny_seq, tmp_path / "out")
     assert r.returncode == 0 and "IoU" in r.stdout and "no manifest.json of hoi run's" in r.stderr, r.stderr
+    # helper-39's sweep: --json onto the input's own meta.json replaced it (exit 0); a 16-bit frame scored -42 dB
+    meta = (tmp_path / "other" / "meta.json").read_bytes()
+    r = _hoi("eval", tmp_path / "other", tmp_path / "out", "--json", tmp_path / "other" / "meta.json")
+    assert r.returncode == 2 and "--json inside the input or output folder" in r.stderr, r.stderr
+    assert (tmp_path / "other" / "meta.json").read_bytes() == meta
+    import cv2
+
+    first = tmp_path / "out" / "completed" / "00000.png"
+    cv2.imwrite(str(first), cv2.imread(str(first), cv2.IMREAD_UNCHANGED).astype(np.uint16) * 257)
+    r = _hoi("eval", tiny_seq, tmp_path / "out")
+    assert r.returncode == 2 and "00000.png: 16-bit; expected an 8-bit RGBA image" in r.stderr, r.stderr
 
 
 def test_run_shows_the_progress_of_each_stage(tiny_seq, tmp_path):
@@ -278,7 +289,38 @@ def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq,
     bad_recon = tmp_path / "recon.json"
     bad_recon.write_text('{"iterations": 0}')
     cam = tiny_seq / "camera.json"
+    # helper-39's sweep: a NaN pose (TypeError), NaN or non-float splats and a camera whose principal point makes a
+    # frame of 2,000,000² pixels (numpy's allocation error) rendered nothing, blank videos or library messages
+    from hoi.splat.files import write_ply
+    from hoi.splat.gaussians import Gaussians
+
+    c = json.loads(cam.read_text())
+    c["poses"][3][0][0] = float("nan")
+    (tmp_path / "nan_pose.json").write_text(json.dumps(c))
+    c = json.loads(cam.read_text())
+    c["K"][0][2] = c["K"][1][2] = 1e6
+    (tmp_path / "far.json").write_text(json.dumps(c))
+    g = Gaussians.from_points(np.random.default_rng(0).normal(size=(20, 3)), None, 0)
+    write_ply(g, tmp_path / "good.ply")
+    raw = (tmp_path / "good.ply").read_bytes()
+    end = raw.find(b"end_header\n") + len(b"end_header\n")
+    data = np.frombuffer(raw[end:], "<f4").reshape(20, -1).copy()
+    data[4, 0] = np.nan
+    (tmp_path / "nan.ply").write_bytes(raw[:end] + data.tobytes())
+    (tmp_path / "uchar.ply").write_bytes(raw[:end].replace(b"property float nx", b"property uchar nx") + raw[end:])
+    (tmp_path / "empty.ply").write_bytes(raw[:end].replace(b"element vertex 20", b"element vertex 0"))
     cases = [
+        (["render", tmp_path / "good.ply", "--poses", tmp_path / "nan_pose.json", "--out", tmp_path / "a.mp4"],
+         "nan_pose.json: field 'poses' holds NaN or infinity (pose 3)"),
+        (["render", tmp_path / "nan.ply", "--poses", cam, "--out", tmp_path / "a.mp4"],
+         "nan.ply: splat 4's position is not finite"),
+        (["render", tmp_path / "uchar.ply", "--poses", cam, "--out", tmp_path / "a.mp4"],
+         "uchar.ply: property 'uchar nx'; a splat PLY's properties are all float"),
+        (["render", tmp_path / "empty.ply", "--poses", cam, "--out", tmp_path / "a.mp4"], "empty.ply: no splats"),
+        (["render", tmp_path / "good.ply", "--poses", tmp_path / "far.json", "--out", tmp_path / "a.mp4"],
+         "far.json: K's principal point (1e+06, 1e+06) makes a 2000000x2000000 frame"),
+        (["render", tmp_path / "good.ply", "--poses", cam, "--out", tmp_path / "good.ply"],
+         "good.ply: --out names one of the files read"),
         (["render", no_count, "--poses", cam, "--out", tmp_path / "a.mp4"], "no_count.ply: no 'element vertex'"),
         (["render", cut, "--poses", cam, "--out", tmp_path / "a.mp4"], "cut.ply: 4 bytes of data for 10 splats"),
         (["render", scalar, "--object", cut, "--out", tmp_path / "a.mp4"], "--object needs --poses"),
@@ -292,6 +334,7 @@ def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq,
         assert main([str(a) for a in argv]) == 2, argv
         assert message in capsys.readouterr().err, argv
     assert not (tmp_path / "out").exists() and not (tmp_path / "a.mp4").exists()
+    assert (tmp_path / "good.ply").read_bytes() == raw
     from hoi.body import load_body
     from hoi.contract import InputError
 

@@ -11,7 +11,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .contract import MIN_FRAME_SIDE, InputError, fields_file, input_notes, is_run_output
+from .contract import MAX_FPS, MIN_FRAME_SIDE, InputError, fields_file, input_notes, is_run_output
 from .models.hub import MODELS
 
 
@@ -28,7 +28,10 @@ def _finite(obj):
 
 
 def write_json(path: str | Path, obj: dict) -> None:
-    Path(path).write_text(json.dumps(_finite(json.loads(json.dumps(obj, default=float))), indent=2))
+    from .contract import written
+
+    with written(Path(path)) as part:
+        part.write_text(json.dumps(_finite(json.loads(json.dumps(obj, default=float))), indent=2))
 
 
 def _score(value: float, spec: str, unit: str = "") -> str:
@@ -75,8 +78,9 @@ def _fps(text: str) -> float:
         fps = float(text)
     except ValueError:
         fps = math.nan
-    if not math.isfinite(fps) or fps <= 0:
-        raise argparse.ArgumentTypeError(f"a frame rate is a number > 0 such as 30, not {text!r}")
+    if not math.isfinite(fps) or fps <= 0 or fps > MAX_FPS:  # OpenCV's mp4 writer does not open past 65535
+        raise argparse.ArgumentTypeError(f"a frame rate is a number > 0 and at most {MAX_FPS:g} such as 30, not "
+                                         f"{text!r}")
     return fps
 
 
@@ -229,7 +233,7 @@ def _read_splat_file(path: Path):
         raise InputError(f"{path}: a directory, not a splat file (.ply or .splat)")
     if not path.is_file():
         raise InputError(f"{path}: no such splat file")
-    return read_splat(path) if path.suffix == ".splat" else read_ply(path)
+    return read_splat(path) if path.suffix.lower() == ".splat" else read_ply(path)
 
 
 def _video_out(out: Path, also: tuple[str, ...] = ()) -> Path:
@@ -253,19 +257,28 @@ def _file_out(path: Path, option: str) -> None:
 
 
 def cmd_render(args) -> int:
+    from .contract import written
     from .splat.reconstruction import render_trajectory
 
     path = Path(args.splat)
-    if path.suffix == ".npz":
+    given = [Path(p) for p in (args.splat, args.poses, args.body, args.camera, args.object) if p]
+    if any(Path(args.out).resolve() == p.resolve() for p in given):  # it would be replaced by what it rendered
+        raise InputError(f"{args.out}: --out names one of the files read; name a new file")
+    if path.suffix.lower() == ".npz":
         from .splat.avatar import render_avatar_command
 
         if args.object and not args.poses:
             raise ValueError("--object needs --poses camera.json: the object splat's poses in the avatar's scene")
         k_file = args.camera or args.poses
+        camera = _camera_file(k_file) if k_file else None
         obj = (_read_splat_file(Path(args.object)), _camera_file(args.poses)) if args.object else None
         out = _video_out(Path(args.out), also=(".ply", ".splat"))
-        print(render_avatar_command(path, args.body, _camera_file(k_file) if k_file else None, obj, out,
-                                    args.size, args.fps, args.frame, progress=not args.quiet))
+        if camera is not None and not args.size:
+            _frame_of(camera, k_file, 1)
+        with written(out) as part:
+            said = render_avatar_command(path, args.body, camera, obj, part, args.size, args.fps, args.frame,
+                                         progress=not args.quiet)
+        print(said.replace(str(part), str(out)))
         return 0
     if args.body or args.object or args.camera:
         raise ValueError("--body, --camera and --object go with an avatar (avatar.npz); a splat takes --poses")
@@ -275,10 +288,20 @@ def cmd_render(args) -> int:
     cam = _camera_file(args.poses)
     g = _read_splat_file(path)
     n = len(cam.poses)
-    h, w = args.size or (int(round(2 * cam.K[1, 2])), int(round(2 * cam.K[0, 2])))  # as --help says
-    render_trajectory(g, cam.K, cam.poses, (h, w), Path(args.out), args.fps, progress=not args.quiet)
+    h, w = args.size or _frame_of(cam, args.poses, 0)  # as --help says
+    with written(Path(args.out)) as part:
+        render_trajectory(g, cam.K, cam.poses, (h, w), part, args.fps, progress=not args.quiet)
     print(f"{n} frames of {path.name} -> {args.out}")
     return 0
+
+
+def _frame_of(cam, camera_file, extra: int) -> tuple[int, int]:
+    """The rendered frame's (h, w) without --size: twice the principal point (+ extra), bounded as --size is."""
+    h, w = int(round(2 * cam.K[1, 2])) + extra, int(round(2 * cam.K[0, 2])) + extra
+    if h < 1 or w < 1 or h * w > MAX_SIZE_PIXELS:
+        raise InputError(f"{camera_file}: K's principal point ({cam.K[0, 2]:g}, {cam.K[1, 2]:g}) makes a {w}x{h} "
+                         f"frame, outside 1x1 .. {MAX_SIZE_PIXELS} pixels; give --size WxH")
+    return h, w
 
 
 def cmd_bench_recon(args) -> int:
@@ -302,8 +325,11 @@ def cmd_bench_recon(args) -> int:
 
 
 def cmd_synth(args) -> int:
+    from .contract import check_path_encodes
     from .synth.from_video import synth_from_video
     from .synth.scene import synth_sequence
+
+    check_path_encodes(Path(args.out))
 
     # an option of the other kind of sequence is refused, not ignored (the output was the default's, byte for byte)
     procedural = [o for o, v in (("--size", args.size), ("--target", args.target), ("--targets", args.targets),
@@ -342,13 +368,19 @@ def cmd_synth(args) -> int:
 def cmd_eval(args) -> int:
     """Score an output directory against its input's ground truth."""
     import cv2
+    import numpy as np
 
     from .amodal.targets import target_sequences
-    from .contract import frame_name, output_dirs, run_manifest
+    from .contract import check_path_encodes, frame_name, output_dirs, run_manifest
     from .eval.metrics import SequenceScorer
+
+    if args.json and any(Path(d).resolve() in Path(args.json).resolve().parents for d in (args.input, args.output)):
+        raise InputError(f"{args.json}: --json inside the input or output folder would replace its files; name a "
+                         "file elsewhere")
 
     output = Path(args.output)
     for given, what in ((Path(args.input), "input"), (output, "output")):
+        check_path_encodes(given)  # OpenCV's reader crashes on a name that is not UTF-8
         if given.is_file():
             raise InputError(f"{given}: a file, not an {what} directory")
     if not output.is_dir():
@@ -383,6 +415,8 @@ def cmd_eval(args) -> int:
             img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None  # no OpenCV warning
             if img is None or img.ndim != 3 or img.shape[2] != 4:
                 raise InputError(f"{path}: missing or not an RGBA image")
+            if img.dtype != np.uint8:  # scored as 8-bit it gave -42 dB
+                raise InputError(f"{path}: {img.dtype.itemsize * 8}-bit; expected an 8-bit RGBA image")
             if img.shape[:2] != (seq.height, seq.width):
                 raise InputError(f"{path}: {img.shape[1]}x{img.shape[0]}, but the input's frames are "
                                  f"{seq.width}x{seq.height}: an output of another input?")

@@ -21,6 +21,7 @@ Output directory:
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import glob
 import hashlib
@@ -900,7 +901,7 @@ def read_camera(path: Path, n: int | None, limits: Limits = DEFAULT_LIMITS) -> C
     if not np.isfinite(K).all():
         raise InputError(f"{path}: field 'K' holds NaN or infinity")
     if not np.isfinite(poses).all():
-        bad = int(np.nonzero(~np.isfinite(poses).reshape(n, -1).all(1))[0][0])
+        bad = int(np.nonzero(~np.isfinite(poses).reshape(len(poses), -1).all(1))[0][0])
         raise InputError(f"{path}: field 'poses' holds NaN or infinity (pose {bad})")
     if np.linalg.cond(K) > 1e12:
         raise InputError(f"{path}: field 'K' is not invertible")
@@ -987,6 +988,36 @@ def check_path_encodes(path: Path) -> None:
     except UnicodeEncodeError:
         raise InputError(f"{os.fsdecode(path)!a}: the name is not valid UTF-8; name the file or folder in UTF-8") \
             from None
+
+
+@contextlib.contextmanager
+def written(path: Path):
+    """A file that appears whole or not at all: the block writes the path it is given (beside `path`), which takes
+    the place of `path` when the block ends; on an error it is removed, and a write that failed (a full disk) names
+    `path`."""
+    path = Path(path)
+    part = path.with_name(f".{path.name}.part{path.suffix}")  # the same extension: OpenCV's writer goes by it
+    try:
+        yield part
+        os.replace(part, path)
+    except BaseException as e:
+        part.unlink(missing_ok=True)
+        if isinstance(e, OSError):  # named as the file asked for: "[Errno 28] No space left on device" named none
+            raise OSError(f"{path}: {e.strerror}" if e.filename is None and e.strerror else
+                          str(e).replace(str(part), str(path))) from None
+        raise
+
+
+def check_video(path: Path, frames: int) -> None:
+    """An mp4 the writer says nothing about: OpenCV's VideoWriter drops what it cannot write (a full disk) and
+    leaves a file no player opens. Read back, it must hold every frame."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        found = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    if found < frames:
+        raise OSError(f"{path}: the video was not written whole ({found} of {frames} frames readable; a full disk?)")
 
 
 def _is_mount(d: Path) -> bool:
@@ -1375,3 +1406,5 @@ def write_preview(completed: Path, n_frames: int, path: Path, fps: float) -> Non
     finally:
         if writer is not None:
             writer.release()
+    if writer is not None:
+        check_video(path, n_frames)

@@ -299,7 +299,11 @@ def read_avatar(path: str | Path) -> Avatar:
     for k, shape in shapes.items():
         if k not in a or a[k].shape != shape or not np.isfinite(a[k]).all():
             raise InputError(f"{path}: field {k!r} missing, not of shape {shape}, or not finite")
+    if n == 0:
+        raise InputError(f"{path}: an avatar of no Gaussians")
     faces, rest_v = a["faces"].astype(np.int64), a["rest_vertices"]
+    if not np.isfinite(rest_v).all():
+        raise InputError(f"{path}: field 'rest_vertices' is not finite")
     if faces.ndim != 2 or faces.shape[1] != 3 or rest_v.ndim != 2 or rest_v.shape[1] != 3 or \
             faces.min(initial=0) < 0 or faces.max(initial=0) >= len(rest_v) or \
             a["face_id"].min(initial=0) < 0 or a["face_id"].max(initial=0) >= len(faces):
@@ -505,11 +509,11 @@ def render_avatar_command(path: Path, body_path, camera, obj, out: Path, size: t
     if body.n_vertices != len(avatar.rest_vertices) or not np.array_equal(body.faces, avatar.faces.numpy()):
         raise InputError(f"{body.source}: its meshes ({body.n_vertices} vertices, {len(body.faces)} faces) are not "
                          f"the avatar's topology ({len(avatar.rest_vertices)} vertices, {len(avatar.faces)} faces)")
-    if out.suffix in (".ply", ".splat"):
+    if out.suffix.lower() in (".ply", ".splat"):
         if not 0 <= frame < body.n_frames:
             raise InputError(f"--frame {frame}: {body.source} has meshes 0..{body.n_frames - 1}")
         posed = pose(avatar, body.vertices(frame))
-        (write_splat if out.suffix == ".splat" else write_ply)(posed, out)
+        (write_splat if out.suffix.lower() == ".splat" else write_ply)(posed, out)
         return f"{path.name} posed on mesh {frame} of {body.source.name}: {len(posed)} Gaussians -> {out}"
     if camera is None:
         raise InputError("rendering an avatar needs the intrinsics: give --camera camera.json (or --poses)")

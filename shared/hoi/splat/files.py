@@ -48,16 +48,26 @@ def read_ply(path: str | Path) -> Gaussians:
     try:
         lines = raw[:end].decode("ascii").splitlines()
         n = next((int(l.split()[2]) for l in lines if l.startswith("element vertex")), None)
-        props = [l.split()[2] for l in lines if l.startswith("property float")]
+        elements = [l.split()[1] for l in lines if l.startswith("element ")]
+        typed = [l.split()[1:3] for l in lines if l.startswith("property ")]
     except (UnicodeDecodeError, ValueError, IndexError):
         raise ValueError(f"{path}: a PLY header that does not parse") from None
     if "format binary_little_endian 1.0" not in lines:
         raise ValueError(f"{path}: expected binary_little_endian PLY")
     if n is None:
         raise ValueError(f"{path}: no 'element vertex' line in the PLY header")
+    # the data is read as the vertex element's floats, first in the file: anything else would be misread
+    if elements != ["vertex"]:
+        raise ValueError(f"{path}: elements {elements}; a splat PLY holds the 'vertex' element alone")
+    other = next((f"{k} {name}" for k, name in typed if k != "float"), None)
+    if other is not None:
+        raise ValueError(f"{path}: property {other!r}; a splat PLY's properties are all float")
+    props = [name for _, name in typed]
     body = raw[end + len(b"end_header\n"):]
     if n < 0 or len(body) < 4 * n * len(props):
         raise ValueError(f"{path}: {len(body)} bytes of data for {n} splats of {len(props)} floats: a truncated file?")
+    if n == 0:
+        raise ValueError(f"{path}: no splats ('element vertex 0')")
     data = np.frombuffer(body, "<f4", count=n * len(props)).reshape(n, len(props))
     col = {p: i for i, p in enumerate(props)}
     n_rest = sum(p.startswith("f_rest_") for p in props)
@@ -65,11 +75,27 @@ def read_ply(path: str | Path) -> Gaussians:
     for p in _property_names(degree):
         if p not in col:
             raise ValueError(f"{path}: property {p!r} missing; not a 3D Gaussian splatting PLY")
+    if n_rest != 3 * ((degree + 1) ** 2 - 1):
+        raise ValueError(f"{path}: {n_rest} f_rest properties; spherical harmonics of degree d have 3((d+1)^2 - 1)")
     pick = lambda names: torch.from_numpy(data[:, [col[p] for p in names]].copy())
     rest = pick([f"f_rest_{i}" for i in range(n_rest)]).reshape(n, 3, -1).transpose(1, 2).contiguous()
-    return Gaussians(means=pick(["x", "y", "z"]), log_scales=pick(["scale_0", "scale_1", "scale_2"]),
-                     quats=pick([f"rot_{i}" for i in range(4)]), logit_opacity=pick(["opacity"])[:, 0],
-                     sh_dc=pick(["f_dc_0", "f_dc_1", "f_dc_2"]), sh_rest=rest, degree=degree)
+    return _checked(Gaussians(means=pick(["x", "y", "z"]), log_scales=pick(["scale_0", "scale_1", "scale_2"]),
+                              quats=pick([f"rot_{i}" for i in range(4)]), logit_opacity=pick(["opacity"])[:, 0],
+                              sh_dc=pick(["f_dc_0", "f_dc_1", "f_dc_2"]), sh_rest=rest, degree=degree), path)
+
+
+def _checked(g: Gaussians, path) -> Gaussians:
+    """A splat as read, refused where it would render as nothing or fail inside the rasteriser: no splats, or a
+    value (a scale as activated) that is not finite."""
+    if len(g) == 0:
+        raise ValueError(f"{path}: no splats")
+    said = {"means": "position", "log_scales": "scale", "quats": "rotation", "logit_opacity": "opacity",
+            "sh_dc": "colour", "sh_rest": "colour"}
+    for name, v in g.tensors().items():
+        bad = ~torch.isfinite(torch.exp(v) if name == "log_scales" else v).reshape(len(g), -1).all(1)
+        if bool(bad.any()):
+            raise ValueError(f"{path}: splat {int(bad.nonzero()[0])}'s {said[name]} is not finite")
+    return g
 
 
 SPLAT_DTYPE = np.dtype([("position", "<f4", 3), ("scale", "<f4", 3), ("rgba", "u1", 4), ("rot", "u1", 4)])
@@ -100,6 +126,9 @@ def read_splat(path: str | Path) -> Gaussians:
     rgba = a["rgba"].astype(np.float64) / 255
     opacity = np.clip(rgba[:, 3], 1e-6, 1 - 1e-6)
     f = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)
-    return Gaussians(means=f(a["position"]), log_scales=f(np.log(a["scale"])),
-                     quats=f((a["rot"].astype(np.float64) - 128) / 128), logit_opacity=f(np.log(opacity / (1 - opacity))),
-                     sh_dc=f((rgba[:, :3] - 0.5) / SH_C0), sh_rest=torch.zeros(len(a), 0, 3), degree=0)
+    if not (a["scale"] > 0).all():
+        raise ValueError(f"{path}: scale of splat {int(np.nonzero(~(a['scale'] > 0).all(1))[0][0])} is not > 0")
+    return _checked(Gaussians(means=f(a["position"]), log_scales=f(np.log(a["scale"])),
+                              quats=f((a["rot"].astype(np.float64) - 128) / 128),
+                              logit_opacity=f(np.log(opacity / (1 - opacity))),
+                              sh_dc=f((rgba[:, :3] - 0.5) / SH_C0), sh_rest=torch.zeros(len(a), 0, 3), degree=0), path)

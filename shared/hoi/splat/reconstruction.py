@@ -305,12 +305,12 @@ def orbit_poses(pose: np.ndarray, n: int = 36) -> list[np.ndarray]:
 
 def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
     """RGBA frames over a grey checkerboard into an mp4 (the same preview style as completed.mp4)."""
-    from ..contract import preview_frame
+    from ..contract import check_video, preview_frame
 
     h, w = frames[0].shape[:2]
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w + w % 2, h + h % 2))  # preview_frame's
     if not vw.isOpened():
-        raise OSError(f"{path}: OpenCV cannot write an mp4 video there")
+        raise OSError(f"{path}: OpenCV cannot write an mp4 video there ({w}x{h} at {fps:g} frames/s)")
     try:
         for f in frames:
             rgba = f.copy()
@@ -319,6 +319,7 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> None:
             vw.write(preview_frame(rgba))
     finally:
         vw.release()
+    check_video(path, len(frames))
 
 
 # -- one sequence, end to end ------------------------------------------------------------------------------------

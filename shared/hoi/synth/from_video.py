@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..contract import _list_images, _read_image, frame_name, read_mask
+from ..contract import MIN_FRAME_SIDE, _list_images, _read_image, frame_name, read_mask
 from .scene import (
     PANTS,
     SHIRT,
@@ -76,6 +76,8 @@ def synth_from_video(frames_dir: str | Path, masks_dir: str | Path, out: str | P
     with staged_sequence(final, sources=(frames_dir, masks_dir)) as out:
         rng = np.random.default_rng(seed)
         H, W = _read_image(frame_files[0]).shape[:2]
+        if min(H, W) < MIN_FRAME_SIDE:  # a sequence hoi run would refuse
+            raise ValueError(f"{frame_files[0]}: {W}x{H}; hoi run needs at least {MIN_FRAME_SIDE} pixels on each side")
         masks = [read_mask(m, H, W) for m in mask_files]
         T = len(frame_files)
         # a smooth track of the target's box, so the composited figure moves smoothly too
