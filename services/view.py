@@ -48,6 +48,15 @@ def _job(out: Path) -> dict:
             "error": {"stage": "run", "chunk": 0, "message": str(error)} if error else None}
 
 
+def _utf8(name: str) -> bool:
+    """A file name a URL can carry: one that is not UTF-8 (a byte a shell passed through) has no percent-encoding."""
+    try:
+        name.encode("utf-8")
+        return True
+    except UnicodeEncodeError:
+        return False
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with path.open("rb") as f:
@@ -104,7 +113,10 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
     def job_or_404(job_id: str) -> dict:
         if job_id != JOB_ID:
             raise HTTPException(404, f"job {job_id!r} not found (`hoi view` serves one output, job {JOB_ID!r})")
-        return _job(out)
+        try:
+            return _job(out)
+        except (FileNotFoundError, InputError) as e:  # moved away, or being replaced by a new run, while served
+            raise HTTPException(404, str(e)) from None
 
     @app.get("/", include_in_schema=False)
     def index():
@@ -137,7 +149,7 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
         job = job_or_404(job_id)
         # the output's own files: a link out of it is neither listed nor hashed (nor served, below)
         files = sorted(p for p in out.rglob("*") if p.is_file() and not p.name.startswith(".")
-                       and out in p.resolve().parents)
+                       and out in p.resolve().parents and _utf8(p.name))  # (hoi run writes no other names)
         return {"id": JOB_ID, "state": job["state"], "artifacts": [
             {"name": p.relative_to(out).as_posix(), "key": p.relative_to(out).as_posix(), "size": p.stat().st_size,
              "sha256": _sha256(p), "url": f"/files/{quote(p.relative_to(out).as_posix())}", "expires_at": ""}

@@ -1,5 +1,6 @@
 """`hoi view` serves the input frames of a run from a video.mp4: right in any order, and under concurrent requests
 (the input is loaded once and its reader decodes in sequence, one request at a time)."""
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
@@ -56,6 +57,7 @@ def test_the_page_runs_only_its_own_scripts_and_an_outputs_files_are_data(tiny_s
     (out / "x.html").write_text("<script>document.title = localStorage.getItem('hoi.apiKey')</script>")
     (out / "a#b.txt").write_text("mine")
     (out / "outside").symlink_to(tiny_seq / "meta.json")
+    (out / os.fsdecode(b"\xff.txt")).write_text("a name no URL carries")  # the listing was a 500 (quote() of it)
     with hoi_view(out) as (_, base, _):
         page = httpx.get(base + "/", timeout=30)
         csp = page.headers["content-security-policy"]
@@ -67,6 +69,10 @@ def test_the_page_runs_only_its_own_scripts_and_an_outputs_files_are_data(tiny_s
         assert "outside" not in listed and httpx.get(base + "/files/outside", timeout=30).status_code == 404
         assert httpx.get(base + listed["a#b.txt"], timeout=30).text == "mine"
         assert httpx.get(base + "/docs", timeout=30).status_code == 404
+        assert len(listed) > 10 and not any(name.endswith(".txt") and name != "a#b.txt" for name in listed)
+        (out / "manifest.json").rename(out / "manifest.aside")  # moved away while served (or being replaced)
+        r = httpx.get(base + "/v1/jobs/local", timeout=30)
+        assert r.status_code == 404 and "manifest.json: not found" in r.json()["detail"], r.text
 
 
 def test_another_sites_page_can_not_reach_hoi_view_or_post_to_it(tiny_seq, tmp_path):
