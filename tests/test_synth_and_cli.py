@@ -300,6 +300,8 @@ def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq,
     c = json.loads(cam.read_text())
     c["K"][0][2] = c["K"][1][2] = 1e6
     (tmp_path / "far.json").write_text(json.dumps(c))
+    c["K"][0][2], c["K"][1][2], c["K"][2] = 64, 48, [0, 0, 2]
+    (tmp_path / "k_row.json").write_text(json.dumps(c))
     g = Gaussians.from_points(np.random.default_rng(0).normal(size=(20, 3)), None, 0)
     write_ply(g, tmp_path / "good.ply")
     raw = (tmp_path / "good.ply").read_bytes()
@@ -321,6 +323,11 @@ def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq,
          "far.json: K's principal point (1e+06, 1e+06) makes a 2000000x2000000 frame"),
         (["render", tmp_path / "good.ply", "--poses", cam, "--out", tmp_path / "good.ply"],
          "good.ply: --out names one of the files read"),
+        (["render", tmp_path / "good.ply", "--poses", tmp_path / "k_row.json", "--out", tmp_path / "a.mp4"],
+         "k_row.json: field 'K' has the last row [0.0, 0.0, 2.0]"),
+        (["render", tmp_path / "good.ply", "--poses", cam, "--out", tmp_path / "a.mp4", "--frame", 3],
+         "--frame go with an avatar"),
+        (["synth", tmp_path / "out", "--targets", ""], "--targets: an empty list"),
         (["render", no_count, "--poses", cam, "--out", tmp_path / "a.mp4"], "no_count.ply: no 'element vertex'"),
         (["render", cut, "--poses", cam, "--out", tmp_path / "a.mp4"], "cut.ply: 4 bytes of data for 10 splats"),
         (["render", scalar, "--object", cut, "--out", tmp_path / "a.mp4"], "--object needs --poses"),

@@ -276,12 +276,13 @@ def cmd_render(args) -> int:
         if camera is not None and not args.size:
             _frame_of(camera, k_file, 1)
         with written(out) as part:
-            said = render_avatar_command(path, args.body, camera, obj, part, args.size, args.fps, args.frame,
+            said = render_avatar_command(path, args.body, camera, obj, part, args.size, args.fps, args.frame or 0,
                                          progress=not args.quiet)
         print(said.replace(str(part), str(out)))
         return 0
-    if args.body or args.object or args.camera:
-        raise ValueError("--body, --camera and --object go with an avatar (avatar.npz); a splat takes --poses")
+    if args.body or args.object or args.camera or args.frame is not None:
+        raise ValueError("--body, --camera, --object and --frame go with an avatar (avatar.npz); a splat takes "
+                         "--poses")
     if not args.poses:
         raise ValueError("rendering a splat needs --poses camera.json")
     _video_out(Path(args.out))
@@ -344,14 +345,16 @@ def cmd_synth(args) -> int:
                                                     ("occluder", args.occluder)) if v is not None})
     elif args.prompt is not None or args.fps is not None or args.occluder is not None:
         raise ValueError("--prompt, --fps and --occluder go with --from-video (a procedural sequence has its own)")
-    elif args.targets and args.target:
+    elif args.targets is not None and args.target:
         raise ValueError("--target or --targets, not both")
     elif min(args.size or (240, 320)) < MIN_FRAME_SIDE:  # a sequence hoi run would refuse
         raise ValueError(f"--size {args.size[1]}x{args.size[0]}: hoi run needs at least {MIN_FRAME_SIDE} pixels on "
                          "each side")
-    elif args.targets:
+    elif args.targets is not None:
         from .synth.multi import synth_targets
 
+        if not args.targets.strip(","):
+            raise ValueError("--targets: an empty list; name the targets, such as object,human")
         out = synth_targets(args.out, kinds=args.targets.split(","), frames=args.frames or 48, seed=args.seed,
                             size=args.size or (240, 320), points=args.points or "estimated")
     else:
@@ -414,7 +417,8 @@ def cmd_eval(args) -> int:
             path = made / frame_name(t)
             img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None  # no OpenCV warning
             if img is None or img.ndim != 3 or img.shape[2] != 4:
-                raise InputError(f"{path}: missing or not an RGBA image")
+                fewer = f" ({seq.n_frames + extra} frames, but the input has {seq.n_frames})" if extra < 0 else ""
+                raise InputError(f"{path}: missing or not an RGBA image{fewer}")
             if img.dtype != np.uint8:  # scored as 8-bit it gave -42 dB
                 raise InputError(f"{path}: {img.dtype.itemsize * 8}-bit; expected an 8-bit RGBA image")
             if img.shape[:2] != (seq.height, seq.width):
@@ -629,7 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--camera", help="avatar: camera.json whose K renders it (its poses are not used; default: "
                     "the K of --poses)")
     rd.add_argument("--object", help="avatar: an object splat (.ply or .splat) in the same scene, moved by --poses")
-    rd.add_argument("--frame", type=int, default=0, help="avatar with --out X.ply or X.splat: the body mesh whose "
+    rd.add_argument("--frame", type=int, help="avatar with --out X.ply or X.splat: the body mesh whose "
                     "pose is written (default 0)")
     rd.add_argument("--out", required=True, help="video file (.mp4); for an avatar also a posed splat (.ply, .splat)")
     rd.add_argument("--size", type=_size, help="WxH (default: twice the principal point)")

@@ -905,6 +905,8 @@ def read_camera(path: Path, n: int | None, limits: Limits = DEFAULT_LIMITS) -> C
         raise InputError(f"{path}: field 'poses' holds NaN or infinity (pose {bad})")
     if np.linalg.cond(K) > 1e12:
         raise InputError(f"{path}: field 'K' is not invertible")
+    if np.abs(K[2] - [0, 0, 1]).max() > 1e-9:  # a pinhole camera's; another last row was read as if it were this
+        raise InputError(f"{path}: field 'K' has the last row {K[2].tolist()}; a camera matrix's is [0, 0, 1]")
     # a pose maps object to camera: [R | t] over [0 0 0 1], R invertible (an all-zero pose put every point at the
     # camera's centre, and no error said so)
     affine = np.abs(poses[:, 3] - [0, 0, 0, 1]).max(1) < 1e-6
@@ -1043,7 +1045,7 @@ def check_replaceable(out: Path, what: str) -> None:
     if out.is_symlink():
         raise InputError(f"{out}: a symbolic link; name the directory it points to, or a new one")
     if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: is a file, not an {what}")
+        raise InputError(f"{out}: is a file, not {'an' if what[0] in 'aeiou' else 'a'} {what}")
     if out.is_dir() and _is_mount(out):
         raise InputError(f"{out}: a mount point (a container's volume?), which the {what} cannot replace as it "
                          f"replaces its folder whole; name a folder inside it, e.g. {out / 'out'}")
