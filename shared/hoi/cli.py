@@ -636,7 +636,7 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--frame", type=int, help="avatar with --out X.ply or X.splat: the body mesh whose "
                     "pose is written (default 0)")
     rd.add_argument("--out", required=True, help="video file (.mp4); for an avatar also a posed splat (.ply, .splat)")
-    rd.add_argument("--size", type=_size, help="WxH (default: twice the principal point)")
+    rd.add_argument("--size", type=_size, help="WxH (default: twice the principal point; an avatar's one pixel more)")
     rd.add_argument("--fps", type=_fps, default=15.0, help="frames per second of the video (default 15)")
     rd.add_argument("--quiet", action="store_true")
     rd.set_defaults(func=cmd_render)
@@ -706,8 +706,9 @@ def build_parser() -> argparse.ArgumentParser:
     bs.set_defaults(func=cmd_bench_speed)
     bv = b.add_parser("service", help="throughput, latency and S3 bytes through a local stack, W=1 and W=2",
                       description="Starts a local stack per worker count (workers that each consume every stage "
-                      "queue, one thread each), submits J synthetic jobs over HTTP, and compares with `hoi run`. Its stacks use "
-                      "database 14 of the Redis on 127.0.0.1:6379 (when one answers) and empty it first.")
+                      "queue, one thread each), submits J synthetic jobs over HTTP, and compares with `hoi run`. "
+                      "Its stacks use database 14 of the Redis on 127.0.0.1:6379 (when one answers) and empty it "
+                      "first.")
     bv.add_argument("--jobs", type=_count, default=4, help="jobs submitted at once per worker count (default 4)")
     bv.add_argument("--workers", type=_count, nargs="+", default=[1, 2], help="worker counts to compare (default 1 2)")
     bv.add_argument("--frames", type=_count, default=300, help="frames per job (default 300)")

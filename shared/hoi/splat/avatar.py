@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -286,6 +287,8 @@ def read_avatar(path: str | Path) -> Avatar:
     from ..errors import InputError
 
     path = Path(path)
+    if path.is_file() and not zipfile.is_zipfile(path):  # np.load takes any other bytes for a pickle, and says so
+        raise InputError(f"{path}: not an avatar file (an .npz is a zip archive; this is not one)")
     try:
         with np.load(path, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
