@@ -118,7 +118,7 @@ def test_avatar_file_round_trips_and_a_bad_one_is_refused(tmp_path):
     with pytest.raises(InputError, match="bad.npz: faces, rest_vertices and face_id"):
         read_avatar(tmp_path / "bad.npz")
     (tmp_path / "junk.npz").write_bytes(b"junk")
-    with pytest.raises(InputError, match="junk.npz: not an avatar file \(an .npz is a zip archive"):
+    with pytest.raises(InputError, match=r"junk.npz: not an avatar file \(an .npz is a zip archive"):
         read_avatar(tmp_path / "junk.npz")
 
 
