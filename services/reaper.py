@@ -94,7 +94,7 @@ class Reaper:
 
     def once(self) -> list[str]:
         """One pass; returns what it did, one line per action (also logged)."""
-        from .worker import fail_job, finish_job, remove_dead_dirs, settle
+        from .worker import fail_job, finish_job, give_up, remove_dead_dirs, settle
 
         s, db, now = settings(), jobs.db(), time.time()
         done: list[str] = []
@@ -159,11 +159,9 @@ class Reaper:
                     continue
                 if until is not None:  # its worker stopped renewing the lease
                     tried = jobs.attempts(job_id, stage, i)
-                    if tried >= s.task_max_retries + 1:
-                        jobs.chunk_update(job_id, stage, i, state="failed")
-                        fail_job(job_id, stage, i, f"its worker stopped (killed, out of memory, or past the time "
-                                 f"limit of {s.task_time_limit} s) on each of its {tried} attempts")
-                        jobs.drop_lease(job_id, stage, i)
+                    if tried >= s.task_max_retries + 1:  # as the worker gives up: its error on the chunk too
+                        give_up(job_id, stage, i, f"its worker stopped (killed, out of memory, or past the time "
+                                f"limit of {s.task_time_limit} s) on each of its {tried} attempts")
                         did(f"job {job_id}: chunk {stage}:{i} lost its worker {tried} times; failed", "failed")
                         break
                     jobs.drop_lease(job_id, stage, i)
