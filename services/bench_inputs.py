@@ -369,8 +369,9 @@ def cases(ctx: Ctx) -> list[Case]:
         i.type, i.size, i.linkname = kind, size, link
         return i
     add("a member twice (zip)", 422, "appears twice", lambda x: x.upload(zip_twice("seq/meta.json", b"{}"), "t.zip"))
-    add("a member twice (tar: seq/ and ./seq/)", 422, "appears twice", lambda x: x.upload(tar_members(
-        [(tinfo("seq/meta.json", size=2), b"{}"), (tinfo("./seq/meta.json", size=2), b"{}")])))
+    for other in ("./seq/meta.json", "/seq/meta.json"):  # each unpacks onto seq/meta.json
+        add(f"a member twice (tar: seq/meta.json and {other})", 422, "appears twice", lambda x, other=other: x.upload(
+            tar_members([(tinfo("seq/meta.json", size=2), b"{}"), (tinfo(other, size=2), b"{}")])))
     add("tar slip (../)", 422, "member refused",
         lambda x: x.upload(tar_members([(tinfo("../evil.txt", size=1), b"x")])))
     add("tar symlink", 422, "is a link",

@@ -149,7 +149,8 @@ def make_app(out: str | Path, local: bool = False, input_dir: str | Path | None 
         job = job_or_404(job_id)
         # the output's own files: a link out of it is neither listed nor hashed (nor served, below)
         files = sorted(p for p in out.rglob("*") if p.is_file() and not p.name.startswith(".")
-                       and out in p.resolve().parents and _utf8(p.name))  # (hoi run writes no other names)
+                       and out in p.resolve().parents and _utf8(p.relative_to(out).as_posix()))  # (hoi run
+        # writes no other names)
         return {"id": JOB_ID, "state": job["state"], "artifacts": [
             {"name": p.relative_to(out).as_posix(), "key": p.relative_to(out).as_posix(), "size": p.stat().st_size,
              "sha256": _sha256(p), "url": f"/files/{quote(p.relative_to(out).as_posix())}", "expires_at": ""}

@@ -385,8 +385,11 @@ def run_chunk(task, stage: str, job_id: str, index: int, work: Callable[[Chunk],
 
 
 def stopped(job_id: str, stage: str, index: int) -> None:
-    """A chunk that let go of its job, cancelled or failed elsewhere: its record says so, not "running"."""
-    jobs.chunk_update(job_id, stage, index, state="stopped", finished=round(time.time(), 3))
+    """A chunk that let go of its job, cancelled or failed elsewhere: its record says so, not "running" (unless the
+    reaper failed this very chunk meanwhile: its record says why the job failed)."""
+    record = json.loads(jobs.db().hget(f"hoi:job:{job_id}:chunks", f"{stage}:{index}") or "{}")
+    if record.get("state") != "failed":
+        jobs.chunk_update(job_id, stage, index, state="stopped", finished=round(time.time(), 3))
     jobs.drop_lease(job_id, stage, index)
 
 

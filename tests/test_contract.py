@@ -902,6 +902,16 @@ def test_a_file_is_written_whole_or_not_at_all(tmp_path):
             part.write_bytes(b"ply\n")
             raise OSError(errno.ENOSPC, "No space left on device")
     assert list(tmp_path.iterdir()) == []
+    (tmp_path / "real.json").write_text("old")
+    (tmp_path / "link.json").symlink_to(tmp_path / "real.json")  # written through, the link kept (as /dev/stdout)
+    with written(tmp_path / "link.json") as part:
+        part.write_text("new")
+    assert (tmp_path / "link.json").is_symlink() and (tmp_path / "real.json").read_text() == "new"
+    long = tmp_path / ("x" * 250 + ".json")  # its staging name stays within the file system's 255 bytes
+    with written(long) as part:
+        part.write_text("{}")
+    assert long.read_text() == "{}" and sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["real.json", "link.json", long.name])
     frames = [np.full((32, 48, 4), 200, np.uint8)] * 5
     write_video(frames, tmp_path / "v.mp4", 10)  # checked as it is written: every frame reads back
     raw = (tmp_path / "v.mp4").read_bytes()

@@ -50,8 +50,10 @@ def test_cli_run_and_eval(tiny_seq, tmp_path):
     # helper-39's sweep: --json onto the input's own meta.json replaced it (exit 0); a 16-bit frame scored -42 dB
     meta = (tmp_path / "other" / "meta.json").read_bytes()
     r = _hoi("eval", tmp_path / "other", tmp_path / "out", "--json", tmp_path / "other" / "meta.json")
-    assert r.returncode == 2 and "--json inside the input or output folder" in r.stderr, r.stderr
+    assert r.returncode == 2 and "--json names a file of the input or of the output" in r.stderr, r.stderr
     assert (tmp_path / "other" / "meta.json").read_bytes() == meta
+    r = _hoi("eval", tmp_path / "other", tmp_path / "out", "--json", tmp_path / "out" / "scores.json")  # a new file
+    assert r.returncode == 0 and json.loads((tmp_path / "out" / "scores.json").read_text())["frames"] == 16
     import cv2
 
     first = tmp_path / "out" / "completed" / "00000.png"
@@ -321,8 +323,6 @@ def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq,
         (["render", tmp_path / "empty.ply", "--poses", cam, "--out", tmp_path / "a.mp4"], "empty.ply: no splats"),
         (["render", tmp_path / "good.ply", "--poses", tmp_path / "far.json", "--out", tmp_path / "a.mp4"],
          "far.json: K's principal point (1e+06, 1e+06) makes a 2000000x2000000 frame"),
-        (["render", tmp_path / "good.ply", "--poses", cam, "--out", tmp_path / "good.ply"],
-         "good.ply: --out names one of the files read"),
         (["render", tmp_path / "good.ply", "--poses", tmp_path / "k_row.json", "--out", tmp_path / "a.mp4"],
          "k_row.json: field 'K' has the last row [0.0, 0.0, 2.0]"),
         (["render", tmp_path / "good.ply", "--poses", cam, "--out", tmp_path / "a.mp4", "--frame", 3],
@@ -341,7 +341,11 @@ def test_bad_splat_body_and_config_files_are_errors_that_name_the_file(tiny_seq,
         assert main([str(a) for a in argv]) == 2, argv
         assert message in capsys.readouterr().err, argv
     assert not (tmp_path / "out").exists() and not (tmp_path / "a.mp4").exists()
-    assert (tmp_path / "good.ply").read_bytes() == raw
+    import torch
+    from hoi.splat.files import read_ply  # PLY's other name of the type, float32, is the same float
+
+    (tmp_path / "f32.ply").write_bytes(raw[:end].replace(b"property float ", b"property float32 ") + raw[end:])
+    assert torch.equal(read_ply(tmp_path / "f32.ply").means, read_ply(tmp_path / "good.ply").means)
     from hoi.body import load_body
     from hoi.contract import InputError
 

@@ -44,7 +44,7 @@ def unpack(archive: Path, dest: Path, label: str) -> None:
     total, seen = 0, set()
 
     def once(name: str) -> None:  # a second member of one name would replace the first, unseen
-        key = PurePosixPath(name).parts
+        key = PurePosixPath(name.lstrip("/")).parts  # tar's data filter puts /seq/a at seq/a
         if key in seen:
             raise InputError(f"{label}: member {name!r} appears twice; which one is meant?")
         seen.add(key)

@@ -273,7 +273,7 @@ def cmd_render(args) -> int:
         camera = _camera_file(k_file) if k_file else None
         obj = (_read_splat_file(Path(args.object)), _camera_file(args.poses)) if args.object else None
         out = _video_out(Path(args.out), also=(".ply", ".splat"))
-        if camera is not None and not args.size:
+        if camera is not None and not args.size and out.suffix.lower() == ".mp4":  # a posed splat takes no frame
             _frame_of(camera, k_file, 1)
         with written(out) as part:
             said = render_avatar_command(path, args.body, camera, obj, part, args.size, args.fps, args.frame or 0,
@@ -368,6 +368,17 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _replaces_data(json_file: Path, input_dir: Path, output: Path) -> bool:
+    """Whether --json would replace a file that is data: any of the input's, or the output's manifest and frames (a
+    scores file the user put in OUT earlier may be written again)."""
+    if not json_file.is_file():
+        return False
+    f = json_file.resolve()
+    if input_dir.resolve() in f.parents:
+        return True
+    return output.resolve() in f.parents and (f.name == "manifest.json" or f.parent != output.resolve())
+
+
 def cmd_eval(args) -> int:
     """Score an output directory against its input's ground truth."""
     import cv2
@@ -377,9 +388,8 @@ def cmd_eval(args) -> int:
     from .contract import check_path_encodes, frame_name, output_dirs, run_manifest
     from .eval.metrics import SequenceScorer
 
-    if args.json and any(Path(d).resolve() in Path(args.json).resolve().parents for d in (args.input, args.output)):
-        raise InputError(f"{args.json}: --json inside the input or output folder would replace its files; name a "
-                         "file elsewhere")
+    if args.json and _replaces_data(Path(args.json), Path(args.input), Path(args.output)):
+        raise InputError(f"{args.json}: --json names a file of the input or of the output; name a new file")
 
     output = Path(args.output)
     for given, what in ((Path(args.input), "input"), (output, "output")):

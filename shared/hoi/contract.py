@@ -996,14 +996,20 @@ def check_path_encodes(path: Path) -> None:
 def written(path: Path):
     """A file that appears whole or not at all: the block writes the path it is given (beside `path`), which takes
     the place of `path` when the block ends; on an error it is removed, and a write that failed (a full disk) names
-    `path`."""
+    `path`. Anything but a new or regular file (a link, /dev/stdout, a shell's >(...)) is written through, as it is."""
     path = Path(path)
-    part = path.with_name(f".{path.name}.part{path.suffix}")  # the same extension: OpenCV's writer goes by it
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        yield path
+        return
+    # this process's own name (two writers of one file don't share it), short enough for any file name's limit, with
+    # the same extension (OpenCV's writer goes by it)
+    part = path.with_name(f".{path.stem[:64]}.{os.getpid()}.part{path.suffix[:16]}")
     try:
         yield part
         os.replace(part, path)
     except BaseException as e:
-        part.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            part.unlink(missing_ok=True)
         if isinstance(e, OSError):  # named as the file asked for: "[Errno 28] No space left on device" named none
             raise OSError(f"{path}: {e.strerror}" if e.filename is None and e.strerror else
                           str(e).replace(str(part), str(path))) from None

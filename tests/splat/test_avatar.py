@@ -194,6 +194,11 @@ def test_run_reconstruct_makes_an_avatar_and_render_reanimates_it(human_seq, tmp
     r = _hoi("render", out / "avatar.npz", "--body", tmp_path / "other.npz", "--object", tmp_path / "object.ply",
              "--poses", tmp_path / "object_poses.json", "--out", both, "--quiet")
     assert "with the object" in r.stdout and both.stat().st_size > 0
+    before = (tmp_path / "object.ply").read_bytes()  # --out naming the --object splat replaced it
+    r = _hoi("render", out / "avatar.npz", "--body", tmp_path / "other.npz", "--object", tmp_path / "object.ply",
+             "--poses", tmp_path / "object_poses.json", "--out", tmp_path / "object.ply", check=False)
+    assert r.returncode == 2 and "--out names one of the files read" in r.stderr, r.stderr
+    assert (tmp_path / "object.ply").read_bytes() == before
     _hoi("render", out / "avatar.npz", "--body", tmp_path / "other.npz", "--frame", 4, "--out", tmp_path / "p4.ply")
     np.testing.assert_allclose(read_ply(tmp_path / "p4.ply").means.numpy(),
                                pose(read_avatar(out / "avatar.npz"), other[4]).means.numpy(), atol=1e-5)

@@ -59,7 +59,7 @@ def read_ply(path: str | Path) -> Gaussians:
     # the data is read as the vertex element's floats, first in the file: anything else would be misread
     if elements != ["vertex"]:
         raise ValueError(f"{path}: elements {elements}; a splat PLY holds the 'vertex' element alone")
-    other = next((f"{k} {name}" for k, name in typed if k != "float"), None)
+    other = next((f"{k} {name}" for k, name in typed if k not in ("float", "float32")), None)  # the same type
     if other is not None:
         raise ValueError(f"{path}: property {other!r}; a splat PLY's properties are all float")
     props = [name for _, name in typed]
@@ -126,8 +126,9 @@ def read_splat(path: str | Path) -> Gaussians:
     rgba = a["rgba"].astype(np.float64) / 255
     opacity = np.clip(rgba[:, 3], 1e-6, 1 - 1e-6)
     f = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)
-    if not (a["scale"] > 0).all():
-        raise ValueError(f"{path}: scale of splat {int(np.nonzero(~(a['scale'] > 0).all(1))[0][0])} is not > 0")
+    if not (a["scale"] >= 0).all():  # 0: write_splat's float32 exp of a log-scale under about -103
+        raise ValueError(f"{path}: splat {int(np.nonzero(~(a['scale'] >= 0).all(1))[0][0])}'s scale is negative or "
+                         "not a number")
     return _checked(Gaussians(means=f(a["position"]), log_scales=f(np.log(a["scale"])),
                               quats=f((a["rot"].astype(np.float64) - 128) / 128),
                               logit_opacity=f(np.log(opacity / (1 - opacity))),
