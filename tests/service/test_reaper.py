@@ -12,7 +12,7 @@ REDIS_DB = 8  # this module's own database (test_multi_target 9, test_web 10, te
 @pytest.fixture
 def service(monkeypatch):
     import redis
-    from services import jobs
+    from services import jobs, storage
     from services.settings import settings
 
     url = f"redis://127.0.0.1:6379/{REDIS_DB}"
@@ -26,6 +26,7 @@ def service(monkeypatch):
         monkeypatch.setenv(k, v)
     settings.cache_clear()
     monkeypatch.setattr(jobs, "_redis", None)
+    monkeypatch.setattr(storage, "_shared", None)  # made afresh from this environment, and put back after
     yield jobs
     jobs.db().flushdb()
     settings.cache_clear()  # the next test of this process reads its own environment
