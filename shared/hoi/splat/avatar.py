@@ -253,7 +253,8 @@ def train_avatar(views, vertices: list[np.ndarray], faces: np.ndarray, config: R
         losses.append(float(loss.detach()))
         if config.densify_from <= it < until and (it + 1) % config.densify_every == 0:
             with torch.no_grad():
-                new, origin, _ = density.step(Gaussians(**{k: v.detach() for k, v in params.items()}, degree=0), gen, name)
+                new, origin, _ = density.step(Gaussians(**{k: v.detach() for k, v in params.items()}, degree=0), gen,
+                                              name)
             params = _carry_optimizer(opt, new, origin)
             face_id = face_id[origin]  # a clone or a split child stays on its parent's triangle
             with torch.no_grad():

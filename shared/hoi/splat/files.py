@@ -85,10 +85,8 @@ def read_ply(path: str | Path) -> Gaussians:
 
 
 def _checked(g: Gaussians, path) -> Gaussians:
-    """A splat as read, refused where it would render as nothing or fail inside the rasteriser: no splats, or a
-    value (a scale as activated) that is not finite."""
-    if len(g) == 0:
-        raise ValueError(f"{path}: no splats")
+    """A splat as read (one at least: each reader says where there is none), refused where a value, a scale as
+    activated, is not finite: it rendered as nothing, or failed inside the rasteriser."""
     said = {"means": "position", "log_scales": "scale", "quats": "rotation", "logit_opacity": "opacity",
             "sh_dc": "colour", "sh_rest": "colour"}
     for name, v in g.tensors().items():
