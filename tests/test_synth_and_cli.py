@@ -54,6 +54,12 @@ def test_cli_run_and_eval(tiny_seq, tmp_path):
     assert (tmp_path / "other" / "meta.json").read_bytes() == meta
     r = _hoi("eval", tmp_path / "other", tmp_path / "out", "--json", tmp_path / "out" / "scores.json")  # a new file
     assert r.returncode == 0 and json.loads((tmp_path / "out" / "scores.json").read_text())["frames"] == 16
+    # a pipe where a ground-truth image belongs hung the scoring, waiting for a writer
+    gt = tmp_path / "other" / "gt" / "target_rgb" / "00003.png"
+    gt.unlink()
+    os.mkfifo(gt)
+    r = _hoi("eval", tmp_path / "other", tmp_path / "out", timeout=60)
+    assert r.returncode == 2 and "00003.png: not a regular file (a pipe or a device?)" in r.stderr, r.stderr
     import cv2
 
     first = tmp_path / "out" / "completed" / "00000.png"

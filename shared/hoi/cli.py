@@ -254,6 +254,8 @@ def _file_out(path: Path, option: str) -> None:
         raise InputError(f"{path}: a directory; {option} names the file to write")
     if not path.parent.is_dir():
         raise InputError(f"{path.parent}: no such folder to hold {option}'s file")
+    if not os.access(path.parent, os.W_OK):  # said now, not after the work (a read-only mount, another user's)
+        raise InputError(f"{path.parent}: a folder this user cannot write, for {option}'s file")
 
 
 def cmd_render(args) -> int:

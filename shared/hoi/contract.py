@@ -217,7 +217,15 @@ def _list_images(d: Path) -> list[Path]:
         check_path_encodes(p)
         if p.is_dir():
             raise InputError(f"{p}: a folder, not an image")
+        check_regular(p, "image")
     return images
+
+
+def check_regular(path: Path, what: str) -> None:
+    """A file to read: a pipe (a FIFO) would hang its reader, waiting for a writer that never comes."""
+    if not path.is_file():
+        raise InputError(f"{path}: {what} file is missing" if not path.exists() else
+                         f"{path}: not a regular file (a pipe or a device?); expected the {what} file")
 
 
 @dataclass
@@ -331,6 +339,7 @@ def _read_points(path: Path) -> np.ndarray:
 
 
 def _read_image(path: Path, height: int | None = None, width: int | None = None) -> np.ndarray:
+    check_regular(path, "image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{path}: cannot decode image")
@@ -341,8 +350,7 @@ def _read_image(path: Path, height: int | None = None, width: int | None = None)
 
 def read_mask(path: Path, height: int | None = None, width: int | None = None) -> np.ndarray:
     """A 0/255 mask as bool [H, W]; any other value is an error (a JPEG-compressed or soft mask is not a mask)."""
-    if not path.is_file():
-        raise InputError(f"{path}: mask file is missing")
+    check_regular(path, "mask")
     m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if m is None:
         raise InputError(f"{path}: cannot decode mask")
