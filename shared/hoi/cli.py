@@ -254,10 +254,11 @@ def _file_out(path: Path, option: str) -> None:
         raise InputError(f"{path}: a directory; {option} names the file to write")
     if not path.parent.is_dir():
         raise InputError(f"{path.parent}: no such folder to hold {option}'s file")
-    # said now, not after the work (a read-only mount, another user's folder); a link, /dev/stdout or a shell's >(...)
-    # is written through (contract.written), and its folder not written
-    staged = not (path.is_symlink() or (path.exists() and not path.is_file()))
-    if staged and not os.access(path.parent, os.W_OK):
+    from .contract import written_through
+
+    # said now, not after the work (a read-only mount, another user's folder); what is written through (a link,
+    # /dev/stdout) does not write its folder
+    if not written_through(path) and not os.access(path.parent, os.W_OK):
         raise InputError(f"{path.parent}: a folder this user cannot write, for {option}'s file")
 
 

@@ -1000,13 +1000,19 @@ def check_path_encodes(path: Path) -> None:
             from None
 
 
+def written_through(path: Path) -> bool:
+    """Whether `written` writes `path` itself, not beside it: a link, or anything but a new or regular file
+    (/dev/stdout, a shell's >(...)), which a rename would replace."""
+    return path.is_symlink() or (path.exists() and not path.is_file())
+
+
 @contextlib.contextmanager
 def written(path: Path):
     """A file that appears whole or not at all: the block writes the path it is given (beside `path`), which takes
     the place of `path` when the block ends; on an error it is removed, and a write that failed (a full disk) names
     `path`. Anything but a new or regular file (a link, /dev/stdout, a shell's >(...)) is written through, as it is."""
     path = Path(path)
-    if path.is_symlink() or (path.exists() and not path.is_file()):
+    if written_through(path):
         yield path
         return
     # this process's own name (two writers of one file don't share it), short enough for any file name's limit, with
